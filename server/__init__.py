@@ -1,0 +1,1 @@
+"""The labeling service: runs, feedback batches, queries, labels and annotators over REST."""

@@ -1,0 +1,92 @@
+"""The application factory: `create_app(settings)` builds one service over one database."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi.responses import FileResponse, JSONResponse
+from sqlalchemy import text
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from .auth import TokenCache
+from .db import Database, engine_from_settings
+from .media import MediaError, MediaStore
+from .repository import ServiceError
+from .routes import admin, batches, queries, runs
+from .settings import Settings
+
+log = logging.getLogger("rlhf.server")
+
+
+def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        app.state.db.dispose()
+
+    app = FastAPI(
+        title="RLHF labeling service",
+        version="0.1.0",
+        summary="Pairs of trajectory segments in, preference labels out.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.db = database or Database(engine_from_settings(settings))
+    app.state.media = MediaStore(settings.media_dir, settings.secret_key)
+    app.state.token_cache = TokenCache(settings.auth_cache_s)
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+
+    @app.exception_handler(MediaError)
+    async def media_error(_request: Request, exc: MediaError) -> JSONResponse:
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+
+    @app.exception_handler(OperationalError)
+    async def database_unavailable(_request: Request, exc: OperationalError) -> JSONResponse:
+        log.warning("database unavailable: %s", exc.orig)
+        return JSONResponse({"detail": "the database is unavailable; try again shortly"}, status_code=503,
+                            headers={"Retry-After": "1"})
+
+    @app.get("/healthz", tags=["health"])
+    def healthz(request: Request) -> dict[str, str]:
+        try:
+            with request.app.state.db.session(write=False) as session:
+                session.execute(text("SELECT 1"))
+        except DBAPIError as exc:
+            raise HTTPException(503, "the database does not answer") from exc
+        return {"status": "ok"}
+
+    @app.get("/media/{sha256}", tags=["media"], response_class=FileResponse)
+    def media_file(
+        sha256: str,
+        request: Request,
+        exp: Annotated[int, Query()],
+        sig: Annotated[str, Query(max_length=64)],
+    ):
+        """A stored video, by signed URL (as given in a query's `videos`); supports HTTP Range."""
+        store: MediaStore = request.app.state.media
+        if len(sha256) != 64 or not all(c in "0123456789abcdef" for c in sha256):
+            raise HTTPException(404, "no such video")
+        if not store.verify(sha256, exp, sig):
+            raise HTTPException(403, "the video link is invalid or has expired")
+        for content_type in ("video/mp4", "video/webm"):
+            path = store.path_for(sha256, content_type)
+            if path.exists():
+                return FileResponse(path, media_type=content_type, headers={"Cache-Control": "private, max-age=3600"})
+        raise HTTPException(404, "no such video")
+
+    for module in (runs, batches, queries, admin):
+        app.include_router(module.router)
+    return app
+
+
+def create_app_from_env() -> FastAPI:
+    """For `uvicorn --factory` and worker processes: settings from RLHF_* variables."""
+    return create_app(Settings())

@@ -1,0 +1,107 @@
+"""`rlhf`: the project's one command."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .settings import Settings
+
+app = typer.Typer(help="Reward learning from human preferences: labeling service and trainer.", no_args_is_help=True)
+token_app = typer.Typer(help="Make API tokens.", no_args_is_help=True)
+app.add_typer(token_app, name="token")
+
+DatabaseOpt = Annotated[
+    Optional[str], typer.Option("--database-url", help="SQLAlchemy URL (default: RLHF_DATABASE_URL or ./data/rlhf.sqlite3).")
+]
+ROLES = ("admin", "trainer", "labeler", "teacher")
+
+
+def _settings(database_url: str | None, media_dir: Path | None = None) -> Settings:
+    overrides = {}
+    if database_url:
+        overrides["database_url"] = database_url
+    if media_dir:
+        overrides["media_dir"] = media_dir
+    return Settings(**overrides)
+
+
+def _make_token(settings: Settings, role: str, name: str) -> str:
+    from . import migrate, repository
+    from .db import Database, engine_from_settings
+
+    migrate.upgrade(settings.database_url)
+    database = Database(engine_from_settings(settings))
+    try:
+        with database.session(write=True) as session:
+            _, token = repository.create_annotator(session, name, role)
+            session.commit()
+    finally:
+        database.dispose()
+    return token
+
+
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
+    database_url: DatabaseOpt = None,
+    media_dir: Annotated[Optional[Path], typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (use several with PostgreSQL).")] = 1,
+    admin_token: Annotated[bool, typer.Option("--admin-token", help="Make an admin token and print it first.")] = False,
+    log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
+) -> None:
+    """Run the labeling service. Applies the database migrations first."""
+    import uvicorn
+
+    from . import migrate
+
+    settings = _settings(database_url, media_dir)
+    try:
+        migrate.upgrade(settings.database_url)
+    except Exception as exc:  # a bad URL or an unreachable server: say which
+        raise typer.BadParameter(f"cannot migrate {settings.database_url!r}: {exc}", param_hint="--database-url") from exc
+    if admin_token:
+        token = _make_token(settings, "admin", "admin")
+        typer.echo(f"admin token (shown once): {token}")
+    typer.echo(f"labeling service on http://{host}:{port}  (API docs: http://{host}:{port}/docs)")
+    # Workers read the same settings from the environment.
+    os.environ["RLHF_DATABASE_URL"] = settings.database_url
+    os.environ["RLHF_MEDIA_DIR"] = str(settings.media_dir)
+    uvicorn.run(
+        "server.app:create_app_from_env",
+        factory=True,
+        host=host,
+        port=port,
+        workers=workers,
+        log_level=log_level,
+        access_log=False,
+    )
+
+
+@token_app.command("create")
+def token_create(
+    role: Annotated[str, typer.Option(help=f"One of: {', '.join(ROLES)}.")],
+    name: Annotated[str, typer.Option(help="Who the token is for.")],
+    database_url: DatabaseOpt = None,
+) -> None:
+    """Make an annotator with a token; the token is printed alone on the last line."""
+    from pydantic import ValidationError
+
+    from .schemas import AnnotatorCreate
+
+    try:
+        AnnotatorCreate(name=name, role=role)
+    except ValidationError as exc:
+        problems = "; ".join(f"{e['loc'][0]}: {e['msg']}" for e in exc.errors())
+        raise typer.BadParameter(problems) from exc
+    settings = _settings(database_url)
+    typer.echo(f"made {role} token for {name!r} (shown once):", err=True)
+    typer.echo(_make_token(settings, role, name))
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,85 @@
+"""Request dependencies: the database session, the caller, and role checks."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request
+from sqlalchemy.orm import Session
+
+from .auth import Principal, hash_token, lookup
+from .media import MediaStore
+from .settings import Settings
+
+SESSION_COOKIE = "rlhf_token"
+
+
+def _read_session(request: Request) -> Iterator[Session]:
+    with request.app.state.db.session(write=False) as session:
+        yield session
+
+
+def _write_session(request: Request) -> Iterator[Session]:
+    with request.app.state.db.session(write=True) as session:
+        yield session
+
+
+ReadSession = Annotated[Session, Depends(_read_session)]
+WriteSession = Annotated[Session, Depends(_write_session)]
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_media(request: Request) -> MediaStore:
+    return request.app.state.media
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MediaDep = Annotated[MediaStore, Depends(get_media)]
+
+
+def bearer_token(request: Request) -> str | None:
+    header = request.headers.get("authorization")
+    if header:
+        scheme, _, token = header.partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise HTTPException(401, "Authorization header must be 'Bearer <token>'", {"WWW-Authenticate": "Bearer"})
+        return token.strip()
+    return request.cookies.get(SESSION_COOKIE)
+
+
+def current_principal(request: Request) -> Principal:
+    token = bearer_token(request)
+    if token is None:
+        raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'", {"WWW-Authenticate": "Bearer"})
+    token_hash = hash_token(token)
+    cache = request.app.state.token_cache
+    principal = cache.get(token_hash)
+    if principal is None:
+        with request.app.state.db.session(write=False) as session:
+            principal = lookup(session, token)
+        if principal is None:
+            raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
+        cache.put(token_hash, principal)
+    return principal
+
+
+def require(*roles: str):
+    """A dependency that admits the given roles, and admins always."""
+    allowed = set(roles) | {"admin"}
+
+    def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+        if principal.role not in allowed:
+            raise HTTPException(403, f"role {principal.role!r} may not do this; needs one of: {', '.join(sorted(allowed))}")
+        return principal
+
+    return check
+
+
+AdminDep = Annotated[Principal, Depends(require("admin"))]
+TrainerDep = Annotated[Principal, Depends(require("trainer"))]
+LabelerDep = Annotated[Principal, Depends(require("labeler", "teacher"))]
+AnyRoleDep = Annotated[Principal, Depends(current_principal)]

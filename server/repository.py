@@ -1,0 +1,485 @@
+"""The service's rules, as functions over a session. Routes call these and commit.
+
+Locking. On SQLite every write transaction already holds the database's write lock
+(`BEGIN IMMEDIATE`, see db.py), so the row locks below are no-ops there. On PostgreSQL:
+- `next` takes one leasable query row with `FOR UPDATE SKIP LOCKED`; whether a row is
+  leasable depends only on its own columns (`status`, `lease_expires_at`), so the recheck
+  PostgreSQL makes after a concurrent commit cannot hand one query to two annotators.
+- A label insert first locks its run's row (`FOR NO KEY UPDATE`). Label ids therefore commit
+  in id order within a run, and the feed's cursor (`id > after`) never passes over a label
+  that commits later with a smaller id.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import Select, and_, exists, func, or_, select, update
+from sqlalchemy.orm import Session, selectinload
+
+from . import schemas
+from .auth import Principal, hash_token, new_token
+from .models import Annotator, Assignment, Batch, Label, Metric, Query, Run, Segment, Video, utcnow
+
+FINAL_STATUSES = ("labeled", "expired")
+LEASABLE = ("ready", "assigned")
+
+
+class ServiceError(Exception):
+    status_code = 400
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+class NotFound(ServiceError):
+    status_code = 404
+
+
+class Forbidden(ServiceError):
+    status_code = 403
+
+
+class Conflict(ServiceError):
+    status_code = 409
+
+
+def _for_update(session: Session, stmt: Select, **kwargs) -> Select:
+    if session.get_bind().dialect.name == "postgresql":
+        return stmt.with_for_update(**kwargs)
+    return stmt
+
+
+# annotators
+
+
+def create_annotator(session: Session, name: str, role: str) -> tuple[Annotator, str]:
+    token = new_token()
+    annotator = Annotator(name=name, role=role, token_hash=hash_token(token))
+    session.add(annotator)
+    session.flush()
+    return annotator, token
+
+
+def list_annotators(session: Session) -> list[Annotator]:
+    return list(session.scalars(select(Annotator).order_by(Annotator.id)))
+
+
+def revoke_annotator(session: Session, annotator_id: int, caller: Principal) -> Annotator:
+    annotator = session.get(Annotator, annotator_id)
+    if annotator is None:
+        raise NotFound(f"annotator {annotator_id} does not exist")
+    if annotator.id == caller.id:
+        raise Conflict("an admin cannot revoke their own token")
+    if annotator.revoked_at is not None:
+        raise Conflict(f"annotator {annotator_id} is already revoked")
+    annotator.revoked_at = utcnow()
+    return annotator
+
+
+# runs and metrics
+
+
+def create_run(session: Session, owner: Principal, data: schemas.RunCreate, default_max_skips: int) -> Run:
+    run = Run(
+        name=data.name or f"{data.env}-{data.method}",
+        env=data.env,
+        method=data.method,
+        config=data.config,
+        labels_per_query=data.labels_per_query,
+        max_skips=data.max_skips or default_max_skips,
+        owner_id=owner.id,
+    )
+    session.add(run)
+    session.flush()
+    return run
+
+
+def get_run(session: Session, caller: Principal, run_id: int) -> Run:
+    run = session.get(Run, run_id)
+    if run is None:
+        raise NotFound(f"run {run_id} does not exist")
+    if caller.role == "trainer" and run.owner_id != caller.id:
+        raise Forbidden(f"run {run_id} belongs to another trainer")
+    return run
+
+
+def _lock_run(session: Session, run_id: int) -> None:
+    """Serialise label inserts and batch changes within one run (PostgreSQL: FOR NO KEY UPDATE)."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(select(Run.id).where(Run.id == run_id).with_for_update(key_share=True))
+
+
+def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
+    ids = [run.id for run in runs]
+    counts: dict[int, dict[str, int]] = {run_id: {} for run_id in ids}
+    if ids:
+        for run_id, n in session.execute(
+            select(Batch.run_id, func.count()).where(Batch.run_id.in_(ids)).group_by(Batch.run_id)
+        ):
+            counts[run_id]["n_batches"] = n
+        for run_id, n, n_labeled in session.execute(
+            select(Query.run_id, func.count(), func.count().filter(Query.status == "labeled"))
+            .where(Query.run_id.in_(ids))
+            .group_by(Query.run_id)
+        ):
+            counts[run_id]["n_queries"] = n
+            counts[run_id]["n_labeled"] = n_labeled
+        for run_id, n in session.execute(
+            select(Label.run_id, func.count()).where(Label.run_id.in_(ids)).group_by(Label.run_id)
+        ):
+            counts[run_id]["n_labels"] = n
+    return [schemas.RunPublic.model_validate(run).model_copy(update=counts[run.id]) for run in runs]
+
+
+def list_runs(session: Session, caller: Principal) -> list[Run]:
+    stmt = select(Run).order_by(Run.id)
+    if caller.role == "trainer":
+        stmt = stmt.where(Run.owner_id == caller.id)
+    return list(session.scalars(stmt))
+
+
+def add_metrics(session: Session, run: Run, data: schemas.MetricsIn) -> int:
+    session.add_all(Metric(run_id=run.id, step=data.step, name=name, value=value) for name, value in data.values.items())
+    return len(data.values)
+
+
+def list_metrics(session: Session, run: Run, names: list[str] | None) -> list[Metric]:
+    stmt = select(Metric).where(Metric.run_id == run.id).order_by(Metric.name, Metric.step, Metric.id)
+    if names:
+        stmt = stmt.where(Metric.name.in_(names))
+    return list(session.scalars(stmt))
+
+
+# batches
+
+
+def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_key: str | None) -> tuple[Batch, bool]:
+    """Store a batch and its queries (status `pending` until both videos arrive).
+
+    With a `client_key` a retried request returns the batch made the first time (created=False)."""
+    _lock_run(session, run.id)
+    if client_key is not None:
+        existing = session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.client_key == client_key)).first()
+        if existing is not None:
+            if len(existing.queries) != len(data.queries):
+                raise Conflict(f"Idempotency-Key {client_key!r} was used for a different batch")
+            return existing, False
+    index = session.scalar(select(func.coalesce(func.max(Batch.index), -1)).where(Batch.run_id == run.id)) + 1
+    batch = Batch(run_id=run.id, index=index, client_key=client_key)
+    session.add(batch)
+    session.flush()
+    for query_in in data.queries:
+        query = Query(
+            batch_id=batch.id,
+            run_id=run.id,
+            selection=query_in.selection,
+            labels_wanted=run.labels_per_query,
+            max_skips=run.max_skips,
+            segments=[
+                Segment(
+                    position=position,
+                    start_step=seg.start_step,
+                    length=seg.length,
+                    episode=seg.episode,
+                    true_rewards=seg.true_rewards,
+                )
+                for position, seg in enumerate(query_in.segments)
+            ],
+        )
+        batch.queries.append(query)
+    session.flush()
+    return batch, True
+
+
+def get_batch(session: Session, caller: Principal, batch_id: int) -> Batch:
+    batch = session.scalars(
+        select(Batch)
+        .where(Batch.id == batch_id)
+        .options(selectinload(Batch.queries).selectinload(Query.segments))
+    ).first()
+    if batch is None:
+        raise NotFound(f"batch {batch_id} does not exist")
+    get_run(session, caller, batch.run_id)
+    return batch
+
+
+def close_batch(session: Session, batch: Batch) -> int:
+    """Expire the batch's queries that have no final label; return how many."""
+    _lock_run(session, batch.run_id)
+    now = utcnow()
+    expired = session.execute(
+        update(Query)
+        .where(Query.batch_id == batch.id, Query.status.not_in(FINAL_STATUSES))
+        .values(status="expired", finished_at=now, lease_expires_at=None)
+    ).rowcount
+    if batch.status == "open":
+        batch.status = "closed"
+        batch.closed_at = now
+    return expired
+
+
+def _finish_batch_if_done(session: Session, batch_id: int, now: datetime) -> None:
+    open_left = session.scalar(
+        select(func.count()).where(Query.batch_id == batch_id, Query.status.not_in(FINAL_STATUSES))
+    )
+    if open_left == 0:
+        session.execute(
+            update(Batch).where(Batch.id == batch_id, Batch.status == "open").values(status="complete", closed_at=now)
+        )
+
+
+def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int]]:
+    counts = {batch_id: (0, 0) for batch_id in batch_ids}
+    for batch_id, n, n_labeled in session.execute(
+        select(Query.batch_id, func.count(), func.count().filter(Query.status == "labeled"))
+        .where(Query.batch_id.in_(batch_ids))
+        .group_by(Query.batch_id)
+    ):
+        counts[batch_id] = (n, n_labeled)
+    return counts
+
+
+def list_batches(session: Session, run: Run) -> list[Batch]:
+    return list(session.scalars(select(Batch).where(Batch.run_id == run.id).order_by(Batch.index)))
+
+
+# queries and videos
+
+
+def get_query(session: Session, caller: Principal, query_id: int, *, lock: bool = False) -> Query:
+    stmt = select(Query).where(Query.id == query_id)
+    if lock:
+        stmt = _for_update(session, stmt)
+    query = session.scalars(stmt).first()
+    if query is None:
+        raise NotFound(f"query {query_id} does not exist")
+    if caller.role == "trainer":
+        get_run(session, caller, query.run_id)
+    return query
+
+
+def _video_column(side: str) -> str:
+    return "video_first" if side == "left" else "video_second"
+
+
+def check_video_change(query: Query, side: str, sha256: str) -> bool:
+    """Whether storing this video changes the query; Conflict once its videos are fixed."""
+    if query.status == "pending":
+        return getattr(query, _video_column(side)) != sha256
+    if getattr(query, _video_column(side)) == sha256:
+        return False  # a retried upload of the same file
+    raise Conflict(f"query {query.id} is {query.status}: its videos can no longer change")
+
+
+def attach_video(session: Session, query: Query, side: str, sha256: str, content_type: str, size: int) -> bool:
+    """Record a query's video; return True when this made the query ready."""
+    if not check_video_change(query, side, sha256):
+        return False
+    column = _video_column(side)
+    if session.get(Video, sha256) is None:
+        session.add(Video(sha256=sha256, content_type=content_type, size_bytes=size))
+        session.flush()
+    setattr(query, column, sha256)
+    if query.video_first and query.video_second:
+        query.status = "ready"
+        return True
+    return False
+
+
+def effective_status(query: Query, now: datetime) -> str:
+    if query.status == "assigned" and query.lease_expires_at is not None and query.lease_expires_at <= now:
+        return "ready"
+    return query.status
+
+
+def _live_leases(session: Session, query_id: int, now: datetime, *, except_annotator: int | None = None):
+    stmt = select(func.count(), func.min(Assignment.expires_at)).where(
+        Assignment.query_id == query_id, Assignment.finished_at.is_(None), Assignment.expires_at > now
+    )
+    if except_annotator is not None:
+        stmt = stmt.where(Assignment.annotator_id != except_annotator)
+    return session.execute(stmt).one()
+
+
+def _refresh_capacity(session: Session, query: Query, now: datetime) -> None:
+    """Set `ready`/`assigned` and `lease_expires_at` from the query's live leases (row is locked)."""
+    count, earliest = _live_leases(session, query.id, now)
+    if query.n_labels + count >= query.labels_wanted:
+        query.status = "assigned"
+        query.lease_expires_at = earliest
+    else:
+        query.status = "ready"
+        query.lease_expires_at = None
+
+
+@dataclass
+class Lease:
+    query: Query
+    assignment: Assignment
+
+
+def next_query(session: Session, caller: Principal, run_id: int | None, lease_s: float) -> Lease | None:
+    """Lease the oldest query this annotator may label; the same one again while its lease holds."""
+    now = utcnow()
+    held = (
+        select(Assignment, Query)
+        .join(Query, Query.id == Assignment.query_id)
+        .where(
+            Assignment.annotator_id == caller.id,
+            Assignment.finished_at.is_(None),
+            Assignment.expires_at > now,
+            Query.status.in_(LEASABLE),
+        )
+        .order_by(Assignment.id)
+        .limit(1)
+    )
+    if run_id is not None:
+        held = held.where(Query.run_id == run_id)
+    row = session.execute(held).first()
+    if row is not None:
+        return Lease(query=row.Query, assignment=row.Assignment)
+
+    candidate = (
+        select(Query)
+        .where(
+            or_(Query.status == "ready", and_(Query.status == "assigned", Query.lease_expires_at <= now)),
+            ~exists().where(Label.query_id == Query.id, Label.annotator_id == caller.id),
+        )
+        .order_by(Query.id)
+        .limit(1)
+    )
+    if run_id is not None:
+        candidate = candidate.where(Query.run_id == run_id)
+    query = session.scalars(_for_update(session, candidate, skip_locked=True, of=Query)).first()
+    if query is None:
+        return None
+    expires = now + timedelta(seconds=lease_s)
+    swapped = secrets.randbelow(2) == 1
+    assignment = session.scalars(
+        select(Assignment).where(Assignment.query_id == query.id, Assignment.annotator_id == caller.id)
+    ).first()
+    if assignment is None:
+        assignment = Assignment(query_id=query.id, annotator_id=caller.id, swapped=swapped, expires_at=expires)
+        session.add(assignment)
+    else:  # this annotator's earlier lease ran out: lease it anew
+        assignment.swapped, assignment.created_at, assignment.expires_at = swapped, now, expires
+    session.flush()
+    _refresh_capacity(session, query, now)
+    return Lease(query=query, assignment=assignment)
+
+
+OUTCOME_OF = {
+    (False, "left"): "first",
+    (False, "right"): "second",
+    (True, "left"): "second",
+    (True, "right"): "first",
+}
+
+
+def canonical_outcome(choice: str, swapped: bool) -> str:
+    """The answer relative to the posted segments, given what was shown on which side."""
+    if choice in ("equal", "skip"):
+        return choice
+    return OUTCOME_OF[(swapped, choice)]
+
+
+def submit_label(session: Session, caller: Principal, query_id: int, data: schemas.LabelIn) -> Label:
+    run_id = session.scalar(select(Query.run_id).where(Query.id == query_id))
+    if run_id is None:
+        raise NotFound(f"query {query_id} does not exist")
+    _lock_run(session, run_id)
+    query = get_query(session, caller, query_id, lock=True)
+    now = utcnow()
+    if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == caller.id)):
+        raise Conflict(f"you have already labeled query {query_id}")
+    if query.status not in LEASABLE:
+        raise Conflict(f"query {query_id} is {query.status}: it takes no labels")
+    assignment = session.scalars(
+        select(Assignment).where(
+            Assignment.query_id == query_id, Assignment.annotator_id == caller.id, Assignment.finished_at.is_(None)
+        )
+    ).first()
+    if assignment is None:
+        raise Conflict(f"query {query_id} is not assigned to you: get it from /api/v1/queries/next first")
+    if assignment.expires_at <= now:
+        others, _ = _live_leases(session, query_id, now, except_annotator=caller.id)
+        if query.n_labels + others >= query.labels_wanted:
+            raise Conflict(f"your lease on query {query_id} expired and someone else holds it now")
+    label = Label(
+        query_id=query_id,
+        run_id=query.run_id,
+        batch_id=query.batch_id,
+        annotator_id=caller.id,
+        assignment_id=assignment.id,
+        choice=data.choice,
+        outcome=canonical_outcome(data.choice, assignment.swapped),
+        source=caller.label_source,
+        swapped=assignment.swapped,
+        response_ms=data.response_ms,
+        created_at=now,
+    )
+    session.add(label)
+    assignment.finished_at = now
+    if data.choice == "skip":
+        query.n_skips += 1
+    else:
+        query.n_labels += 1
+    session.flush()
+    if query.n_labels >= query.labels_wanted or query.n_skips >= query.max_skips:
+        query.status, query.finished_at, query.lease_expires_at = "labeled", now, None
+        session.flush()
+        _finish_batch_if_done(session, query.batch_id, now)
+    else:
+        _refresh_capacity(session, query, now)
+    return label
+
+
+def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label]:
+    return list(
+        session.scalars(
+            select(Label).where(Label.run_id == run.id, Label.id > after).order_by(Label.id).limit(limit)
+        )
+    )
+
+
+def labels_of_queries(session: Session, query_ids: list[int]) -> dict[int, list[Label]]:
+    by_query: dict[int, list[Label]] = {query_id: [] for query_id in query_ids}
+    if query_ids:
+        for label in session.scalars(select(Label).where(Label.query_id.in_(query_ids)).order_by(Label.id)):
+            by_query[label.query_id].append(label)
+    return by_query
+
+
+def iter_run_queries(session: Session, run: Run, chunk: int = 500) -> Iterator[list[Query]]:
+    last = 0
+    while True:
+        queries = list(
+            session.scalars(
+                select(Query)
+                .where(Query.run_id == run.id, Query.id > last)
+                .order_by(Query.id)
+                .limit(chunk)
+                .options(selectinload(Query.segments))
+            )
+        )
+        if not queries:
+            return
+        yield queries
+        last = queries[-1].id
+
+
+def video_types(session: Session, hashes: set[str]) -> dict[str, str]:
+    if not hashes:
+        return {}
+    return dict(session.execute(select(Video.sha256, Video.content_type).where(Video.sha256.in_(hashes))).all())
+
+
+def table_counts(session: Session) -> dict[str, int]:
+    from .models import Base
+
+    return {name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()}

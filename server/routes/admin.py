@@ -1,0 +1,39 @@
+"""Annotators and their tokens; who am I."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, status
+
+from .. import repository as repo
+from .. import schemas
+from ..deps import AdminDep, AnyRoleDep, ReadSession, WriteSession
+
+router = APIRouter(prefix="/api/v1", tags=["annotators"])
+
+
+@router.get("/me", response_model=schemas.Whoami)
+def whoami(caller: AnyRoleDep, session: ReadSession):
+    from ..models import Annotator
+
+    return schemas.Whoami.model_validate(session.get(Annotator, caller.id))
+
+
+@router.post("/annotators", status_code=status.HTTP_201_CREATED, response_model=schemas.AnnotatorCreated)
+def create_annotator(data: schemas.AnnotatorCreate, caller: AdminDep, session: WriteSession):
+    """Make an annotator and its token. The token is in this answer only."""
+    annotator, token = repo.create_annotator(session, data.name, data.role)
+    session.commit()
+    return schemas.AnnotatorCreated(**schemas.AnnotatorPublic.model_validate(annotator).model_dump(), token=token)
+
+
+@router.get("/annotators", response_model=list[schemas.AnnotatorPublic])
+def list_annotators(caller: AdminDep, session: ReadSession):
+    return [schemas.AnnotatorPublic.model_validate(a) for a in repo.list_annotators(session)]
+
+
+@router.post("/annotators/{annotator_id}/revoke", response_model=schemas.AnnotatorPublic)
+def revoke_annotator(annotator_id: int, caller: AdminDep, session: WriteSession, request: Request):
+    annotator = repo.revoke_annotator(session, annotator_id, caller)
+    session.commit()
+    request.app.state.token_cache.forget_annotator(annotator_id)
+    return schemas.AnnotatorPublic.model_validate(annotator)

@@ -1,0 +1,36 @@
+"""A batch with its queries' statuses and labels; closing a batch."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from .. import repository as repo
+from .. import schemas, views
+from ..deps import MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
+from ..models import utcnow
+
+router = APIRouter(prefix="/api/v1/batches", tags=["batches"])
+
+
+def _batch_view(session, caller, batch_id: int, media, settings) -> schemas.BatchPublic:
+    batch = repo.get_batch(session, caller, batch_id)
+    labels = repo.labels_of_queries(session, [q.id for q in batch.queries])
+    now = utcnow()
+    queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now, labels[q.id]) for q in batch.queries]
+    counts = (len(queries), sum(q.status == "labeled" for q in queries))
+    return views.batch_public(batch, counts, queries)
+
+
+@router.get("/{batch_id}", response_model=schemas.BatchPublic)
+def get_batch(batch_id: int, caller: TrainerDep, session: ReadSession, media: MediaDep, settings: SettingsDep):
+    return _batch_view(session, caller, batch_id, media, settings)
+
+
+@router.post("/{batch_id}/close", response_model=schemas.BatchPublic)
+def close_batch(batch_id: int, caller: TrainerDep, session: WriteSession, media: MediaDep, settings: SettingsDep):
+    """Stop waiting: every query of the batch without a final label becomes `expired`."""
+    batch = repo.get_batch(session, caller, batch_id)
+    repo.close_batch(session, batch)
+    session.commit()
+    session.expire_all()
+    return _batch_view(session, caller, batch_id, media, settings)

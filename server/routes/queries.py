@@ -1,0 +1,101 @@
+"""Leasing queries, labelling them, and the trainer's video uploads."""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
+
+from .. import repository as repo
+from .. import schemas, views
+from ..auth import Principal
+from ..deps import LabelerDep, MediaDep, SettingsDep, TrainerDep, WriteSession
+from ..media import MediaError, check_video
+from ..models import utcnow
+
+router = APIRouter(prefix="/api/v1/queries", tags=["queries"])
+
+
+@router.get(
+    "/next",
+    response_model=schemas.AssignedQuery,
+    responses={204: {"description": "No query is ready for this annotator."}},
+)
+def next_query(
+    caller: LabelerDep,
+    session: WriteSession,
+    media: MediaDep,
+    settings: SettingsDep,
+    run_id: Annotated[int | None, Query(ge=1, description="Only queries of this run.")] = None,
+):
+    """Lease the next query to the caller, in the order they are shown it."""
+    if run_id is not None:
+        repo.get_run(session, caller, run_id)
+    lease = repo.next_query(session, caller, run_id, settings.lease_s)
+    if lease is None:
+        session.rollback()
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
+    session.commit()
+    return views.assigned_public(lease, caller, media, settings.media_url_ttl_s, utcnow())
+
+
+@router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic)
+def post_label(query_id: int, data: schemas.LabelIn, caller: LabelerDep, session: WriteSession):
+    """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
+    label = repo.submit_label(session, caller, query_id, data)
+    session.commit()
+    return views.label_public(label)
+
+
+@router.put(
+    "/{query_id}/videos/{side}",
+    response_model=schemas.QueryPublic,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")},
+        }
+    },
+)
+async def put_video(
+    query_id: int,
+    side: Literal["left", "right"],
+    request: Request,
+    caller: TrainerDep,
+    media: MediaDep,
+    settings: SettingsDep,
+):
+    """Upload one side's video (left: the first segment). The query is `ready` once both are there."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    limit = settings.max_video_bytes
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise MediaError(413, f"video of {int(declared)} bytes exceeds the limit of {limit} bytes")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise MediaError(413, f"video exceeds the limit of {limit} bytes")
+        chunks.append(chunk)
+    data = b"".join(chunks)
+    if not data:
+        raise MediaError(422, "empty body: send the video's bytes")
+    check_video(data, content_type)
+    return await run_in_threadpool(_store_video, request, caller, query_id, side, data, content_type, media, settings)
+
+
+def _store_video(
+    request: Request, caller: Principal, query_id: int, side: str, data: bytes, content_type: str, media, settings
+) -> schemas.QueryPublic:
+    sha256 = hashlib.sha256(data).hexdigest()
+    db = request.app.state.db
+    with db.session(write=False) as session:  # refuse before writing a file that would not be used
+        repo.check_video_change(repo.get_query(session, caller, query_id), side, sha256)
+    media.save(data, content_type)
+    with db.session(write=True) as session:
+        query = repo.get_query(session, caller, query_id, lock=True)
+        repo.attach_video(session, query, side, sha256, content_type, len(data))
+        session.commit()
+        return views.query_public(query, caller, media, settings.media_url_ttl_s, utcnow())

@@ -1,0 +1,142 @@
+"""Runs, their metrics, batches, label feed and export."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response, status
+from fastapi.responses import StreamingResponse
+
+from .. import repository as repo
+from .. import schemas, views
+from ..deps import AdminDep, ReadSession, SettingsDep, TrainerDep, WriteSession, MediaDep
+from ..models import utcnow
+
+router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
+
+RunId = Annotated[int, "run id"]
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunPublic)
+def create_run(data: schemas.RunCreate, caller: TrainerDep, session: WriteSession, settings: SettingsDep):
+    run = repo.create_run(session, caller, data, settings.max_skips_per_query)
+    session.commit()
+    return repo.run_public(session, [run])[0]
+
+
+@router.get("", response_model=list[schemas.RunPublic])
+def list_runs(caller: TrainerDep, session: ReadSession):
+    return repo.run_public(session, repo.list_runs(session, caller))
+
+
+@router.get("/{run_id}", response_model=schemas.RunPublic)
+def get_run(run_id: int, caller: TrainerDep, session: ReadSession):
+    return repo.run_public(session, [repo.get_run(session, caller, run_id)])[0]
+
+
+@router.patch("/{run_id}", response_model=schemas.RunPublic)
+def update_run(run_id: int, data: schemas.RunUpdate, caller: TrainerDep, session: WriteSession):
+    run = repo.get_run(session, caller, run_id)
+    run.status = data.status
+    session.commit()
+    return repo.run_public(session, [run])[0]
+
+
+@router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted)
+def post_metrics(run_id: int, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
+    run = repo.get_run(session, caller, run_id)
+    stored = repo.add_metrics(session, run, data)
+    session.commit()
+    return schemas.MetricsAccepted(stored=stored)
+
+
+@router.get("/{run_id}/metrics", response_model=list[schemas.MetricPoint])
+def get_metrics(
+    run_id: int,
+    caller: TrainerDep,
+    session: ReadSession,
+    name: Annotated[list[str] | None, Query(description="Only these metric names.")] = None,
+):
+    run = repo.get_run(session, caller, run_id)
+    return [schemas.MetricPoint.model_validate(m) for m in repo.list_metrics(session, run, name)]
+
+
+@router.post(
+    "/{run_id}/batches",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.BatchPublic,
+    responses={200: {"description": "A retry with the same Idempotency-Key: the batch made the first time."}},
+)
+def create_batch(
+    run_id: int,
+    data: schemas.BatchCreate,
+    caller: TrainerDep,
+    session: WriteSession,
+    media: MediaDep,
+    settings: SettingsDep,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=64, min_length=1)] = None,
+):
+    run = repo.get_run(session, caller, run_id)
+    if run.status != "running":
+        raise repo.Conflict(f"run {run_id} is {run.status}: it takes no new batches")
+    batch, created = repo.create_batch(session, run, data, idempotency_key)
+    session.commit()
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    now = utcnow()
+    queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now) for q in batch.queries]
+    return views.batch_public(batch, (len(queries), sum(q.status == "labeled" for q in queries)), queries)
+
+
+@router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic])
+def list_batches(run_id: int, caller: TrainerDep, session: ReadSession):
+    run = repo.get_run(session, caller, run_id)
+    batches = repo.list_batches(session, run)
+    counts = repo.batch_counts(session, [b.id for b in batches])
+    return [views.batch_public(b, counts[b.id]) for b in batches]
+
+
+@router.get("/{run_id}/labels", response_model=schemas.LabelFeed)
+def label_feed(
+    run_id: int,
+    caller: TrainerDep,
+    session: ReadSession,
+    after: Annotated[int, Query(ge=0, description="Return labels with id greater than this.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+):
+    run = repo.get_run(session, caller, run_id)
+    labels = repo.label_feed(session, run, after, limit)
+    return schemas.LabelFeed(labels=[views.label_public(x) for x in labels], next_after=labels[-1].id if labels else after)
+
+
+@router.get("/{run_id}/export", response_class=StreamingResponse, responses={200: {"content": {"application/x-ndjson": {}}}})
+def export_run(run_id: int, caller: AdminDep, session: ReadSession, request: Request):
+    """Every query of the run, one JSON object a line, with its segments, selection and labels."""
+    run = repo.get_run(session, caller, run_id)
+    run_row = repo.run_public(session, [run])[0]
+
+    def lines():
+        # The request's session is closed once the response starts: stream from a session of our own.
+        with request.app.state.db.session(write=False) as export_session:
+            yield json.dumps({"type": "run", **run_row.model_dump(mode="json")}) + "\n"
+            for chunk in repo.iter_run_queries(export_session, run):
+                labels = repo.labels_of_queries(export_session, [q.id for q in chunk])
+                for query in chunk:
+                    record = {
+                        "type": "query",
+                        "id": query.id,
+                        "batch_id": query.batch_id,
+                        "status": query.status,
+                        "segments": [views.segment_public(s, caller).model_dump() for s in query.segments],
+                        "videos": {"first": query.video_first, "second": query.video_second},
+                        "selection": query.selection,
+                        "labels": [views.label_public(x).model_dump(mode="json") for x in labels[query.id]],
+                    }
+                    yield json.dumps(record) + "\n"
+
+    filename = f"run-{run.id}.jsonl"
+    return StreamingResponse(
+        lines(), media_type="application/x-ndjson", headers={"Content-Disposition": f'attachment; filename="{filename}"'}
+    )

@@ -1,0 +1,227 @@
+"""Wire types. Inputs forbid unknown fields, so a typo is a 422 rather than a silent default."""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+Role = Literal["admin", "trainer", "labeler", "teacher"]
+Choice = Literal["left", "right", "equal", "skip"]
+Outcome = Literal["first", "second", "equal", "skip"]
+QueryStatus = Literal["pending", "ready", "assigned", "labeled", "expired"]
+RunStatus = Literal["running", "finished", "failed", "stopped"]
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.:@+-]*$")
+MAX_JSON_CHARS = 64_000
+
+
+def _check_name(value: str) -> str:
+    if ".." in value or not _NAME_RE.match(value):
+        raise ValueError(
+            "must start with a letter or digit and use only letters, digits, spaces and _ . : @ + - "
+            "(no slashes, no '..')"
+        )
+    return value
+
+
+def _check_json_size(value: dict[str, Any]) -> dict[str, Any]:
+    import json
+
+    try:
+        encoded = json.dumps(value, allow_nan=False)
+    except ValueError as exc:
+        raise ValueError("must be JSON without NaN or infinity") from exc
+    if len(encoded) > MAX_JSON_CHARS:
+        raise ValueError(f"too large: {len(encoded)} characters encoded, at most {MAX_JSON_CHARS}")
+    return value
+
+
+Name = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_check_name)]
+LongName = Annotated[str, Field(min_length=1, max_length=128), AfterValidator(_check_name)]
+JsonObject = Annotated[dict[str, Any], AfterValidator(_check_json_size)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class Input(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Output(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# annotators
+
+
+class AnnotatorCreate(Input):
+    name: Name
+    role: Role
+
+
+class AnnotatorPublic(Output):
+    id: int
+    name: str
+    role: Role
+    created_at: datetime
+    revoked_at: datetime | None = None
+
+
+class AnnotatorCreated(AnnotatorPublic):
+    token: str = Field(description="The plain token. It is shown only here; the service keeps its hash.")
+
+
+class Whoami(AnnotatorPublic):
+    pass
+
+
+# runs and metrics
+
+
+class RunCreate(Input):
+    env: LongName
+    method: Name
+    name: LongName | None = None
+    config: JsonObject = Field(default_factory=dict)
+    labels_per_query: int = Field(1, ge=1, le=20, description="How many annotators label each query.")
+    max_skips: int | None = Field(None, ge=1, le=100, description="Skips after which a query is final.")
+
+
+class RunUpdate(Input):
+    status: RunStatus
+
+
+class RunPublic(Output):
+    id: int
+    name: str
+    env: str
+    method: str
+    status: str
+    config: dict[str, Any]
+    labels_per_query: int
+    max_skips: int
+    created_at: datetime
+    n_batches: int = 0
+    n_queries: int = 0
+    n_labeled: int = 0
+    n_labels: int = 0
+
+
+class MetricsIn(Input):
+    step: int = Field(ge=0)
+    values: dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat] = Field(min_length=1, max_length=200)
+
+
+class MetricPoint(Output):
+    step: int
+    name: str
+    value: float
+
+
+class MetricsAccepted(BaseModel):
+    stored: int
+
+
+# batches, queries, segments
+
+
+class SegmentIn(Input):
+    start_step: int = Field(ge=0)
+    length: int = Field(ge=1, le=10_000)
+    episode: int | None = Field(None, ge=0)
+    true_rewards: list[FiniteFloat] | None = None
+
+    @model_validator(mode="after")
+    def _rewards_match_length(self) -> SegmentIn:
+        if self.true_rewards is not None and len(self.true_rewards) != self.length:
+            raise ValueError(f"true_rewards has {len(self.true_rewards)} values for a segment of length {self.length}")
+        return self
+
+
+class SegmentPublic(Output):
+    start_step: int
+    length: int
+    episode: int | None = None
+    true_rewards: list[float] | None = None
+
+
+class QueryIn(Input):
+    segments: list[SegmentIn] = Field(min_length=2, max_length=2)
+    selection: JsonObject = Field(default_factory=dict)
+
+
+class BatchCreate(Input):
+    queries: list[QueryIn] = Field(min_length=1, max_length=1000)
+
+
+class Videos(BaseModel):
+    left: str | None = Field(None, description="URL of the left video (segments[0]).")
+    right: str | None = Field(None, description="URL of the right video (segments[1]).")
+
+
+class LabelPublic(Output):
+    id: int
+    query_id: int
+    batch_id: int
+    run_id: int
+    annotator: str
+    annotator_id: int
+    source: Literal["human", "scripted"]
+    choice: Choice
+    outcome: Outcome
+    swapped: bool
+    response_ms: int | None = None
+    created_at: datetime
+
+
+class QueryPublic(BaseModel):
+    id: int
+    batch_id: int
+    run_id: int
+    status: QueryStatus
+    segments: list[SegmentPublic]
+    videos: Videos
+    selection: dict[str, Any] = Field(default_factory=dict)
+    n_labels: int = 0
+    n_skips: int = 0
+    labels: list[LabelPublic] = Field(default_factory=list)
+
+
+class AssignedQuery(BaseModel):
+    """What `next` hands an annotator: segments and videos in the order they are shown."""
+
+    id: int
+    batch_id: int
+    run_id: int
+    status: QueryStatus
+    segments: list[SegmentPublic]
+    videos: Videos
+    lease_expires_at: datetime
+    assignment_id: int
+
+
+class BatchPublic(BaseModel):
+    id: int
+    run_id: int
+    index: int
+    status: str
+    created_at: datetime
+    closed_at: datetime | None = None
+    n_queries: int
+    n_labeled: int
+    queries: list[QueryPublic] = Field(default_factory=list)
+
+
+# labels
+
+
+class LabelIn(Input):
+    choice: Choice
+    response_ms: int | None = Field(None, ge=0, le=86_400_000)
+
+
+class LabelFeed(BaseModel):
+    labels: list[LabelPublic]
+    next_after: int = Field(description="Pass as `after` to read on from here.")

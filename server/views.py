@@ -1,0 +1,97 @@
+"""Turning rows into wire objects: who sees true rewards, display order, signed video URLs."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from . import schemas
+from .auth import Principal
+from .media import MediaStore
+from .models import Batch, Label, Query, Segment
+from .repository import Lease, effective_status
+
+SEES_TRUE_REWARDS = ("admin", "teacher")
+
+
+def segment_public(segment: Segment, caller: Principal) -> schemas.SegmentPublic:
+    return schemas.SegmentPublic(
+        start_step=segment.start_step,
+        length=segment.length,
+        episode=segment.episode,
+        true_rewards=segment.true_rewards if caller.role in SEES_TRUE_REWARDS else None,
+    )
+
+
+def label_public(label: Label) -> schemas.LabelPublic:
+    return schemas.LabelPublic(
+        id=label.id,
+        query_id=label.query_id,
+        batch_id=label.batch_id,
+        run_id=label.run_id,
+        annotator=label.annotator.name,
+        annotator_id=label.annotator_id,
+        source=label.source,
+        choice=label.choice,
+        outcome=label.outcome,
+        swapped=label.swapped,
+        response_ms=label.response_ms,
+        created_at=label.created_at,
+    )
+
+
+def _url(media: MediaStore, sha256: str | None, ttl_s: int) -> str | None:
+    return None if sha256 is None else media.signed_url(sha256, ttl_s)
+
+
+def query_public(
+    query: Query, caller: Principal, media: MediaStore, ttl_s: int, now: datetime, labels: list[Label] = ()
+) -> schemas.QueryPublic:
+    """A query as posted: segments[0] and videos.left are the first segment."""
+    return schemas.QueryPublic(
+        id=query.id,
+        batch_id=query.batch_id,
+        run_id=query.run_id,
+        status=effective_status(query, now),
+        segments=[segment_public(s, caller) for s in query.segments],
+        videos=schemas.Videos(left=_url(media, query.video_first, ttl_s), right=_url(media, query.video_second, ttl_s)),
+        selection=query.selection,
+        n_labels=query.n_labels,
+        n_skips=query.n_skips,
+        labels=[label_public(label) for label in labels],
+    )
+
+
+def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: int, now: datetime) -> schemas.AssignedQuery:
+    """A leased query in the order this annotator is shown it (swapped or not)."""
+    query, assignment = lease.query, lease.assignment
+    segments = [segment_public(s, caller) for s in query.segments]
+    videos = [query.video_first, query.video_second]
+    if assignment.swapped:
+        segments.reverse()
+        videos.reverse()
+    return schemas.AssignedQuery(
+        id=query.id,
+        batch_id=query.batch_id,
+        run_id=query.run_id,
+        status=effective_status(query, now),
+        segments=segments,
+        videos=schemas.Videos(left=_url(media, videos[0], ttl_s), right=_url(media, videos[1], ttl_s)),
+        lease_expires_at=assignment.expires_at,
+        assignment_id=assignment.id,
+    )
+
+
+def batch_public(
+    batch: Batch, counts: tuple[int, int], queries: list[schemas.QueryPublic] | None = None
+) -> schemas.BatchPublic:
+    return schemas.BatchPublic(
+        id=batch.id,
+        run_id=batch.run_id,
+        index=batch.index,
+        status=batch.status,
+        created_at=batch.created_at,
+        closed_at=batch.closed_at,
+        n_queries=counts[0],
+        n_labeled=counts[1],
+        queries=queries or [],
+    )

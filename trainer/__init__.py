@@ -1,0 +1,1 @@
+"""The PEBBLE + DUO trainer (issues 3-5). Empty until the trainer lands."""
