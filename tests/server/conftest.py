@@ -121,3 +121,40 @@ def client(app) -> Iterator[TestClient]:
 @pytest.fixture
 def api(client, database) -> Api:
     return Api(client, database)
+
+
+def seed_ready_queries(http, trainer_token: str, num_queries: int, length: int = 10) -> tuple[int, list[int]]:
+    """Over real HTTP (an httpx.Client on a running service): a run with `num_queries` ready queries."""
+    headers = auth(trainer_token)
+    run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "uniform"}, headers=headers)
+    run.raise_for_status()
+    run_id = run.json()["id"]
+    queries = [
+        {"segments": [segments(i, length, [float(i % 3)] * length), segments(i + 1, length, [1.0] * length)]}
+        for i in range(num_queries)
+    ]
+    batch = http.post(f"/api/v1/runs/{run_id}/batches", json={"queries": queries}, headers=headers)
+    batch.raise_for_status()
+    query_ids = [q["id"] for q in batch.json()["queries"]]
+    video = fake_mp4("shared")
+    for query_id in query_ids:
+        for side in ("left", "right"):
+            put = http.put(
+                f"/api/v1/queries/{query_id}/videos/{side}",
+                content=video,
+                headers={**headers, "Content-Type": "video/mp4"},
+            )
+            put.raise_for_status()
+    return run_id, query_ids
+
+
+def read_feed(http, trainer_token: str, run_id: int) -> list[dict]:
+    labels, after = [], 0
+    while True:
+        page = http.get(f"/api/v1/runs/{run_id}/labels", params={"after": after}, headers=auth(trainer_token))
+        page.raise_for_status()
+        body = page.json()
+        if not body["labels"]:
+            return labels
+        labels += body["labels"]
+        after = body["next_after"]

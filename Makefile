@@ -1,0 +1,17 @@
+# The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
+.PHONY: setup test run bench-service clean
+
+setup:
+	@scripts/setup.sh
+
+test: setup
+	.venv/bin/pytest
+
+run: setup
+	.venv/bin/rlhf serve --host 127.0.0.1 --port 8000 --admin-token
+
+bench-service: setup
+	.venv/bin/python benchmarks/bench_service.py
+
+clean:
+	rm -rf .venv data .pytest_cache

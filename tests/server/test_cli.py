@@ -1,0 +1,77 @@
+"""`rlhf token create` and `rlhf serve`, run as real commands."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import httpx
+import pytest
+
+from server.auth import lookup
+from tests.conftest import ROOT, ServiceProcess, free_port
+
+
+def rlhf(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "server", *args], capture_output=True, text=True, cwd=ROOT, timeout=60, env=env
+    )
+
+
+def test_token_create_prints_the_token_last(database_url, database):
+    result = rlhf("token", "create", "--role", "labeler", "--name", "alice", "--database-url", database_url)
+    assert result.returncode == 0, result.stderr
+    token = result.stdout.strip().splitlines()[-1]
+    assert token.startswith("rlhf_") and " " not in token
+    with database.session(write=False) as session:
+        principal = lookup(session, token)
+    assert principal is not None and (principal.name, principal.role) == ("alice", "labeler")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--role", "boss", "--name", "x"], "role"),
+        (["--role", "labeler", "--name", "../x"], "name"),
+        (["--role", "labeler"], "--name"),
+    ],
+)
+def test_token_create_rejects_bad_arguments(tmp_path, args, message):
+    url = f"sqlite:///{tmp_path / 'db.sqlite3'}"
+    result = rlhf("token", "create", *args, "--database-url", url)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert not (tmp_path / "db.sqlite3").exists()
+
+
+def test_serve_rejects_an_unusable_database(tmp_path):
+    result = rlhf("serve", "--port", str(free_port()), "--database-url", "mysql://nobody@127.0.0.1:1/none")
+    assert result.returncode != 0 and "--database-url" in result.stderr
+
+
+def test_serve_migrates_an_empty_sqlite_file(tmp_path):
+    db_path = tmp_path / "fresh" / "rlhf.sqlite3"
+    service = ServiceProcess(f"sqlite:///{db_path}", tmp_path / "media", free_port(), tmp_path / "log.txt")
+    service.start()
+    try:
+        assert httpx.get(f"{service.url}/healthz").json() == {"status": "ok"}
+        assert db_path.exists() and (tmp_path / "media").is_dir()
+        journal = subprocess.run(
+            [sys.executable, "-c", f"import sqlite3; print(sqlite3.connect('{db_path}').execute('PRAGMA journal_mode').fetchone()[0])"],
+            capture_output=True, text=True,
+        )
+        assert journal.stdout.strip() == "wal"
+        unauthorized = httpx.get(f"{service.url}/api/v1/runs")
+        assert unauthorized.status_code == 401
+    finally:
+        service.stop()
+
+
+def test_token_create_reads_the_database_from_the_environment(tmp_path):
+    import os
+
+    db_path = tmp_path / "from-env.sqlite3"
+    env = {**os.environ, "RLHF_DATABASE_URL": f"sqlite:///{db_path}"}
+    result = rlhf("token", "create", "--role", "trainer", "--name", "t1", env=env)
+    assert result.returncode == 0, result.stderr
+    assert db_path.exists()

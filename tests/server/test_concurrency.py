@@ -1,0 +1,98 @@
+"""32 concurrent labelers against the service as a real process: every query labelled exactly once."""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+
+from server.models import Assignment, Label
+from tests.server.conftest import auth, make_token, read_feed, seed_ready_queries
+
+NUM_LABELERS = 32
+NUM_QUERIES = 200
+
+pytestmark = pytest.mark.slow
+
+
+def test_concurrent_labelers_label_each_query_once(service_process, database):
+    service = service_process.start()
+    trainer = make_token(database, "trainer", "trainer")
+    with httpx.Client(base_url=service.url, timeout=30) as http:
+        run_id, query_ids = seed_ready_queries(http, trainer, NUM_QUERIES)
+
+    tokens = [make_token(database, "teacher", f"labeler-{i}") for i in range(NUM_LABELERS)]
+    handed: dict[int, list[int]] = {i: [] for i in range(NUM_LABELERS)}  # query ids `next` gave each labeler
+    acknowledged: dict[int, list[int]] = {i: [] for i in range(NUM_LABELERS)}  # label ids that got a 201
+    failures: list[str] = []
+    start = threading.Barrier(NUM_LABELERS)
+
+    def labeler(index: int) -> None:
+        with httpx.Client(base_url=service.url, timeout=60, headers=auth(tokens[index])) as client:
+            start.wait()
+            while True:
+                got = client.get("/api/v1/queries/next", params={"run_id": run_id})
+                if got.status_code == 204:
+                    return
+                if got.status_code != 200:
+                    failures.append(f"next: {got.status_code} {got.text}")
+                    return
+                query = got.json()
+                handed[index].append(query["id"])
+                rewards = [sum(s["true_rewards"]) for s in query["segments"]]
+                choice = "left" if rewards[0] > rewards[1] else "right" if rewards[1] > rewards[0] else "equal"
+                posted = client.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": choice})
+                if posted.status_code != 201:
+                    failures.append(f"label: {posted.status_code} {posted.text}")
+                    return
+                acknowledged[index].append(posted.json()["id"])
+
+    # The trainer reads the feed by cursor while labels are being written, as it does in a run.
+    followed: list[dict] = []
+    labelers_done = threading.Event()
+
+    def follow_feed() -> None:
+        after = 0
+        with httpx.Client(base_url=service.url, timeout=60, headers=auth(trainer)) as client:
+            while True:
+                finished = labelers_done.is_set()
+                page = client.get(f"/api/v1/runs/{run_id}/labels", params={"after": after}).json()
+                followed.extend(page["labels"])
+                after = page["next_after"]
+                if finished and not page["labels"]:
+                    return
+
+    follower = threading.Thread(target=follow_feed)
+    follower.start()
+    threads = [threading.Thread(target=labeler, args=(i,)) for i in range(NUM_LABELERS)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(120)
+    labelers_done.set()
+    follower.join(60)
+    assert not any(t.is_alive() for t in threads), "a labeler hung"
+    assert failures == []
+    followed_ids = [x["id"] for x in followed]
+    assert len(followed_ids) == len(set(followed_ids)), "the feed gave a label twice"
+    assert sorted(followed_ids) == sorted(i for ids in acknowledged.values() for i in ids), "the feed skipped labels"
+
+    handed_out = Counter(q for ids in handed.values() for q in ids)
+    assert sorted(handed_out) == sorted(query_ids)
+    assert max(handed_out.values()) == 1, "a query was handed to two labelers"
+    assert sum(len(ids) for ids in acknowledged.values()) == NUM_QUERIES
+    assert sum(1 for ids in handed.values() if ids) > 1, "the load did not spread over labelers"
+
+    with httpx.Client(base_url=service.url, timeout=30) as http:
+        feed = read_feed(http, trainer, run_id)
+        run = http.get(f"/api/v1/runs/{run_id}", headers=auth(trainer)).json()
+    assert sorted(x["id"] for x in feed) == sorted(i for ids in acknowledged.values() for i in ids)
+    assert Counter(x["query_id"] for x in feed) == Counter(query_ids)
+    assert (run["n_queries"], run["n_labeled"], run["n_labels"]) == (NUM_QUERIES, NUM_QUERIES, NUM_QUERIES)
+    with database.session(write=False) as session:
+        assert session.scalar(select(func.count(func.distinct(Label.query_id)))) == NUM_QUERIES
+        assert session.scalar(select(func.count()).select_from(Label)) == NUM_QUERIES
+        assert session.scalar(select(func.count()).select_from(Assignment)) == NUM_QUERIES
