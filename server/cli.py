@@ -103,5 +103,14 @@ def token_create(
     typer.echo(_make_token(settings, role, name))
 
 
+def _register_trainer_commands() -> None:
+    from trainer.cli import train
+
+    app.command("train")(train)
+
+
+_register_trainer_commands()
+
+
 def main() -> None:
     app()

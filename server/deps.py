@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Path, Request
 from sqlalchemy.orm import Session
 
 from .auth import Principal, hash_token, lookup
 from .media import MediaStore
+from .schemas import DB_INT_MAX
 from .settings import Settings
 
 SESSION_COOKIE = "rlhf_token"
@@ -38,6 +39,8 @@ def get_media(request: Request) -> MediaStore:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+# A row id in a path: out of range for the id column is a 422, not a database error.
+Id = Annotated[int, Path(ge=1, le=DB_INT_MAX)]
 MediaDep = Annotated[MediaStore, Depends(get_media)]
 
 

@@ -16,14 +16,21 @@ RunStatus = Literal["running", "finished", "failed", "stopped"]
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.:@+-]*$")
 MAX_JSON_CHARS = 64_000
+DB_INT_MAX = 2**31 - 1  # the largest value an INTEGER column holds on PostgreSQL (ids, steps)
 
 
 def _check_name(value: str) -> str:
-    if ".." in value or not _NAME_RE.match(value):
+    if ".." in value or not _NAME_RE.fullmatch(value):
         raise ValueError(
             "must start with a letter or digit and use only letters, digits, spaces and _ . : @ + - "
             "(no slashes, no '..')"
         )
+    return value
+
+
+def _check_no_control(value: str) -> str:
+    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in value):
+        raise ValueError("must not contain control characters")
     return value
 
 
@@ -43,6 +50,7 @@ Name = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_check_
 LongName = Annotated[str, Field(min_length=1, max_length=128), AfterValidator(_check_name)]
 JsonObject = Annotated[dict[str, Any], AfterValidator(_check_json_size)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+MetricName = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_check_no_control)]
 
 
 class Input(BaseModel):
@@ -110,8 +118,8 @@ class RunPublic(Output):
 
 
 class MetricsIn(Input):
-    step: int = Field(ge=0)
-    values: dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat] = Field(min_length=1, max_length=200)
+    step: int = Field(ge=0, le=DB_INT_MAX)
+    values: dict[MetricName, FiniteFloat] = Field(min_length=1, max_length=200)
 
 
 class MetricPoint(Output):
@@ -128,9 +136,9 @@ class MetricsAccepted(BaseModel):
 
 
 class SegmentIn(Input):
-    start_step: int = Field(ge=0)
+    start_step: int = Field(ge=0, le=DB_INT_MAX)
     length: int = Field(ge=1, le=10_000)
-    episode: int | None = Field(None, ge=0)
+    episode: int | None = Field(None, ge=0, le=DB_INT_MAX)
     true_rewards: list[FiniteFloat] | None = None
 
     @model_validator(mode="after")

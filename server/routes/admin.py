@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request, status
 
 from .. import repository as repo
 from .. import schemas
-from ..deps import AdminDep, AnyRoleDep, ReadSession, WriteSession
+from ..deps import AdminDep, AnyRoleDep, Id, ReadSession, WriteSession
 
 router = APIRouter(prefix="/api/v1", tags=["annotators"])
 
@@ -32,7 +32,7 @@ def list_annotators(caller: AdminDep, session: ReadSession):
 
 
 @router.post("/annotators/{annotator_id}/revoke", response_model=schemas.AnnotatorPublic)
-def revoke_annotator(annotator_id: int, caller: AdminDep, session: WriteSession, request: Request):
+def revoke_annotator(annotator_id: Id, caller: AdminDep, session: WriteSession, request: Request):
     annotator = repo.revoke_annotator(session, annotator_id, caller)
     session.commit()
     request.app.state.token_cache.forget_annotator(annotator_id)

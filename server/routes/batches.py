@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from .. import repository as repo
 from .. import schemas, views
-from ..deps import MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
+from ..deps import Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..models import utcnow
 
 router = APIRouter(prefix="/api/v1/batches", tags=["batches"])
@@ -22,12 +22,12 @@ def _batch_view(session, caller, batch_id: int, media, settings) -> schemas.Batc
 
 
 @router.get("/{batch_id}", response_model=schemas.BatchPublic)
-def get_batch(batch_id: int, caller: TrainerDep, session: ReadSession, media: MediaDep, settings: SettingsDep):
+def get_batch(batch_id: Id, caller: TrainerDep, session: ReadSession, media: MediaDep, settings: SettingsDep):
     return _batch_view(session, caller, batch_id, media, settings)
 
 
 @router.post("/{batch_id}/close", response_model=schemas.BatchPublic)
-def close_batch(batch_id: int, caller: TrainerDep, session: WriteSession, media: MediaDep, settings: SettingsDep):
+def close_batch(batch_id: Id, caller: TrainerDep, session: WriteSession, media: MediaDep, settings: SettingsDep):
     """Stop waiting: every query of the batch without a final label becomes `expired`."""
     batch = repo.get_batch(session, caller, batch_id)
     repo.close_batch(session, batch)

@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from .. import repository as repo
 from .. import schemas, views
 from ..auth import Principal
-from ..deps import LabelerDep, MediaDep, SettingsDep, TrainerDep, WriteSession
+from ..deps import Id, LabelerDep, MediaDep, SettingsDep, TrainerDep, WriteSession
 from ..media import MediaError, check_video
 from ..models import utcnow
 
@@ -28,7 +28,7 @@ def next_query(
     session: WriteSession,
     media: MediaDep,
     settings: SettingsDep,
-    run_id: Annotated[int | None, Query(ge=1, description="Only queries of this run.")] = None,
+    run_id: Annotated[int | None, Query(ge=1, le=schemas.DB_INT_MAX, description="Only queries of this run.")] = None,
 ):
     """Lease the next query to the caller, in the order they are shown it."""
     if run_id is not None:
@@ -42,7 +42,7 @@ def next_query(
 
 
 @router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic)
-def post_label(query_id: int, data: schemas.LabelIn, caller: LabelerDep, session: WriteSession):
+def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, session: WriteSession):
     """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
     label = repo.submit_label(session, caller, query_id, data)
     session.commit()
@@ -60,7 +60,7 @@ def post_label(query_id: int, data: schemas.LabelIn, caller: LabelerDep, session
     },
 )
 async def put_video(
-    query_id: int,
+    query_id: Id,
     side: Literal["left", "right"],
     request: Request,
     caller: TrainerDep,

@@ -10,7 +10,7 @@ from fastapi.responses import StreamingResponse
 
 from .. import repository as repo
 from .. import schemas, views
-from ..deps import AdminDep, ReadSession, SettingsDep, TrainerDep, WriteSession, MediaDep
+from ..deps import AdminDep, Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..models import utcnow
 
 router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
@@ -31,12 +31,12 @@ def list_runs(caller: TrainerDep, session: ReadSession):
 
 
 @router.get("/{run_id}", response_model=schemas.RunPublic)
-def get_run(run_id: int, caller: TrainerDep, session: ReadSession):
+def get_run(run_id: Id, caller: TrainerDep, session: ReadSession):
     return repo.run_public(session, [repo.get_run(session, caller, run_id)])[0]
 
 
 @router.patch("/{run_id}", response_model=schemas.RunPublic)
-def update_run(run_id: int, data: schemas.RunUpdate, caller: TrainerDep, session: WriteSession):
+def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session: WriteSession):
     run = repo.get_run(session, caller, run_id)
     run.status = data.status
     session.commit()
@@ -44,7 +44,7 @@ def update_run(run_id: int, data: schemas.RunUpdate, caller: TrainerDep, session
 
 
 @router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted)
-def post_metrics(run_id: int, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
+def post_metrics(run_id: Id, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
     run = repo.get_run(session, caller, run_id)
     stored = repo.add_metrics(session, run, data)
     session.commit()
@@ -53,10 +53,10 @@ def post_metrics(run_id: int, data: schemas.MetricsIn, caller: TrainerDep, sessi
 
 @router.get("/{run_id}/metrics", response_model=list[schemas.MetricPoint])
 def get_metrics(
-    run_id: int,
+    run_id: Id,
     caller: TrainerDep,
     session: ReadSession,
-    name: Annotated[list[str] | None, Query(description="Only these metric names.")] = None,
+    name: Annotated[list[schemas.MetricName] | None, Query(description="Only these metric names.")] = None,
 ):
     run = repo.get_run(session, caller, run_id)
     return [schemas.MetricPoint.model_validate(m) for m in repo.list_metrics(session, run, name)]
@@ -69,7 +69,7 @@ def get_metrics(
     responses={200: {"description": "A retry with the same Idempotency-Key: the batch made the first time."}},
 )
 def create_batch(
-    run_id: int,
+    run_id: Id,
     data: schemas.BatchCreate,
     caller: TrainerDep,
     session: WriteSession,
@@ -91,7 +91,7 @@ def create_batch(
 
 
 @router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic])
-def list_batches(run_id: int, caller: TrainerDep, session: ReadSession):
+def list_batches(run_id: Id, caller: TrainerDep, session: ReadSession):
     run = repo.get_run(session, caller, run_id)
     batches = repo.list_batches(session, run)
     counts = repo.batch_counts(session, [b.id for b in batches])
@@ -100,10 +100,10 @@ def list_batches(run_id: int, caller: TrainerDep, session: ReadSession):
 
 @router.get("/{run_id}/labels", response_model=schemas.LabelFeed)
 def label_feed(
-    run_id: int,
+    run_id: Id,
     caller: TrainerDep,
     session: ReadSession,
-    after: Annotated[int, Query(ge=0, description="Return labels with id greater than this.")] = 0,
+    after: Annotated[int, Query(ge=0, le=schemas.DB_INT_MAX, description="Return labels with id greater than this.")] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
 ):
     run = repo.get_run(session, caller, run_id)
@@ -112,7 +112,7 @@ def label_feed(
 
 
 @router.get("/{run_id}/export", response_class=StreamingResponse, responses={200: {"content": {"application/x-ndjson": {}}}})
-def export_run(run_id: int, caller: AdminDep, session: ReadSession, request: Request):
+def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Request):
     """Every query of the run, one JSON object a line, with its segments, selection and labels."""
     run = repo.get_run(session, caller, run_id)
     run_row = repo.run_public(session, [run])[0]

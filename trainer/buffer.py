@@ -1,0 +1,126 @@
+"""The replay buffer: transitions, their episodes, and the simulator state of every step.
+
+Positions are absolute step counts (`t = 0, 1, ...`); the stored row of t is `t % capacity`,
+and t is still held while `t >= total - capacity`. Episodes are recorded by their first t and
+length, so segments for queries are cut from whole stored episodes only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .sac import Batch
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, sim_state_dim: int) -> None:
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.actions = np.zeros((capacity, action_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.rewards = np.zeros(capacity, np.float32)  # what SAC learns from: true or predicted
+        self.true_rewards = np.zeros(capacity, np.float32)
+        self.not_done = np.zeros(capacity, np.float32)
+        self.sim_states = np.zeros((capacity, sim_state_dim), np.float64)
+        self.total = 0
+        self.episode_starts: list[int] = []  # absolute t of each finished episode's first step
+        self.episode_lengths: list[int] = []
+        self._open_episode_start = 0
+
+    @property
+    def size(self) -> int:
+        return min(self.total, self.capacity)
+
+    def add(self, obs, action, reward: float, true_reward: float, next_obs, terminated: bool, sim_state) -> None:
+        row = self.total % self.capacity
+        self.obs[row] = obs
+        self.actions[row] = action
+        self.rewards[row] = reward
+        self.true_rewards[row] = true_reward
+        self.next_obs[row] = next_obs
+        self.not_done[row] = 0.0 if terminated else 1.0
+        self.sim_states[row] = sim_state
+        self.total += 1
+
+    def end_episode(self) -> None:
+        self.episode_starts.append(self._open_episode_start)
+        self.episode_lengths.append(self.total - self._open_episode_start)
+        self._open_episode_start = self.total
+
+    def stored_episodes(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(starts, lengths) of finished episodes still wholly in the buffer, oldest first."""
+        starts = np.asarray(self.episode_starts, dtype=np.int64)
+        lengths = np.asarray(self.episode_lengths, dtype=np.int64)
+        keep = starts >= self.total - self.capacity
+        starts, lengths = starts[keep], lengths[keep]
+        if last is not None:
+            starts, lengths = starts[-last:], lengths[-last:]
+        return starts, lengths
+
+    def rows(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t)
+        if np.any(t < self.total - self.capacity) or np.any(t >= self.total):
+            raise IndexError("step no longer (or not yet) in the buffer")
+        return t % self.capacity
+
+    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device) -> Batch:
+        index = rng.integers(0, self.size, size=batch_size)
+        as_tensor = lambda a: torch.as_tensor(a[index], device=device)  # noqa: E731
+        return Batch(
+            obs=as_tensor(self.obs),
+            actions=as_tensor(self.actions),
+            rewards=as_tensor(self.rewards).unsqueeze(-1),
+            next_obs=as_tensor(self.next_obs),
+            not_done=as_tensor(self.not_done).unsqueeze(-1),
+        )
+
+    def relabel(self, reward_fn: Callable[[np.ndarray], np.ndarray], chunk: int = 100_000) -> int:
+        """Rewrite the reward of every stored transition, wrapped-around rows included."""
+        for start in range(0, self.size, chunk):
+            stop = min(start + chunk, self.size)
+            inputs = np.concatenate([self.obs[start:stop], self.actions[start:stop]], axis=1)
+            self.rewards[start:stop] = reward_fn(inputs)
+        return self.size
+
+    def segment_rows(self, starts: np.ndarray, length: int) -> np.ndarray:
+        """[N, length] buffer rows of segments starting at absolute steps `starts`."""
+        t = np.asarray(starts, dtype=np.int64)[:, None] + np.arange(length)
+        return self.rows(t)
+
+    def segment_inputs(self, starts: np.ndarray, length: int) -> np.ndarray:
+        rows = self.segment_rows(starts, length)
+        return np.concatenate([self.obs[rows], self.actions[rows]], axis=-1)  # [N, H, obs+act]
+
+    def segment_true_rewards(self, starts: np.ndarray, length: int) -> np.ndarray:
+        return self.true_rewards[self.segment_rows(starts, length)]
+
+    def segment_sim_states(self, start: int, length: int) -> np.ndarray:
+        return self.sim_states[self.segment_rows(np.array([start]), length)[0]]
+
+    # checkpoints
+
+    def save(self, path: Path) -> None:
+        np.savez(
+            path,
+            obs=self.obs, actions=self.actions, next_obs=self.next_obs, rewards=self.rewards,
+            true_rewards=self.true_rewards, not_done=self.not_done, sim_states=self.sim_states,
+            counters=np.array([self.total, self._open_episode_start, self.capacity]),
+            episode_starts=np.asarray(self.episode_starts, np.int64),
+            episode_lengths=np.asarray(self.episode_lengths, np.int64),
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> ReplayBuffer:
+        data = np.load(path)
+        total, open_start, capacity = (int(x) for x in data["counters"])
+        buffer = cls(capacity, data["obs"].shape[1], data["actions"].shape[1], data["sim_states"].shape[1])
+        for name in ("obs", "actions", "next_obs", "rewards", "true_rewards", "not_done", "sim_states"):
+            getattr(buffer, name)[:] = data[name]
+        buffer.total, buffer._open_episode_start = total, open_start
+        buffer.episode_starts = data["episode_starts"].tolist()
+        buffer.episode_lengths = data["episode_lengths"].tolist()
+        return buffer

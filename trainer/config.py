@@ -1,0 +1,122 @@
+"""Run configuration: frozen dataclasses, and the two named presets `cpu` and `gpu`.
+
+`gpu` is BPref's setting (facts read from its code): SAC with 2x1024 networks and batch 1024
+(lr 5e-4 on walker and cheetah, 1e-4 on quadruped); Meta-World 3x256, batch 512, lr 3e-4;
+1000 random steps, then 9000 steps of unsupervised pre-training.
+
+`tiny` exists for tests: every phase of a run within seconds.
+
+`cpu` is sized for a 2-core machine (see README, "The cpu profile"): 2x256 networks with
+batch 256 (one update ~8 ms instead of ~250 ms), shorter pre-training, and evaluation every
+5000 steps. Measured choices are in the README.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+from .reward_model import RewardConfig
+from .sac import SACConfig
+
+Preset = Literal["cpu", "gpu"]
+TRAIN_SCHEMES = ("sac", "uniform", "disagreement", "entropy")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    env: str = "walker_walk"
+    scheme: str = "entropy"  # "sac" trains on the true reward (the upper bound), no queries
+    teacher: str = "oracle"
+    budget: int = 100  # queries over the whole run (BPref's max_feedback)
+    queries_per_session: int = 10  # BPref's reward_batch
+    session_every_steps: int = 5000  # BPref's num_interact
+    steps: int = 100_000
+    seed: int = 0
+    random_steps: int = 1000
+    pretrain_steps: int = 9000
+    reset_update_steps: int = 100
+    update_every_steps: int = 1  # one SAC update every n env steps
+    knn_k: int = 5
+    recent_episodes: int = 100
+    pool_multiplier: int = 10
+    eval_every_steps: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every_steps: int = 10_000
+    device: str = "auto"
+    threads: int | None = None
+    sac: SACConfig = field(default_factory=SACConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    @property
+    def uses_feedback(self) -> bool:
+        return self.scheme != "sac"
+
+    @property
+    def feedback_starts_at(self) -> int:
+        return self.random_steps + self.pretrain_steps
+
+    def validate(self) -> TrainConfig:
+        if self.scheme not in TRAIN_SCHEMES:
+            raise ValueError(f"unknown scheme {self.scheme!r}; choose from {', '.join(TRAIN_SCHEMES)}")
+        if self.budget < 0 or self.queries_per_session < 1 or self.session_every_steps < 1:
+            raise ValueError("budget must be >= 0, queries_per_session and session_every_steps >= 1")
+        if self.steps < 1 or self.random_steps < 0 or self.pretrain_steps < 0:
+            raise ValueError("steps must be >= 1; random_steps and pretrain_steps >= 0")
+        return self
+
+
+def _is_metaworld(env: str) -> bool:
+    return "-" in env
+
+
+def preset(name: str, env: str) -> TrainConfig:
+    """The named preset for an environment; override fields with `dataclasses.replace`."""
+    if name == "gpu":
+        if _is_metaworld(env):
+            sac = SACConfig(hidden_dim=256, hidden_depth=3, batch_size=512, actor_lr=3e-4, critic_lr=3e-4)
+        else:
+            lr = 1e-4 if env.startswith("quadruped") else 5e-4
+            sac = SACConfig(hidden_dim=1024, hidden_depth=2, batch_size=1024, actor_lr=lr, critic_lr=lr)
+        return TrainConfig(env=env, sac=sac, device="auto")
+    if name == "cpu":
+        sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, actor_lr=5e-4, critic_lr=5e-4)
+        return TrainConfig(
+            env=env,
+            steps=60_000,
+            random_steps=1000,
+            pretrain_steps=4000,
+            budget=200,
+            queries_per_session=20,
+            session_every_steps=5000,
+            eval_every_steps=5000,
+            eval_episodes=5,
+            checkpoint_every_steps=5000,
+            device="cpu",
+            threads=1,
+            sac=sac,
+            reward=RewardConfig(max_epochs=50),
+        )
+    if name == "tiny":  # for tests and smoke runs: small networks, every phase within seconds
+        return TrainConfig(
+            env=env,
+            steps=2000,
+            random_steps=500,
+            pretrain_steps=500,
+            reset_update_steps=10,
+            budget=30,
+            queries_per_session=10,
+            session_every_steps=300,
+            eval_every_steps=1000,
+            eval_episodes=1,
+            checkpoint_every_steps=1000,
+            device="cpu",
+            threads=1,
+            sac=SACConfig(hidden_dim=64, hidden_depth=2, batch_size=64),
+            reward=RewardConfig(hidden_dim=64, max_epochs=20, segment_length=25),
+        )
+    raise ValueError(f"unknown preset {name!r}; choose cpu, gpu or tiny")
+
+
+def with_overrides(config: TrainConfig, **overrides) -> TrainConfig:
+    return replace(config, **{k: v for k, v in overrides.items() if v is not None}).validate()

@@ -1,0 +1,325 @@
+"""The PEBBLE loop: the one place that knows the order of the steps.
+
+    1. random actions for `random_steps`;
+    2. unsupervised pre-training: SAC on the k-NN state-entropy reward for `pretrain_steps`;
+    3. first feedback session (uniform pairs), fit the reward ensemble, relabel the buffer,
+       re-initialise the critics, `reset_update_steps` gradient steps;
+    4. then SAC on the learned reward, with a feedback session every `session_every_steps`
+       steps until the budget is spent: select pairs (the scheme), ask the label source,
+       fit the ensemble on every label so far, relabel every stored transition.
+
+`scheme="sac"` skips 2-4 and learns from the true reward: the upper bound.
+Checkpoints are written between episodes; `resume=True` continues from the last one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .buffer import ReplayBuffer
+from .config import TrainConfig
+from .envs import Env, make_env
+from .labels import LabelDataset, LabelSource, PendingQuery, ScriptedTeacher, SessionContext
+from .pretrain import RunningStd, state_entropy_reward
+from .queries import schemes
+from .reward_model import RewardEnsemble
+from .sac import SAC
+
+TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
+EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions"]
+
+
+@dataclass
+class Counters:
+    step: int = 0
+    episode: int = 0
+    queries: int = 0  # asked, counted against the budget
+    labels: int = 0  # answers received (skips included)
+    sessions: int = 0
+    steps_since_session: int = 0
+    next_query_key: int = 0
+    reward_accuracy: float = math.nan
+    next_eval_step: int = 0
+    next_checkpoint_step: int = 0
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, out_dir: Path, label_source: LabelSource | None = None) -> None:
+        self.config = config.validate()
+        self.out_dir = Path(out_dir)
+        self.device = resolve_device(config.device)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        torch.set_flush_denormal(True)  # denormals slow CPU matmuls several-fold as weights shrink
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.env: Env = make_env(config.env, config.seed)
+        input_dim = self.env.obs_dim + self.env.action_dim
+        self.agent = SAC(self.env.obs_dim, self.env.action_dim, config.sac, self.device)
+        self.ensemble = RewardEnsemble(input_dim, config.reward, self.device)
+        self.buffer = ReplayBuffer(config.steps, self.env.obs_dim, self.env.action_dim, self.env.sim_state_dim)
+        self.labels = LabelDataset(config.reward.segment_length, input_dim)
+        self.label_source = label_source or ScriptedTeacher(config.teacher, np.random.default_rng([config.seed, 1]))
+        self.entropy_stats = RunningStd()
+        self.counters = Counters(next_eval_step=0, next_checkpoint_step=config.checkpoint_every_steps)
+        self.pending: dict[int, PendingQuery] = {}
+        self.eval_rows: list[dict] = []
+        self.train_rows: list[dict] = []
+
+    # the loop
+
+    def run(self, progress: bool = True) -> Counters:
+        config, c = self.config, self.counters
+        bar = _progress(config.steps, c.step, progress)
+        obs, episode_return, episode_success, started = None, 0.0, 0.0, time.monotonic()
+        steps_at_start = c.step
+        while c.step < config.steps:
+            if obs is None:  # between episodes: evaluate, checkpoint, reset
+                if c.step >= c.next_eval_step:
+                    self.evaluate()
+                    c.next_eval_step += config.eval_every_steps
+                if c.step >= c.next_checkpoint_step:
+                    self.save_checkpoint()
+                    c.next_checkpoint_step += config.checkpoint_every_steps
+                obs, episode_return, episode_success = self.env.reset(), 0.0, 0.0
+
+            if c.step < config.random_steps:
+                action = self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+            else:
+                action = self.agent.act(obs)
+
+            if config.uses_feedback:
+                if c.step == config.feedback_starts_at:
+                    self.feedback_session(scheme="uniform")
+                    self.agent.reset_critic()
+                    for _ in range(config.reset_update_steps):
+                        self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
+                elif (
+                    c.step > config.feedback_starts_at
+                    and c.steps_since_session >= config.session_every_steps
+                    and c.queries < config.budget
+                ):
+                    self.feedback_session(scheme=config.scheme)
+                if c.step >= config.feedback_starts_at:
+                    c.steps_since_session += 1
+
+            if c.step >= config.random_steps and c.step % config.update_every_steps == 0:
+                batch = self.buffer.sample(config.sac.batch_size, self.rng, self.device)
+                if config.uses_feedback and c.step < config.feedback_starts_at:
+                    observed = torch.as_tensor(self.buffer.obs[: self.buffer.size], device=self.device)
+                    batch = batch._replace(
+                        rewards=state_entropy_reward(batch.next_obs, observed, config.knn_k, self.entropy_stats)
+                    )
+                self.agent.update(batch)
+
+            sim_state = self.env.sim_state()
+            result = self.env.step(action)
+            reward = result.reward
+            if config.uses_feedback and c.sessions > 0:
+                reward = float(self.ensemble.predict(np.concatenate([obs, action])[None])[0])
+            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state)
+            episode_return += result.reward
+            episode_success = max(episode_success, result.success) if self.env.has_success else math.nan
+            obs = result.obs
+            c.step += 1
+            bar.update(1)
+
+            if result.terminated or result.truncated:
+                self.buffer.end_episode()
+                c.episode += 1
+                rate = (c.step - steps_at_start) / max(time.monotonic() - started, 1e-9)
+                self._log_train(episode_return, episode_success, rate)
+                bar.set_postfix(ret=f"{episode_return:.0f}", queries=f"{c.queries}/{config.budget}",
+                                acc=f"{c.reward_accuracy:.2f}", refresh=False)
+                obs = None
+        self.evaluate()
+        self.save_checkpoint()
+        bar.close()
+        return c
+
+    # feedback
+
+    def feedback_session(self, scheme: str) -> None:
+        """Select pairs, ask for labels, fit the ensemble on every label, relabel the buffer."""
+        config, c = self.config, self.counters
+        length = config.reward.segment_length
+        num = min(config.queries_per_session, config.budget - c.queries)
+        if num <= 0:
+            return
+        selection = schemes.select(
+            scheme, self.buffer, self.ensemble, num, length, self.rng,
+            recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
+        )
+        queries = []
+        for first, second, record in zip(selection.first, selection.second, selection.records):
+            first_inputs = self.buffer.segment_inputs(np.array([first]), length)[0]
+            second_inputs = self.buffer.segment_inputs(np.array([second]), length)[0]
+            queries.append(PendingQuery(
+                key=c.next_query_key,
+                first_start=int(first),
+                second_start=int(second),
+                first_inputs=first_inputs,
+                second_inputs=second_inputs,
+                first_true_rewards=self.buffer.segment_true_rewards(np.array([first]), length)[0],
+                second_true_rewards=self.buffer.segment_true_rewards(np.array([second]), length)[0],
+                selection={**record, "session": c.sessions},
+            ))
+            c.next_query_key += 1
+        self.pending.update((q.key, q) for q in queries)
+        self.label_source.submit(queries, SessionContext(self._recent_step_reward(), length))
+        c.queries += len(queries)
+        c.sessions += 1
+        c.steps_since_session = 0
+        self.absorb_labels()
+
+    def absorb_labels(self) -> None:
+        answered = [(self.pending.pop(key), answer) for key, answer in self.label_source.collect() if key in self.pending]
+        if not answered:
+            return
+        self.labels.add([q for q, _ in answered], [a for _, a in answered])
+        self.counters.labels += len(answered)
+        fit = self.ensemble.fit(self.labels.first, self.labels.second, self.labels.answers, self.rng)
+        self.counters.reward_accuracy = fit.accuracy
+        self.buffer.relabel(self.ensemble.predict)
+
+    def _recent_step_reward(self, episodes: int = 10) -> float:
+        starts, lengths = self.buffer.stored_episodes(last=episodes)
+        if len(starts) == 0:
+            return 0.0
+        rows = np.concatenate([self.buffer.rows(np.arange(s, s + n)) for s, n in zip(starts, lengths)])
+        return float(self.buffer.true_rewards[rows].mean())
+
+    # evaluation and logging
+
+    def evaluate(self) -> dict:
+        config, c = self.config, self.counters
+        env = make_env(config.env, config.seed + 100_000 + c.step)
+        returns, successes = [], []
+        for _ in range(config.eval_episodes):
+            obs, total, success, done = env.reset(), 0.0, 0.0, False
+            while not done:
+                result = env.step(self.agent.act(obs, deterministic=True))
+                total += result.reward
+                success = max(success, result.success) if env.has_success else math.nan
+                obs, done = result.obs, result.terminated or result.truncated
+            returns.append(total)
+            successes.append(success)
+        row = {
+            "step": c.step,
+            "eval_return": float(np.mean(returns)),
+            "eval_success": float(np.mean(successes)),
+            "queries": c.queries,
+            "labels": c.labels,
+            "reward_accuracy": c.reward_accuracy,
+            "sessions": c.sessions,
+        }
+        self.eval_rows.append(row)
+        _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
+        return row
+
+    def _log_train(self, episode_return: float, success: float, rate: float) -> None:
+        c = self.counters
+        self.train_rows.append({
+            "step": c.step, "episode": c.episode, "return": episode_return, "success": success,
+            "queries": c.queries, "labels": c.labels, "reward_accuracy": c.reward_accuracy, "steps_per_s": round(rate, 1),
+        })
+        _write_csv(self.out_dir / "train.csv", TRAIN_FIELDS, self.train_rows[-1:], append=True)
+
+    # checkpoints
+
+    def save_checkpoint(self) -> Path:
+        """Everything a resumed run needs, written between episodes, atomically."""
+        final = self.out_dir / "checkpoint"
+        tmp = self.out_dir / "checkpoint.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        self.buffer.save(tmp / "buffer.npz")
+        torch.save({
+            "config": asdict(self.config),
+            "counters": asdict(self.counters),
+            "agent": self.agent.state_dict(),
+            "ensemble": self.ensemble.state_dict(),
+            "labels": self.labels.state(),
+            "pending": self.pending,
+            "entropy_stats": self.entropy_stats.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "teacher_rng": getattr(self.label_source, "rng", None) and self.label_source.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "env_rng": self.env.rng_state(),
+            "eval_rows": self.eval_rows,
+            "train_rows": self.train_rows,
+        }, tmp / "state.pt")
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        return final
+
+    def load_checkpoint(self) -> bool:
+        path = self.out_dir / "checkpoint"
+        if not (path / "state.pt").exists():
+            return False
+        state = torch.load(path / "state.pt", weights_only=False)
+        if state["config"] != asdict(self.config):
+            raise ValueError(f"{path} was written by a run with another configuration")
+        self.buffer = ReplayBuffer.load(path / "buffer.npz")
+        self.counters = Counters(**state["counters"])
+        self.agent.load_state_dict(state["agent"])
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.labels.load_state(state["labels"])
+        self.pending = state["pending"]
+        self.entropy_stats.load_state_dict(state["entropy_stats"])
+        self.rng.bit_generator.state = state["rng"]
+        if state["teacher_rng"] is not None:
+            self.label_source.rng.bit_generator.state = state["teacher_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env.set_rng_state(state["env_rng"])
+        self.eval_rows, self.train_rows = state["eval_rows"], state["train_rows"]
+        _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
+        _write_csv(self.out_dir / "train.csv", TRAIN_FIELDS, self.train_rows)
+        return True
+
+
+def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress: bool = True,
+          label_source: LabelSource | None = None) -> Counters:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(config, out_dir, label_source)
+    if resume and not trainer.load_checkpoint():
+        raise FileNotFoundError(f"no checkpoint to resume in {out_dir / 'checkpoint'}")
+    if not resume:
+        for name in ("train.csv", "eval.csv"):
+            (out_dir / name).unlink(missing_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    counters = trainer.run(progress=progress)
+    (out_dir / "summary.json").write_text(json.dumps({**asdict(counters), "final_eval": trainer.eval_rows[-1]}, indent=2))
+    return counters
+
+
+def _write_csv(path: Path, fields: list[str], rows: list[dict], append: bool = False) -> None:
+    new = not append or not path.exists()
+    with open(path, "a" if append else "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True, mininterval=1.0)

@@ -1,0 +1,1 @@
+"""Query generation and selection: candidates (which segments), uncertainty (which pairs), schemes."""

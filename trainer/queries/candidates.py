@@ -1,0 +1,42 @@
+"""Candidate pairs of segments, cut from whole episodes of the buffer.
+
+A pair is two absolute start steps (`first`, `second`); each segment spans `segment_length`
+steps inside one stored episode.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Pairs(NamedTuple):
+    first: np.ndarray  # [N] absolute start step of the first segment
+    second: np.ndarray  # [N] absolute start step of the second segment
+    first_episode: np.ndarray  # [N] index into the episode arrays the pairs were drawn from
+    second_episode: np.ndarray
+
+
+def segment_starts(
+    episode_starts: np.ndarray, episode_lengths: np.ndarray, episodes: np.ndarray, segment_length: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """A uniformly random start inside each chosen episode so the segment fits in it."""
+    room = episode_lengths[episodes] - segment_length + 1
+    if np.any(room < 1):
+        raise ValueError(f"an episode is shorter than the segment length {segment_length}")
+    return episode_starts[episodes] + (rng.random(len(episodes)) * room).astype(np.int64)
+
+
+def uniform_pairs(
+    episode_starts: np.ndarray, episode_lengths: np.ndarray, num_pairs: int, segment_length: int,
+    rng: np.random.Generator, episode_weights: np.ndarray | None = None,
+) -> Pairs:
+    """Each segment from an episode drawn independently (uniformly, or by `episode_weights`)."""
+    if len(episode_starts) == 0:
+        raise ValueError("no finished episode to draw segments from")
+    p = None if episode_weights is None else episode_weights / episode_weights.sum()
+    episodes = rng.choice(len(episode_starts), size=2 * num_pairs, replace=True, p=p)
+    starts = segment_starts(episode_starts, episode_lengths, episodes, segment_length, rng)
+    return Pairs(starts[:num_pairs], starts[num_pairs:], episodes[:num_pairs], episodes[num_pairs:])

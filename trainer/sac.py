@@ -1,0 +1,191 @@
+"""Soft actor-critic as PEBBLE uses it (BPref's settings).
+
+Tanh-squashed Gaussian actor with log-std squashed into [-5, 2]; twin Q critics (one
+`EnsembleMLP` of 2) with a min target; learnable temperature (initial 0.1, target entropy
+-|A|); critic target soft update every `target_update_every` updates.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .networks import EnsembleMLP, mlp, orthogonal_init
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    hidden_dim: int = 1024
+    hidden_depth: int = 2
+    batch_size: int = 1024
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-4
+    alpha_lr: float = 1e-4
+    init_temperature: float = 0.1
+    discount: float = 0.99
+    tau: float = 0.005
+    target_update_every: int = 2
+    actor_update_every: int = 1
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor  # [B, 1]
+    next_obs: torch.Tensor
+    not_done: torch.Tensor  # [B, 1]; 0 only where the episode truly terminated
+
+
+def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """log pi(a|s) of actions a = tanh(u), u ~ N(mean, std), summed over action dims.
+
+    Uses the change of variables log p(a) = log N(u) - sum log(1 - tanh(u)^2), with the
+    stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)).
+    """
+    eps = 1e-6
+    return _log_prob_of_pre_tanh(mean, log_std, torch.atanh(actions.clamp(-1 + eps, 1 - eps)))
+
+
+def _log_prob_of_pre_tanh(mean: torch.Tensor, log_std: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
+    gaussian = -0.5 * ((pre_tanh - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    correction = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return (gaussian - correction).sum(-1)
+
+
+class Actor(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, hidden_dim: int, hidden_depth: int, log_std_bounds) -> None:
+        super().__init__()
+        self.trunk = mlp(obs_dim, 2 * action_dim, hidden_dim, hidden_depth)
+        self.log_std_bounds = log_std_bounds
+        self.apply(orthogonal_init)
+
+    def distribution_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.trunk(obs).chunk(2, dim=-1)
+        low, high = self.log_std_bounds
+        log_std = low + 0.5 * (high - low) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A reparameterised action, its log-probability [B, 1], and the deterministic action."""
+        mean, log_std = self.distribution_params(obs)
+        pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
+        log_prob = _log_prob_of_pre_tanh(mean, log_std, pre_tanh).unsqueeze(-1)
+        return torch.tanh(pre_tanh), log_prob, torch.tanh(mean)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self.distribution_params(obs)
+        return squashed_gaussian_log_prob(mean, log_std, actions)
+
+
+class SAC:
+    def __init__(self, obs_dim: int, action_dim: int, config: SACConfig, device: torch.device) -> None:
+        self.config = config
+        self.device = device
+        self.action_dim = action_dim
+        self.actor = Actor(obs_dim, action_dim, config.hidden_dim, config.hidden_depth, config.log_std_bounds).to(device)
+        self.critic = self._make_critic(obs_dim, action_dim).to(device)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.log_alpha = torch.tensor(math.log(config.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(action_dim)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+        self.num_updates = 0
+        self._obs_dim = obs_dim
+
+    def _make_critic(self, obs_dim: int, action_dim: int) -> EnsembleMLP:
+        critic = EnsembleMLP(2, obs_dim + action_dim, 1, self.config.hidden_dim, self.config.hidden_depth)
+        critic.apply(orthogonal_init)
+        return critic
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+    def reset_critic(self) -> None:
+        """PEBBLE re-initialises the critics (not the actor) when pre-training ends."""
+        self.critic = self._make_critic(self._obs_dim, self.action_dim).to(self.device)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=self.config.critic_lr)
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = False):
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        action, _, mean_action = self.actor.sample(obs_t)
+        return (mean_action if deterministic else action)[0].cpu().numpy()
+
+    def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.critic(torch.cat([obs, actions], dim=-1))  # [2, B, 1]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        config = self.config
+        with torch.no_grad():
+            next_action, next_log_prob, _ = self.actor.sample(batch.next_obs)
+            target_q = self.critic_target(torch.cat([batch.next_obs, next_action], dim=-1)).min(0).values
+            target_v = target_q - self.alpha.detach() * next_log_prob
+            target = batch.rewards + batch.not_done * config.discount * target_v
+        current_q = self.q_values(batch.obs, batch.actions)
+        critic_loss = F.mse_loss(current_q, target.unsqueeze(0).expand_as(current_q)) * 2  # sum of the twins' MSEs
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        metrics = {"critic_loss": critic_loss.item()}
+
+        if self.num_updates % config.actor_update_every == 0:
+            action, log_prob, _ = self.actor.sample(batch.obs)
+            for p in self.critic.parameters():
+                p.requires_grad_(False)
+            actor_q = self.q_values(batch.obs, action).min(0).values
+            for p in self.critic.parameters():
+                p.requires_grad_(True)
+            actor_loss = (self.alpha.detach() * log_prob - actor_q).mean()
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_optimizer.step()
+            metrics |= {"actor_loss": actor_loss.item(), "alpha": self.alpha.item(), "entropy": -log_prob.mean().item()}
+
+        if self.num_updates % config.target_update_every == 0:
+            soft_update(self.critic_target, self.critic, config.tau)
+        self.num_updates += 1
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.num_updates = state["num_updates"]
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source (Polyak averaging)."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)
