@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run bench-service clean
+.PHONY: setup test run bench-service bench-learning clean
 
 setup:
 	@scripts/setup.sh
@@ -15,3 +15,6 @@ bench-service: setup
 
 clean:
 	rm -rf .venv data .pytest_cache
+
+bench-learning: setup
+	.venv/bin/python benchmarks/bench_learning.py

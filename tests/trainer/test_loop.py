@@ -1,0 +1,99 @@
+"""End-to-end runs of the PEBBLE loop on real MuJoCo tasks, sized to take seconds."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trainer.config import preset
+from trainer.loop import Trainer, train
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_smoke_past_pretraining_and_two_feedback_sessions(tmp_path):
+    config = replace(preset("tiny", "walker_walk"), scheme="entropy")
+    trainer = Trainer(config, tmp_path)
+    counters = trainer.run(progress=False)
+    assert (counters.step, counters.episode) == (2000, 2)
+    assert counters.sessions == 3 and counters.queries == 30 and counters.labels == 30  # budget spent
+    assert trainer.agent.num_updates > 1000  # past warm-up: pre-training and reward-driven updates
+    assert trainer.entropy_stats.count > 100  # the state-entropy bonus was used
+    assert len(trainer.labels) == 30 and 0.0 <= counters.reward_accuracy <= 1.0
+    # the last relabel and every later step use the final reward model: all rows agree with it
+    inputs = np.concatenate([trainer.buffer.obs, trainer.buffer.actions], axis=1)
+    assert np.allclose(trainer.buffer.rewards, trainer.ensemble.predict(inputs), atol=1e-5)
+    assert not np.allclose(trainer.buffer.rewards, trainer.buffer.true_rewards)
+    evals = read_csv(tmp_path / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [0, 1000, 2000]
+    assert int(evals[-1]["queries"]) == 30
+
+
+def test_sac_on_true_reward_asks_nothing(tmp_path):
+    config = replace(preset("tiny", "cheetah_run"), scheme="sac", steps=1500)
+    trainer = Trainer(config, tmp_path)
+    counters = trainer.run(progress=False)
+    assert counters.queries == 0 and counters.sessions == 0
+    assert trainer.agent.num_updates == 1000
+    assert np.array_equal(trainer.buffer.rewards[:1500], trainer.buffer.true_rewards[:1500])
+
+
+def test_metaworld_task_reports_success(tmp_path):
+    config = replace(preset("tiny", "drawer-open"), scheme="uniform", steps=1500, session_every_steps=200)
+    counters = train(config, tmp_path, progress=False)
+    assert counters.episode == 3 and counters.queries == 30  # 500-step episodes
+    evals = read_csv(tmp_path / "eval.csv")
+    assert all(r["eval_success"] in ("0.0", "1.0") for r in evals)
+    assert json.loads((tmp_path / "summary.json").read_text())["final_eval"]["step"] == 1500
+
+
+def test_unknown_task_is_a_clear_cli_error(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "server", "train", "--env", "walker_fly", "--out", str(tmp_path / "r")],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )
+    assert result.returncode != 0 and "walker_fly" in result.stderr
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_end(tmp_path):
+    args = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "entropy", "--steps", "3000",
+            "--checkpoint-every-steps", "1000", "--no-progress", "--seed", "4"]
+    reference = train(
+        replace(preset("tiny", "walker_walk"), scheme="entropy", steps=3000, checkpoint_every_steps=1000, seed=4),
+        tmp_path / "whole", progress=False,
+    )
+    interrupted = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-m", "server", "train", *args, "--out", str(interrupted)], cwd=ROOT)
+    state = interrupted / "checkpoint" / "state.pt"
+    deadline = time.monotonic() + 120
+    while not state.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert state.exists(), "no checkpoint was written"
+    time.sleep(0.5)
+    proc.kill()  # SIGKILL, mid-run
+    proc.wait(10)
+    assert not (interrupted / "summary.json").exists(), "the run finished before it was killed"
+    resumed = subprocess.run([sys.executable, "-m", "server", "train", *args, "--out", str(interrupted), "--resume"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads((interrupted / "summary.json").read_text())
+    for name in ("step", "episode", "queries", "labels", "sessions", "next_query_key"):
+        assert summary[name] == getattr(reference, name), name
+    whole_eval, resumed_eval = read_csv(tmp_path / "whole" / "eval.csv"), read_csv(interrupted / "eval.csv")
+    assert [r["step"] for r in whole_eval] == [r["step"] for r in resumed_eval]
+    assert np.allclose([float(r["eval_return"]) for r in whole_eval], [float(r["eval_return"]) for r in resumed_eval])
