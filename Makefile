@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run bench-service bench-learning clean
+.PHONY: setup test run bench-service bench-learning bench-trainer clean
 
 setup:
 	@scripts/setup.sh
@@ -18,3 +18,6 @@ clean:
 
 bench-learning: setup
 	.venv/bin/python benchmarks/bench_learning.py
+
+bench-trainer: setup
+	.venv/bin/python benchmarks/bench_trainer.py

@@ -4,9 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Debian packages the project needs (none yet for the service; the trainer's EGL libraries and
-# the browser tests' Chromium join this list with their issues).
-APT_PACKAGES=()
+# Debian packages the project needs: MuJoCo's off-screen rendering through EGL (Mesa's software
+# driver where there is no GPU).
+APT_PACKAGES=(libegl1 libopengl0 libgl1-mesa-dri)
 
 missing=()
 for package in "${APT_PACKAGES[@]}"; do
@@ -33,7 +33,12 @@ stamp=".venv/.setup-$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-
 if [ ! -f "$stamp" ]; then
   echo "setup: installing Python packages into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e '.[dev]'
+  if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then
+    .venv/bin/python -m pip install -q "torch>=2.13"          # a CUDA build
+  else
+    .venv/bin/python -m pip install -q "torch==2.13.0"        # the CPU build (on this kind of machine, from local disk)
+  fi
+  .venv/bin/python -m pip install -q -e '.[trainer,dev]'
   rm -f .venv/.setup-*
   touch "$stamp"
 fi

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from .auth import Principal, hash_token, lookup
@@ -16,12 +17,17 @@ from .settings import Settings
 SESSION_COOKIE = "rlhf_token"
 
 
-def _read_session(request: Request) -> Iterator[Session]:
+# The dependencies below are `async def` so that FastAPI runs them on the event loop rather
+# than sending each to the thread pool: they do no blocking work (a session connects lazily,
+# inside the endpoint, which does run in the pool). Closing returns the connection to the pool.
+
+
+async def _read_session(request: Request) -> AsyncIterator[Session]:
     with request.app.state.db.session(write=False) as session:
         yield session
 
 
-def _write_session(request: Request) -> Iterator[Session]:
+async def _write_session(request: Request) -> AsyncIterator[Session]:
     with request.app.state.db.session(write=True) as session:
         yield session
 
@@ -30,11 +36,11 @@ ReadSession = Annotated[Session, Depends(_read_session)]
 WriteSession = Annotated[Session, Depends(_write_session)]
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_media(request: Request) -> MediaStore:
+async def get_media(request: Request) -> MediaStore:
     return request.app.state.media
 
 
@@ -54,7 +60,7 @@ def bearer_token(request: Request) -> str | None:
     return request.cookies.get(SESSION_COOKIE)
 
 
-def current_principal(request: Request) -> Principal:
+async def current_principal(request: Request) -> Principal:
     token = bearer_token(request)
     if token is None:
         raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'", {"WWW-Authenticate": "Bearer"})
@@ -62,19 +68,23 @@ def current_principal(request: Request) -> Principal:
     cache = request.app.state.token_cache
     principal = cache.get(token_hash)
     if principal is None:
-        with request.app.state.db.session(write=False) as session:
-            principal = lookup(session, token)
+        principal = await run_in_threadpool(_lookup, request, token)
         if principal is None:
             raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
         cache.put(token_hash, principal)
     return principal
 
 
+def _lookup(request: Request, token: str) -> Principal | None:
+    with request.app.state.db.session(write=False) as session:
+        return lookup(session, token)
+
+
 def require(*roles: str):
     """A dependency that admits the given roles, and admins always."""
     allowed = set(roles) | {"admin"}
 
-    def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+    async def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
         if principal.role not in allowed:
             raise HTTPException(403, f"role {principal.role!r} may not do this; needs one of: {', '.join(sorted(allowed))}")
         return principal

@@ -22,13 +22,13 @@ def segment_public(segment: Segment, caller: Principal) -> schemas.SegmentPublic
     )
 
 
-def label_public(label: Label) -> schemas.LabelPublic:
+def label_public(label: Label, annotator_name: str | None = None) -> schemas.LabelPublic:
     return schemas.LabelPublic(
         id=label.id,
         query_id=label.query_id,
         batch_id=label.batch_id,
         run_id=label.run_id,
-        annotator=label.annotator.name,
+        annotator=annotator_name if annotator_name is not None else label.annotator.name,
         annotator_id=label.annotator_id,
         source=label.source,
         choice=label.choice,

@@ -37,8 +37,10 @@ def next_query(
     if lease is None:
         session.rollback()
         return Response(status_code=status.HTTP_204_NO_CONTENT)
+    # built before the commit: a lazy load afterwards would open a second write transaction
+    answer = views.assigned_public(lease, caller, media, settings.media_url_ttl_s, utcnow())
     session.commit()
-    return views.assigned_public(lease, caller, media, settings.media_url_ttl_s, utcnow())
+    return answer
 
 
 @router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic)
@@ -46,7 +48,7 @@ def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, session:
     """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
     label = repo.submit_label(session, caller, query_id, data)
     session.commit()
-    return views.label_public(label)
+    return views.label_public(label, caller.name)
 
 
 @router.put(
@@ -97,5 +99,6 @@ def _store_video(
     with db.session(write=True) as session:
         query = repo.get_query(session, caller, query_id, lock=True)
         repo.attach_video(session, query, side, sha256, content_type, len(data))
+        answer = views.query_public(query, caller, media, settings.media_url_ttl_s, utcnow())
         session.commit()
-        return views.query_public(query, caller, media, settings.media_url_ttl_s, utcnow())
+        return answer

@@ -1,0 +1,82 @@
+"""`make bench-trainer`: what one training step costs on this machine, part by part.
+
+Times SAC updates at the network/batch sizes of the presets (1 and 2 torch threads, float32
+and bfloat16 autocast) and the other parts of an environment step, as medians of repeated runs.
+Run it on an otherwise idle machine; the cpu preset in trainer/config.py is sized from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from trainer.buffer import ReplayBuffer
+from trainer.envs import make_env
+from trainer.reward_model import RewardConfig, RewardEnsemble
+from trainer.sac import SAC, Batch, SACConfig
+
+
+def median_ms(fn, repeats: int, warmup: int = 10) -> float:
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - started) * 1000)
+    return statistics.median(samples)
+
+
+def update_ms(hidden: int, batch_size: int, threads: int, bf16: bool, repeats: int) -> float:
+    torch.set_num_threads(threads)
+    agent = SAC(24, 6, SACConfig(hidden_dim=hidden, hidden_depth=2, batch_size=batch_size), torch.device("cpu"))
+    batch = Batch(torch.randn(batch_size, 24), torch.rand(batch_size, 6) * 2 - 1, torch.randn(batch_size, 1),
+                  torch.randn(batch_size, 24), torch.ones(batch_size, 1))
+    context = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+
+    def step():
+        with context():
+            agent.update(batch)
+
+    return median_ms(step, repeats)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=100)
+    args = parser.parse_args()
+    torch.set_flush_denormal(True)
+    print("SAC update (walker_walk sizes: obs 24, action 6), median ms")
+    print(f"{'networks, batch':<22}{'threads':>8}{'float32':>10}{'bf16':>10}")
+    for hidden, batch_size, repeats in ((256, 256, args.repeats), (512, 256, args.repeats // 2), (1024, 1024, 10)):
+        for threads in (1, 2):
+            fp32 = update_ms(hidden, batch_size, threads, False, repeats)
+            bf16 = update_ms(hidden, batch_size, threads, True, repeats)
+            print(f"{f'2x{hidden}, {batch_size}':<22}{threads:>8}{fp32:>10.2f}{bf16:>10.2f}")
+    torch.set_num_threads(1)
+    agent = SAC(24, 6, SACConfig(hidden_dim=256, batch_size=256), torch.device("cpu"))
+    obs = np.random.default_rng(0).normal(size=24).astype(np.float32)
+    buffer = ReplayBuffer(60_000, 24, 6, 18)
+    buffer.total = 60_000
+    rng = np.random.default_rng(0)
+    ensemble = RewardEnsemble(30, RewardConfig(), torch.device("cpu"))
+    row = np.random.default_rng(1).normal(size=(1, 30)).astype(np.float32)
+    env = make_env("walker_walk", 0)
+    env.reset()
+    zero = np.zeros(6)
+    print("\nother parts of a step (1 thread), median ms")
+    print(f"  act (actor forward)        {median_ms(lambda: agent.act(obs), 500):.3f}")
+    print(f"  buffer sample, batch 256   {median_ms(lambda: buffer.sample(256, rng, torch.device('cpu')), 500):.3f}")
+    print(f"  reward prediction, 1 row   {median_ms(lambda: ensemble.predict(row), 500):.3f}")
+    print(f"  env step + state copy      {median_ms(lambda: (env.sim_state(), env.step(zero)), 500):.3f}")
+    inputs = np.random.default_rng(2).normal(size=(100_000, 30)).astype(np.float32)
+    print(f"  relabel 100,000 rows       {median_ms(lambda: ensemble.predict(inputs), 5, warmup=1):.1f}")
+
+
+if __name__ == "__main__":
+    main()
