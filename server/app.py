@@ -13,9 +13,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 from .auth import TokenCache
-from .db import Database, engine_from_settings
+from .db import Database
 from .media import MediaError, MediaStore
 from .repository import ServiceError
 from .routes import admin, batches, queries, runs
@@ -50,7 +51,7 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         lifespan=lifespan,
     )
     app.state.settings = settings
-    app.state.db = database or Database(engine_from_settings(settings))
+    app.state.db = database or Database.from_settings(settings)
     app.state.media = MediaStore(settings.media_dir, settings.secret_key)
     app.state.token_cache = TokenCache(settings.auth_cache_s)
 
@@ -65,6 +66,12 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
+
+    @app.exception_handler(PoolTimeoutError)
+    async def database_busy(_request: Request, exc: PoolTimeoutError) -> JSONResponse:
+        log.warning("no database connection free in time: %s", exc)
+        return JSONResponse({"detail": "the service is overloaded; try again shortly"}, status_code=503,
+                            headers={"Retry-After": "1"})
 
     @app.exception_handler(OperationalError)
     async def database_unavailable(_request: Request, exc: OperationalError) -> JSONResponse:

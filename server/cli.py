@@ -31,10 +31,10 @@ def _settings(database_url: str | None, media_dir: Path | None = None) -> Settin
 
 def _make_token(settings: Settings, role: str, name: str) -> str:
     from . import migrate, repository
-    from .db import Database, engine_from_settings
+    from .db import Database
 
     migrate.upgrade(settings.database_url)
-    database = Database(engine_from_settings(settings))
+    database = Database.from_settings(settings)
     try:
         with database.session(write=True) as session:
             _, token = repository.create_annotator(session, name, role)

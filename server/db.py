@@ -78,13 +78,31 @@ def engine_from_settings(settings: Settings) -> Engine:
 
 
 class Database:
-    """One engine and two session factories: reads, and writes that take the write lock first."""
+    """Session factories for reads and for writes that take the write lock first.
 
-    def __init__(self, engine: Engine) -> None:
+    On SQLite, writes go through an engine of their own with exactly one connection: threads
+    of this process queue for it in the pool (a plain wait) instead of meeting at
+    `BEGIN IMMEDIATE` and backing off in SQLite's busy handler, which sleeps up to 100 ms
+    between tries and left the lock idle while requests waited seconds. Other processes on
+    the same file still meet at the busy handler.
+    """
+
+    def __init__(self, engine: Engine, *, sqlite_synchronous: str = "FULL") -> None:
         self.engine = engine
         self.is_sqlite = is_sqlite(engine)
+        write_engine = engine
+        if self.is_sqlite:
+            write_engine = create_engine(
+                engine.url,
+                connect_args={"timeout": 30, "check_same_thread": False},
+                pool_size=1,
+                max_overflow=0,
+                pool_timeout=60,
+            )
+            _configure_sqlite(write_engine, sqlite_synchronous)
+        self.write_engine = write_engine
         self._read = sessionmaker(engine, expire_on_commit=False)
-        self._write = sessionmaker(engine.execution_options(**{WRITE_OPTION: True}), expire_on_commit=False)
+        self._write = sessionmaker(write_engine.execution_options(**{WRITE_OPTION: True}), expire_on_commit=False)
 
     @contextmanager
     def session(self, *, write: bool) -> Iterator[Session]:
@@ -94,5 +112,11 @@ class Database:
         finally:
             session.close()
 
+    @classmethod
+    def from_settings(cls, settings: Settings) -> Database:
+        return cls(engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous)
+
     def dispose(self) -> None:
         self.engine.dispose()
+        if self.write_engine is not self.engine:
+            self.write_engine.dispose()

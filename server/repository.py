@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 from sqlalchemy import Select, and_, exists, func, or_, select, update
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, selectinload
 
 from . import schemas
@@ -210,7 +212,6 @@ def get_batch(session: Session, caller: Principal, batch_id: int) -> Batch:
 
 def close_batch(session: Session, batch: Batch) -> int:
     """Expire the batch's queries that have no final label; return how many."""
-    _lock_run(session, batch.run_id)
     now = utcnow()
     expired = session.execute(
         update(Query)
@@ -224,13 +225,13 @@ def close_batch(session: Session, batch: Batch) -> int:
 
 
 def _finish_batch_if_done(session: Session, batch_id: int, now: datetime) -> None:
-    open_left = session.scalar(
-        select(func.count()).where(Query.batch_id == batch_id, Query.status.not_in(FINAL_STATUSES))
+    still_open = exists().where(Query.batch_id == batch_id, Query.status.not_in(FINAL_STATUSES))
+    session.execute(
+        update(Batch)
+        .where(Batch.id == batch_id, Batch.status == "open", ~still_open)
+        .values(status="complete", closed_at=now)
+        .execution_options(synchronize_session=False)
     )
-    if open_left == 0:
-        session.execute(
-            update(Batch).where(Batch.id == batch_id, Batch.status == "open").values(status="complete", closed_at=now)
-        )
 
 
 def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int]]:
@@ -281,9 +282,14 @@ def attach_video(session: Session, query: Query, side: str, sha256: str, content
     if not check_video_change(query, side, sha256):
         return False
     column = _video_column(side)
-    if session.get(Video, sha256) is None:
-        session.add(Video(sha256=sha256, content_type=content_type, size_bytes=size))
-        session.flush()
+    # two uploads of the same new file may race: the second insert is a no-op
+    dialect = session.get_bind().dialect.name
+    insert = postgresql_insert if dialect == "postgresql" else sqlite_insert
+    session.execute(
+        insert(Video)
+        .values(sha256=sha256, content_type=content_type, size_bytes=size, created_at=utcnow())
+        .on_conflict_do_nothing(index_elements=["sha256"])
+    )
     setattr(query, column, sha256)
     if query.video_first and query.video_second:
         query.status = "ready"
@@ -389,10 +395,6 @@ def canonical_outcome(choice: str, swapped: bool) -> str:
 
 
 def submit_label(session: Session, caller: Principal, query_id: int, data: schemas.LabelIn) -> Label:
-    run_id = session.scalar(select(Query.run_id).where(Query.id == query_id))
-    if run_id is None:
-        raise NotFound(f"query {query_id} does not exist")
-    _lock_run(session, run_id)
     query = get_query(session, caller, query_id, lock=True)
     now = utcnow()
     if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == caller.id)):
@@ -410,6 +412,20 @@ def submit_label(session: Session, caller: Principal, query_id: int, data: schem
         others, _ = _live_leases(session, query_id, now, except_annotator=caller.id)
         if query.n_labels + others >= query.labels_wanted:
             raise Conflict(f"your lease on query {query_id} expired and someone else holds it now")
+    assignment.finished_at = now
+    if data.choice == "skip":
+        query.n_skips += 1
+    else:
+        query.n_labels += 1
+    if query.n_labels >= query.labels_wanted or query.n_skips >= query.max_skips:
+        query.status, query.finished_at, query.lease_expires_at = "labeled", now, None
+        session.flush()
+        _finish_batch_if_done(session, query.batch_id, now)
+    else:
+        session.flush()
+        _refresh_capacity(session, query, now)
+    # Last, under the run's lock: the insert that takes the label id, then the caller commits.
+    _lock_run(session, query.run_id)
     label = Label(
         query_id=query_id,
         run_id=query.run_id,
@@ -424,18 +440,7 @@ def submit_label(session: Session, caller: Principal, query_id: int, data: schem
         created_at=now,
     )
     session.add(label)
-    assignment.finished_at = now
-    if data.choice == "skip":
-        query.n_skips += 1
-    else:
-        query.n_labels += 1
     session.flush()
-    if query.n_labels >= query.labels_wanted or query.n_skips >= query.max_skips:
-        query.status, query.finished_at, query.lease_expires_at = "labeled", now, None
-        session.flush()
-        _finish_batch_if_done(session, query.batch_id, now)
-    else:
-        _refresh_capacity(session, query, now)
     return label
 
 
