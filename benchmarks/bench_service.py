@@ -89,12 +89,16 @@ def percentiles(values: list[float]) -> dict[str, float | int | None]:
     }
 
 
-def _proc_cpu_s(pid: int) -> float:
-    """utime + stime of one process, in seconds (0 when it is gone)."""
+def _proc_cpu_s(pid: int, *, reaped_children: bool = False) -> float:
+    """utime + stime of one process, in seconds (0 when it is gone); with `reaped_children`,
+    plus the CPU of its children that have exited (cutime + cstime)."""
     try:
         with open(f"/proc/{pid}/stat") as handle:
             fields = handle.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+        ticks = int(fields[11]) + int(fields[12])
+        if reaped_children:
+            ticks += int(fields[13]) + int(fields[14])
+        return ticks / CLK_TCK
     except (OSError, IndexError, ValueError):
         return 0.0
 
@@ -146,6 +150,7 @@ class CpuSnapshot:
     postgres_all: dict[int, float]
     system_busy: int
     system_total: int
+    everyone: dict[int, tuple[float, str]]  # every process: pid -> (cpu s, cmdline)
 
 
 def cpu_snapshot(server_pid: int | None, pg_dbname: str | None) -> CpuSnapshot:
@@ -153,12 +158,15 @@ def cpu_snapshot(server_pid: int | None, pg_dbname: str | None) -> CpuSnapshot:
     server = {pid: _proc_cpu_s(pid) for pid in _descendants(server_pid, procs)} if server_pid else {}
     pg_all, pg_db = {}, {}
     for pid, (_, cmdline) in procs.items():
-        if cmdline.startswith("postgres"):
+        if cmdline.startswith("postgres"):  # a backend or helper: "postgres: 15/main: user db host state"
             pg_all[pid] = _proc_cpu_s(pid)
             if pg_dbname and f" {pg_dbname} " in f" {cmdline} ":
                 pg_db[pid] = pg_all[pid]
+        elif cmdline.split(" ", 1)[0].endswith("/postgres"):  # the postmaster: count exited backends too
+            pg_all[pid] = _proc_cpu_s(pid, reaped_children=True)
+    everyone = {pid: (_proc_cpu_s(pid), cmdline) for pid, (_, cmdline) in procs.items()}
     busy, total = _system_jiffies()
-    return CpuSnapshot(time.perf_counter(), time.process_time(), server, pg_db, pg_all, busy, total)
+    return CpuSnapshot(time.perf_counter(), time.process_time(), server, pg_db, pg_all, busy, total, everyone)
 
 
 def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
@@ -176,6 +184,12 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
     total_j = max(1, after.system_total - before.system_total)
     busy_frac = (after.system_busy - before.system_busy) / total_j
     machine_busy_s = busy_frac * ncpu * wall
+    ours = set(after.server) | set(after.postgres_all) | {os.getpid()}
+    others = sorted(
+        ((cpu - before.everyone.get(pid, (0.0, ""))[0], cmdline[:100]) for pid, (cpu, cmdline) in after.everyone.items()
+         if pid not in ours),
+        reverse=True,
+    )
     return {
         "wall_s": round(wall, 3),
         "cpus": ncpu,
@@ -188,6 +202,8 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
         "machine_busy_pct": round(100 * busy_frac, 1),
         # what else ran on the machine meanwhile (other people's tests, the kernel's share, ...)
         "other_cpu_s": round(max(0.0, machine_busy_s - client - server - pg_all), 3),
+        # the biggest of those others that were alive at both ends of the phase
+        "other_top": [{"cpu_s": round(cpu, 2), "cmd": cmd} for cpu, cmd in others[:3] if cpu >= 0.5],
     }
 
 
@@ -312,6 +328,18 @@ class Service:
                 self.proc.wait(10)
         self._log.close()
         return self.proc.returncode
+
+
+def code_version() -> dict:
+    """Which service code was measured: the commit, and the server files changed since it."""
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.rstrip("\n")
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    changed = [line[3:] for line in git("status", "--porcelain", "--", "server", "migrations").splitlines()]
+    return {"commit": git("rev-parse", "--short", "HEAD") or None, "server_files_changed": changed}
 
 
 def make_admin_token(python: str, database_url: str, env: dict[str, str]) -> str:
@@ -702,6 +730,7 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
         "config": {k: v for k, v in vars(args).items() if k not in ("backends", "current_backend")},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "code": code_version(),
     }
     try:
         if pg is not None:
@@ -747,6 +776,12 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
             "labels_per_client": {"min": min(per_client), "max": max(per_client),
                                   "mean": round(sum(per_client) / len(per_client), 1)},
             "cpu": cpu,
+            # CPU per 201: other load on the machine disturbs this much less than labels/s
+            "cpu_ms_per_label": {
+                "client": round(1000 * cpu["client_cpu_s"] / n201, 2) if n201 else None,
+                "server": round(1000 * cpu["server_cpu_s"] / n201, 2) if n201 else None,
+                "postgres": round(1000 * cpu["postgres_bench_db_cpu_s"] / n201, 2) if n201 and pg else None,
+            },
         }
         count_problems, outcome_problems = check_phase(fx, stats, args)
         result["check"] = {"count_ok": not count_problems, "count_problems": count_problems,
@@ -805,12 +840,23 @@ def report_backend(r: dict) -> None:
         for sample in ld["error_samples"][:3]:
             log(f"      e.g. {sample}")
         c = ld["cpu"]
-        verdict = ("the client may be limiting throughput" if c["client_core_pct"] > 70 or c["machine_busy_pct"] > 90
-                   else "the client is not the bottleneck")
+        if c["client_core_pct"] > 70:
+            verdict = "the client is near one core (its GIL): it may be limiting throughput"
+        elif c["machine_busy_pct"] > 90 and c["other_cpu_s"] > 0.25 * c["wall_s"]:
+            verdict = "the machine was saturated, partly by other processes: the figures are pessimistic"
+        elif c["machine_busy_pct"] > 90:
+            verdict = "the machine is saturated, but mostly by the server side, not the client"
+        else:
+            verdict = "the client is not the bottleneck"
         log(f"  [{name}] CPU over {c['wall_s']:.1f}s on {c['cpus']} cores: client {c['client_cpu_s']:.1f}s "
             f"({c['client_core_pct']:.0f}% of a core), server {c['server_cpu_s']:.1f}s ({c['server_core_pct']:.0f}%), "
             f"postgres {c['postgres_all_cpu_s']:.1f}s, other {c['other_cpu_s']:.1f}s; machine busy "
             f"{c['machine_busy_pct']:.0f}% -> {verdict}")
+        per = ld["cpu_ms_per_label"]
+        log(f"  [{name}] CPU per label: server {per['server']} ms, postgres (this database's backends) "
+            f"{per['postgres'] if per['postgres'] is not None else '-'} ms, client {per['client']} ms")
+        for other in c["other_top"]:
+            log(f"      other process: {other['cpu_s']:.1f}s  {other['cmd']}")
     if "check" in r:
         ck = r["check"]
         log("  count check: OK" if ck["count_ok"] else "  count check: FAIL")
@@ -855,6 +901,9 @@ def print_table(results: list[dict]) -> None:
         ("cycle p90 ms", ("load", "latency_ms", "cycle", "p90"), "{:.1f}"),
         ("cycle p99 ms", ("load", "latency_ms", "cycle", "p99"), "{:.1f}"),
         ("cycle max ms", ("load", "latency_ms", "cycle", "max"), "{:.1f}"),
+        ("server CPU ms/label", ("load", "cpu_ms_per_label", "server"), "{:.1f}"),
+        ("postgres CPU ms/label", ("load", "cpu_ms_per_label", "postgres"), "{:.1f}"),
+        ("client CPU ms/label", ("load", "cpu_ms_per_label", "client"), "{:.1f}"),
         ("client CPU % core", ("load", "cpu", "client_core_pct"), "{:.0f}"),
         ("server CPU % core", ("load", "cpu", "server_core_pct"), "{:.0f}"),
         ("postgres CPU s", ("load", "cpu", "postgres_all_cpu_s"), "{:.1f}"),

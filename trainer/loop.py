@@ -105,23 +105,24 @@ class Trainer:
                 action = self.agent.act(obs)
 
             if config.uses_feedback:
-                if c.step == config.feedback_starts_at:
-                    self.feedback_session(scheme="uniform")
-                    self.agent.reset_critic()
-                    for _ in range(config.reset_update_steps):
-                        self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
+                if c.sessions == 0 and c.step >= config.feedback_starts_at:
+                    # pre-training ends with the first session (postponed until an episode has ended)
+                    if self.feedback_session(scheme="uniform"):
+                        self.agent.reset_critic()
+                        for _ in range(config.reset_update_steps):
+                            self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
                 elif (
-                    c.step > config.feedback_starts_at
+                    c.sessions > 0
                     and c.steps_since_session >= config.session_every_steps
                     and c.queries < config.budget
                 ):
                     self.feedback_session(scheme=config.scheme)
-                if c.step >= config.feedback_starts_at:
+                if c.sessions > 0:
                     c.steps_since_session += 1
 
             if c.step >= config.random_steps and c.step % config.update_every_steps == 0:
                 batch = self.buffer.sample(config.sac.batch_size, self.rng, self.device)
-                if config.uses_feedback and c.step < config.feedback_starts_at:
+                if config.uses_feedback and c.sessions == 0:  # unsupervised pre-training
                     observed = torch.as_tensor(self.buffer.obs[: self.buffer.size], device=self.device)
                     batch = batch._replace(
                         rewards=state_entropy_reward(batch.next_obs, observed, config.knn_k, self.entropy_stats)
@@ -155,13 +156,16 @@ class Trainer:
 
     # feedback
 
-    def feedback_session(self, scheme: str) -> None:
-        """Select pairs, ask for labels, fit the ensemble on every label, relabel the buffer."""
+    def feedback_session(self, scheme: str) -> bool:
+        """Select pairs, ask for labels, fit the ensemble on every label, relabel the buffer.
+
+        Returns whether a session took place (none while the budget is spent or before the
+        first episode has ended)."""
         config, c = self.config, self.counters
         length = config.reward.segment_length
         num = min(config.queries_per_session, config.budget - c.queries)
-        if num <= 0:
-            return
+        if num <= 0 or len(self.buffer.stored_episodes()[0]) == 0:
+            return False
         selection = schemes.select(
             scheme, self.buffer, self.ensemble, num, length, self.rng,
             recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
@@ -187,6 +191,7 @@ class Trainer:
         c.sessions += 1
         c.steps_since_session = 0
         self.absorb_labels()
+        return True
 
     def absorb_labels(self) -> None:
         answered = [(self.pending.pop(key), answer) for key, answer in self.label_source.collect() if key in self.pending]

@@ -97,3 +97,14 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
     whole_eval, resumed_eval = read_csv(tmp_path / "whole" / "eval.csv"), read_csv(interrupted / "eval.csv")
     assert [r["step"] for r in whole_eval] == [r["step"] for r in resumed_eval]
     assert np.allclose([float(r["eval_return"]) for r in whole_eval], [float(r["eval_return"]) for r in resumed_eval])
+
+
+def test_first_session_waits_for_a_finished_episode(tmp_path):
+    """Pre-training outlasts its nominal end until an episode exists to cut segments from."""
+    config = replace(preset("tiny", "walker_walk"), random_steps=100, pretrain_steps=100, steps=1100, budget=10,
+                     eval_every_steps=5000, session_every_steps=5000)
+    trainer = Trainer(config, tmp_path)
+    counters = trainer.run(progress=False)
+    assert counters.sessions == 1 and counters.queries == 10
+    # every update from step 100 to 1000 used the state-entropy bonus (batch 64 each)
+    assert trainer.entropy_stats.count >= 900 * 64
