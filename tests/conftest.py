@@ -70,10 +70,11 @@ def sqlite_template(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request, tmp_path) -> str:
-    if request.param == "sqlite":
-        path = tmp_path / "rlhf.sqlite3"
+def fresh_database_url(request, kind: str, folder: Path) -> str:
+    """An empty, migrated database: a copy of the SQLite template, or the session's PostgreSQL
+    database with every table truncated."""
+    if kind == "sqlite":
+        path = folder / "rlhf.sqlite3"
         shutil.copy(request.getfixturevalue("sqlite_template"), path)
         return f"sqlite:///{path}"
     url = request.getfixturevalue("postgres_database")
@@ -83,6 +84,11 @@ def database_url(request, tmp_path) -> str:
         conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
     engine.dispose()
     return url
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path) -> str:
+    return fresh_database_url(request, request.param, tmp_path)
 
 
 @pytest.fixture

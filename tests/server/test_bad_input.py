@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import json
 import re
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from functools import cached_property
@@ -26,12 +25,13 @@ from urllib.parse import parse_qs, urlsplit
 import httpx
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, select, text
+from sqlalchemy import select
 
 from server.app import create_app
 from server.db import Database, make_engine
-from server.models import Annotator, Base, Batch, Query, Run
+from server.models import Annotator, Batch, Query, Run
 from server.settings import Settings
+from tests.conftest import fresh_database_url
 from tests.server.conftest import WEBM_HEAD, Api, auth, fake_mp4, make_token
 
 LIMIT = 64 * 1024  # the test settings' max_video_bytes
@@ -207,16 +207,7 @@ class World:
 def world(request, tmp_path_factory) -> Iterator[World]:
     """One service over one fresh database per database kind, as conftest's `api` builds it."""
     tmp = tmp_path_factory.mktemp(f"bad-input-{request.param}")
-    if request.param == "sqlite":
-        shutil.copy(request.getfixturevalue("sqlite_template"), tmp / "rlhf.sqlite3")
-        url = f"sqlite:///{tmp / 'rlhf.sqlite3'}"
-    else:
-        url = request.getfixturevalue("postgres_database")
-        engine = create_engine(url, pool_size=1)
-        with engine.begin() as conn:
-            tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-            conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
-        engine.dispose()
+    url = fresh_database_url(request, request.param, tmp)
     database = Database(make_engine(url, pool_size=4))
     settings = Settings(database_url=url, media_dir=tmp / "media", max_video_bytes=LIMIT, auth_cache_s=0)
     try:
