@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
@@ -35,8 +36,6 @@ def _check_no_control(value: str) -> str:
 
 
 def _check_json_size(value: dict[str, Any]) -> dict[str, Any]:
-    import json
-
     try:
         encoded = json.dumps(value, allow_nan=False)
     except ValueError as exc:

@@ -66,6 +66,13 @@ class ScriptedTeacher:
         answered, self._answered = self._answered, []
         return answered
 
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.bit_generator.state, "answered": list(self._answered)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self._answered = list(state["answered"])
+
 
 class LabelDataset:
     """Every labelled pair so far, with the segment inputs copied at query time."""

@@ -264,7 +264,7 @@ class Trainer:
             "pending": self.pending,
             "entropy_stats": self.entropy_stats.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "teacher_rng": getattr(self.label_source, "rng", None) and self.label_source.rng.bit_generator.state,
+            "label_source": self.label_source.state_dict() if hasattr(self.label_source, "state_dict") else None,
             "torch_rng": torch.get_rng_state(),
             "env_rng": self.env.rng_state(),
             "eval_rows": self.eval_rows,
@@ -289,8 +289,8 @@ class Trainer:
         self.pending = state["pending"]
         self.entropy_stats.load_state_dict(state["entropy_stats"])
         self.rng.bit_generator.state = state["rng"]
-        if state["teacher_rng"] is not None:
-            self.label_source.rng.bit_generator.state = state["teacher_rng"]
+        if state["label_source"] is not None:
+            self.label_source.load_state_dict(state["label_source"])
         torch.set_rng_state(state["torch_rng"])
         self.env.set_rng_state(state["env_rng"])
         self.eval_rows, self.train_rows = state["eval_rows"], state["train_rows"]
