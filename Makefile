@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run bench-service bench-learning bench-trainer clean
+.PHONY: setup test run bench-service bench-learning bench-trainer bench-selection clean
 
 setup:
 	@scripts/setup.sh
@@ -21,3 +21,6 @@ bench-learning: setup
 
 bench-trainer: setup
 	.venv/bin/python benchmarks/bench_trainer.py
+
+bench-selection: setup
+	.venv/bin/python benchmarks/bench_selection.py

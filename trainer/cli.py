@@ -13,7 +13,7 @@ import typer
 
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
-    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement or entropy.")] = "entropy",
+    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, duo, or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
     budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,

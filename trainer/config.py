@@ -20,7 +20,7 @@ from .reward_model import RewardConfig
 from .sac import SACConfig
 
 Preset = Literal["cpu", "gpu"]
-TRAIN_SCHEMES = ("sac", "uniform", "disagreement", "entropy")
+TRAIN_SCHEMES = ("sac", "uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d")
 
 
 @dataclass(frozen=True)

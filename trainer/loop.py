@@ -169,6 +169,7 @@ class Trainer:
         selection = schemes.select(
             scheme, self.buffer, self.ensemble, num, length, self.rng,
             recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
+            log_prob=self.agent.policy_log_prob,
         )
         queries = []
         for first, second, record in zip(selection.first, selection.second, selection.records):

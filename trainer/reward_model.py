@@ -82,7 +82,7 @@ class RewardEnsemble:
     def segment_step_rewards(self, segments: np.ndarray) -> np.ndarray:
         """Per-member per-step rewards [E, N, H] of segments [N, H, D]."""
         x = torch.as_tensor(segments, dtype=torch.float32, device=self.device)
-        return self.member_rewards(x).cpu().numpy()
+        return self.member_rewards(x).float().cpu().numpy()
 
     @torch.no_grad()
     def preference_probabilities(self, first: np.ndarray, second: np.ndarray) -> np.ndarray:

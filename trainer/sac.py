@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -120,6 +121,16 @@ class SAC:
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         action, _, mean_action = self.actor.sample(obs_t)
         return (mean_action if deterministic else action)[0].cpu().numpy()
+
+    @torch.no_grad()
+    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536) -> np.ndarray:
+        """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau)."""
+        out = np.empty(len(obs), dtype=np.float64)
+        for start in range(0, len(obs), chunk):
+            o = torch.as_tensor(obs[start : start + chunk], dtype=torch.float32, device=self.device)
+            a = torch.as_tensor(actions[start : start + chunk], dtype=torch.float32, device=self.device)
+            out[start : start + chunk] = self.actor.log_prob(o, a).double().cpu().numpy()
+        return out
 
     def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.critic(torch.cat([obs, actions], dim=-1))  # [2, B, 1]

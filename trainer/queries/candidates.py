@@ -40,3 +40,18 @@ def uniform_pairs(
     episodes = rng.choice(len(episode_starts), size=2 * num_pairs, replace=True, p=p)
     starts = segment_starts(episode_starts, episode_lengths, episodes, segment_length, rng)
     return Pairs(starts[:num_pairs], starts[num_pairs:], episodes[:num_pairs], episodes[num_pairs:])
+
+
+# DUO's xi_O (paper section 4.1): trajectories more likely under the current policy first.
+
+
+def onpolicy_priorities(log_likelihoods: np.ndarray) -> np.ndarray | None:
+    """O'(tau) = max(0, z-score of O(tau)) over the buffer's trajectories (eq. 5).
+
+    None when no trajectory has a positive priority (one trajectory, or all equally likely):
+    the caller then falls back to uniform sampling."""
+    o = np.asarray(log_likelihoods, dtype=np.float64)
+    if len(o) < 2 or o.std() <= 0:
+        return None
+    priorities = np.maximum(0.0, (o - o.mean()) / o.std())
+    return priorities if priorities.sum() > 0 else None

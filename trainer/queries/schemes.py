@@ -3,12 +3,33 @@
 uniform       pairs drawn uniformly from the last `recent_episodes` episodes
 disagreement  a pool of `pool_multiplier` x batch uniform pairs, the top by ensemble std
 entropy       the same pool, the top by the members' mean binary entropy (PEBBLE's default)
+duo           xi_D(xi_U(xi_O(B))), the DUO paper's eq. 3:
+              xi_O  a pool of `pool_multiplier` x batch pairs from every stored trajectory,
+                    trajectories drawn with probability proportional to O'(tau) (eq. 4-5),
+                    random segment starts, random pairing;
+              xi_U  drop the consensual pairs, keep the `uncertain_multiplier` x batch with the
+                    longest member interval max_i P_i - min_i P_i;
+              xi_D  k-means on the per-step reward differences, K by the elbow, one query
+                    per cluster (so at most `batch` queries, often fewer).
+duo-no-o      DUO with uniform generation over the same trajectories (ablation)
+duo-no-u      DUO without the uncertainty filter: xi_D on the whole pool (ablation)
+duo-no-d      DUO without the diversity filter: the `batch` longest intervals (ablation)
+
+Choices the paper leaves open (its appendix is not public), fixed here:
+- O(tau) is the sum of log pi(a_t|s_t) over the trajectory; trajectories are compared by its
+  per-step mean O(tau)/T, so that episodes cut short are not favoured for being short. On tasks
+  of fixed episode length (all of dm_control's and Meta-World's) this is the paper's z-score.
+- The pool is 10 x batch (as BPref's), xi_U keeps 2 x batch, k-means scans K = 1..batch.
+- Fallbacks, each named in the selection record: no trajectory with a positive priority
+  (a single trajectory, or all equally likely) -> uniform generation; every pair consensual
+  -> the longest intervals among all pairs; fewer candidates than wanted -> all of them.
 
 Every chosen pair carries a selection record (plain JSON-able values) saying why it was asked.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -16,11 +37,12 @@ import numpy as np
 
 from ..buffer import ReplayBuffer
 from ..reward_model import RewardEnsemble
-from . import uncertainty
-from .candidates import Pairs, uniform_pairs
+from . import diversity, uncertainty
+from .candidates import Pairs, onpolicy_priorities, uniform_pairs
 
-Scheme = Literal["uniform", "disagreement", "entropy"]
-SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy")
+Scheme = Literal["uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d"]
+SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d")
+LogProb = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs [N, d], actions [N, a]) -> log pi(a|s) [N]
 
 
 @dataclass(frozen=True)
@@ -40,7 +62,15 @@ def select(
     *,
     recent_episodes: int = 100,
     pool_multiplier: int = 10,
+    uncertain_multiplier: int = 2,
+    log_prob: LogProb | None = None,
 ) -> Selection:
+    if scheme.startswith("duo"):
+        return select_duo(
+            buffer, ensemble, num_queries, segment_length, rng,
+            onpolicy=scheme != "duo-no-o", uncertain=scheme != "duo-no-u", diverse=scheme != "duo-no-d",
+            pool_multiplier=pool_multiplier, uncertain_multiplier=uncertain_multiplier, log_prob=log_prob,
+        )
     starts, lengths = buffer.stored_episodes(last=recent_episodes)
     if scheme == "uniform":
         pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng)
@@ -62,3 +92,84 @@ def member_probabilities(buffer: ReplayBuffer, ensemble: RewardEnsemble, pairs: 
     return ensemble.preference_probabilities(
         buffer.segment_inputs(pairs.first, segment_length), buffer.segment_inputs(pairs.second, segment_length)
     )
+
+
+def trajectory_log_likelihoods(buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb) -> np.ndarray:
+    """O(tau) = sum_t log pi(a_t | s_t) of each stored trajectory under the current policy (eq. 4)."""
+    rows = np.concatenate([buffer.rows(np.arange(s, s + n)) for s, n in zip(starts, lengths)])
+    per_step = log_prob(buffer.obs[rows], buffer.actions[rows])
+    return np.add.reduceat(per_step, np.concatenate([[0], np.cumsum(lengths)[:-1]]))
+
+
+def select_duo(
+    buffer: ReplayBuffer,
+    ensemble: RewardEnsemble,
+    num_queries: int,
+    segment_length: int,
+    rng: np.random.Generator,
+    *,
+    onpolicy: bool = True,
+    uncertain: bool = True,
+    diverse: bool = True,
+    pool_multiplier: int = 10,
+    uncertain_multiplier: int = 2,
+    log_prob: LogProb | None = None,
+) -> Selection:
+    """DUO's selection, each step switchable for the ablations (see the module docstring)."""
+    starts, lengths = buffer.stored_episodes()
+    notes: list[str] = []
+    # xi_O: on-policy generation
+    priorities = None
+    if onpolicy:
+        if log_prob is None:
+            raise ValueError("DUO's on-policy step needs the policy's log-density")
+        o = trajectory_log_likelihoods(buffer, starts, lengths, log_prob)
+        priorities = onpolicy_priorities(o / lengths)
+        if priorities is None:
+            notes.append("no trajectory with positive on-policy priority: uniform generation")
+    pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities)
+    first_inputs = buffer.segment_inputs(pool.first, segment_length)
+    second_inputs = buffer.segment_inputs(pool.second, segment_length)
+    step_first = ensemble.segment_step_rewards(first_inputs)  # [E, N, H]
+    step_second = ensemble.segment_step_rewards(second_inputs)
+    probabilities = 1.0 / (1.0 + np.exp(-(step_second.sum(-1) - step_first.sum(-1))))
+    intervals = uncertainty.interval_length(probabilities)
+    # xi_U: drop consensual pairs, keep the longest intervals
+    candidates = np.arange(len(pool.first))
+    if uncertain:
+        wanted = num_queries * uncertain_multiplier if diverse else num_queries
+        candidates = uncertainty.most_uncertain(probabilities, wanted)
+        if len(candidates) == 0:
+            notes.append("every candidate was consensual: longest intervals among all")
+            candidates = uncertainty.top_k(intervals, wanted)
+        elif len(candidates) < wanted:
+            notes.append(f"only {len(candidates)} non-consensual candidates of {wanted} wanted")
+    # xi_D: one representative per cluster of reward-difference sequences
+    if diverse:
+        differences = (step_second - step_first).mean(axis=0)[candidates]  # [n, H], ensemble mean
+        clusters = diversity.representatives(differences, num_queries, seed=int(rng.integers(2**31)))
+        chosen = candidates[clusters.chosen]
+        cluster_of = {int(c): (i, int(clusters.sizes[i])) for i, c in enumerate(chosen)}
+        k = clusters.k
+    else:
+        chosen = candidates[:num_queries]
+        cluster_of, k = {}, None
+    o_prime = priorities if priorities is not None else np.zeros(len(starts))
+    records = []
+    for index in chosen:
+        cluster, size = cluster_of.get(int(index), (None, None))
+        records.append({
+            "scheme": "duo" if (onpolicy and uncertain and diverse) else
+                      "duo-no-o" if not onpolicy else "duo-no-u" if not uncertain else "duo-no-d",
+            "onpolicy_first": float(o_prime[pool.first_episode[index]]),
+            "onpolicy_second": float(o_prime[pool.second_episode[index]]),
+            "member_probabilities": probabilities[:, index].round(4).tolist(),
+            "interval_length": float(intervals[index]),
+            "cluster": cluster,
+            "cluster_size": size,
+            "k": k,
+            "pool_size": int(len(pool.first)),
+            "kept_by_uncertainty": int(len(candidates)),
+            "notes": notes,
+        })
+    return Selection(pool.first[chosen], pool.second[chosen], records)

@@ -1,0 +1,144 @@
+"""DUO's three steps on hand-built inputs whose answers are known."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from trainer.buffer import ReplayBuffer
+from trainer.config import preset
+from trainer.loop import Trainer
+from trainer.queries import diversity, uncertainty
+from trainer.queries.candidates import onpolicy_priorities, uniform_pairs
+from trainer.queries.schemes import select, trajectory_log_likelihoods
+from trainer.reward_model import RewardConfig, RewardEnsemble
+from trainer.sac import SAC, SACConfig
+
+
+def test_priorities_are_rectified_z_scores():
+    o = np.array([1.0, 2.0, 3.0, 4.0])
+    std = math.sqrt(1.25)  # population std of 1..4 around 2.5
+    expected = [0.0, 0.0, 0.5 / std, 1.5 / std]
+    assert np.allclose(onpolicy_priorities(o), expected)
+
+
+def test_no_positive_priority_falls_back():
+    assert onpolicy_priorities(np.array([-3.0])) is None  # a single trajectory
+    assert onpolicy_priorities(np.array([2.0, 2.0, 2.0])) is None  # all equally likely
+
+
+def test_trajectories_are_sampled_in_proportion_to_priority():
+    priorities = onpolicy_priorities(np.array([1.0, 2.0, 3.0, 4.0]))
+    starts, lengths = np.array([0, 100, 200, 300]), np.array([100, 100, 100, 100])
+    pairs = uniform_pairs(starts, lengths, 20_000, 10, np.random.default_rng(0), episode_weights=priorities)
+    counts = np.bincount(np.concatenate([pairs.first_episode, pairs.second_episode]), minlength=4) / 40_000
+    assert counts[0] == 0 and counts[1] == 0
+    assert abs(counts[2] - 0.25) < 0.01 and abs(counts[3] - 0.75) < 0.01  # 0.447 : 1.342
+
+
+def test_consensus_filter_keeps_exactly_the_mixed_pairs():
+    p = np.array([
+        [0.9, 0.2, 0.6, 0.4, 0.55],
+        [0.8, 0.1, 0.4, 0.45, 0.6],
+        [0.7, 0.3, 0.5, 0.3, 0.9],
+    ])  # pair 0: all > 1/2, pair 1: all < 1/2; pair 2 has a member at exactly 1/2
+    assert uncertainty.consensual(p).tolist() == [True, True, False, True, True]
+    assert np.allclose(uncertainty.interval_length(p), [0.2, 0.2, 0.2, 0.15, 0.35])
+    assert uncertainty.most_uncertain(p, 5).tolist() == [2]
+
+
+def test_most_uncertain_orders_by_interval():
+    p = np.array([[0.1, 0.4, 0.45, 0.9], [0.9, 0.6, 0.55, 0.8]])
+    assert uncertainty.most_uncertain(p, 2).tolist() == [0, 1]  # intervals 0.8, 0.2, 0.1; pair 3 consensual
+
+
+def three_blobs(rng: np.random.Generator, per_blob: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    centres = np.array([[0.0] * 8, [10.0] * 8, [-10.0, 10.0] * 4])
+    points = np.concatenate([c + rng.normal(scale=0.3, size=(per_blob, 8)) for c in centres])
+    return points, centres
+
+
+def test_elbow_finds_three_clusters():
+    points, _ = three_blobs(np.random.default_rng(0))
+    clusters = diversity.representatives(points, max_k=10, seed=0)
+    assert clusters.k == 3 and sorted(clusters.sizes.tolist()) == [30, 30, 30]
+    assert len(clusters.inertias) == 10 and np.all(np.diff(clusters.inertias) <= 1e-6)
+
+
+def test_chosen_query_is_the_one_nearest_each_centre():
+    rng = np.random.default_rng(1)
+    points, centres = three_blobs(rng)
+    planted = np.array([5, 37, 71])  # make these exactly the blob centres' nearest points
+    points[planted] = centres + 1e-3
+    clusters = diversity.representatives(points, max_k=6, seed=0)
+    assert sorted(clusters.chosen.tolist()) == planted.tolist()
+
+
+def test_elbow_rule_edge_cases():
+    assert diversity.elbow(np.array([5.0])) == 1
+    assert diversity.elbow(np.array([0.0, 0.0, 0.0])) == 1  # identical queries
+    assert diversity.elbow(np.array([4.0, 1.0])) == 2 and diversity.elbow(np.array([4.0, 4.0])) == 1
+    assert diversity.elbow(np.array([100.0, 10.0, 8.0, 7.0, 6.5])) == 2
+
+
+def test_fewer_candidates_than_the_batch():
+    points = np.random.default_rng(2).normal(size=(2, 5))
+    clusters = diversity.representatives(points, max_k=10, seed=0)
+    assert clusters.k <= 2 and len(clusters.chosen) == clusters.k
+
+
+@pytest.fixture
+def world():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer(1000, 4, 2, 1)
+    for t in range(1000):
+        buffer.add(rng.normal(size=4), np.tanh(rng.normal(size=2)), 0.0, 0.0, rng.normal(size=4), False, np.zeros(1))
+        if (t + 1) % 100 == 0:
+            buffer.end_episode()
+    agent = SAC(4, 2, SACConfig(hidden_dim=32), torch.device("cpu"))
+    ensemble = RewardEnsemble(6, RewardConfig(hidden_dim=32, segment_length=20), torch.device("cpu"))
+    return buffer, agent, ensemble
+
+
+def test_trajectory_log_likelihood_is_the_sum_of_step_log_densities(world):
+    buffer, agent, _ = world
+    starts, lengths = buffer.stored_episodes()
+    o = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob)
+    by_hand = agent.policy_log_prob(buffer.obs[100:200], buffer.actions[100:200]).sum()
+    assert len(o) == 10 and o[1] == pytest.approx(by_hand, rel=1e-9)
+
+
+@pytest.mark.parametrize("scheme", ["duo", "duo-no-o", "duo-no-u", "duo-no-d"])
+def test_duo_asks_at_most_the_batch_with_a_full_record(world, scheme):
+    buffer, agent, ensemble = world
+    chosen = select(scheme, buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    assert 1 <= len(chosen.first) <= 8 and len(chosen.records) == len(chosen.first)
+    record = chosen.records[0]
+    assert record["scheme"] == scheme and len(record["member_probabilities"]) == 3
+    assert {"onpolicy_first", "onpolicy_second", "interval_length", "cluster", "cluster_size", "k"} <= set(record)
+    if scheme == "duo-no-d":
+        assert len(chosen.first) == 8 and record["k"] is None
+    else:
+        assert record["k"] == len(chosen.first) and sum(r["cluster_size"] for r in chosen.records) == record["kept_by_uncertainty"]
+    if scheme == "duo-no-o":
+        assert all(r["onpolicy_first"] == 0.0 for r in chosen.records)
+
+
+def test_duo_falls_back_when_every_pair_is_consensual(world, monkeypatch):
+    buffer, agent, ensemble = world
+    monkeypatch.setattr(uncertainty, "consensual", lambda p: np.ones(p.shape[1], dtype=bool))
+    chosen = select("duo", buffer, ensemble, 4, 20, np.random.default_rng(4), log_prob=agent.policy_log_prob)
+    assert len(chosen.first) >= 1
+    assert "every candidate was consensual" in chosen.records[0]["notes"][0]
+
+
+def test_loop_runs_duo(tmp_path):
+    config = replace(preset("tiny", "walker_walk"), scheme="duo")
+    trainer = Trainer(config, tmp_path)
+    counters = trainer.run(progress=False)
+    assert counters.sessions >= 2 and 0 < counters.queries <= 30 and counters.labels == counters.queries

@@ -1,0 +1,63 @@
+"""DUO's xi_D (paper section 4.3): one representative query per cluster of reward differences.
+
+Each query is represented by its per-step ensemble-mean reward difference
+dr = r(second) - r(first), a vector of length H. k-means (scikit-learn) runs for K = 1..K_max;
+K is chosen by the elbow of the inertia curve, and from each cluster the query nearest its
+centre (mean squared error) is asked.
+
+The elbow rule (the paper leaves it open): scale K and inertia to [0, 1] over the scanned
+range and take the K farthest from the straight line between the first and the last point
+(the "knee" of a convex decreasing curve). With fewer than three points there is no interior
+point: K_max = 1 gives 1, K_max = 2 gives 2 unless both points have the same inertia.
+If every inertia is 0 (identical queries) K = 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.cluster import KMeans
+
+
+def elbow(inertias: np.ndarray) -> int:
+    """The chosen K (1-based) for inertias of K = 1..len(inertias)."""
+    inertias = np.asarray(inertias, dtype=np.float64)
+    n = len(inertias)
+    if n == 0:
+        raise ValueError("no inertia to choose from")
+    if n == 1 or inertias[0] <= 0:
+        return 1
+    if n == 2:
+        return 1 if np.isclose(inertias[1], inertias[0]) else 2
+    x = np.linspace(0.0, 1.0, n)
+    y = (inertias - inertias.min()) / max(inertias.max() - inertias.min(), 1e-12)
+    # distance from (x, y) to the chord from (0, y0) to (1, y_last), up to a constant factor
+    distance = np.abs((y[-1] - y[0]) * x - (y - y[0]))
+    return int(np.argmax(distance)) + 1
+
+
+@dataclass(frozen=True)
+class Clusters:
+    chosen: np.ndarray  # indices into the features, one per cluster, in cluster order
+    labels: np.ndarray  # cluster of every feature row
+    sizes: np.ndarray  # size of each cluster
+    k: int
+    inertias: np.ndarray  # for K = 1..K_max
+
+
+def representatives(features: np.ndarray, max_k: int, seed: int) -> Clusters:
+    """Cluster rows of `features` [N, H] with the elbow-chosen K; the row nearest each centre."""
+    features = np.asarray(features, dtype=np.float64)
+    max_k = max(1, min(max_k, len(features)))
+    models = [KMeans(n_clusters=k, n_init="auto", random_state=seed).fit(features) for k in range(1, max_k + 1)]
+    inertias = np.array([m.inertia_ for m in models])
+    k = elbow(inertias)
+    model = models[k - 1]
+    labels = model.labels_
+    chosen = np.empty(k, dtype=np.int64)
+    for cluster in range(k):
+        members = np.flatnonzero(labels == cluster)
+        mse = ((features[members] - model.cluster_centers_[cluster]) ** 2).mean(axis=1)
+        chosen[cluster] = members[np.argmin(mse)]
+    return Clusters(chosen, labels, np.bincount(labels, minlength=k), k, inertias)
