@@ -66,7 +66,6 @@ class Trainer:
         self.device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
-        torch.set_flush_denormal(True)  # denormals slow CPU matmuls several-fold as weights shrink
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.env: Env = make_env(config.env, config.seed)
@@ -85,6 +84,15 @@ class Trainer:
     # the loop
 
     def run(self, progress: bool = True) -> Counters:
+        # Denormals slow CPU matmuls several-fold as weights shrink; flushing them is process-wide
+        # state, so it is switched on for the run only.
+        torch.set_flush_denormal(True)
+        try:
+            return self._run(progress)
+        finally:
+            torch.set_flush_denormal(False)
+
+    def _run(self, progress: bool) -> Counters:
         config, c = self.config, self.counters
         bar = _progress(config.steps, c.step, progress)
         obs, episode_return, episode_success, started = None, 0.0, 0.0, time.monotonic()
