@@ -155,12 +155,13 @@ def select_duo(
         chosen = candidates[:num_queries]
         cluster_of, k = {}, None
     o_prime = priorities if priorities is not None else np.zeros(len(starts))
+    name = {(False, True, True): "duo-no-o", (True, False, True): "duo-no-u", (True, True, False): "duo-no-d"}.get(
+        (onpolicy, uncertain, diverse), "duo")
     records = []
     for index in chosen:
         cluster, size = cluster_of.get(int(index), (None, None))
         records.append({
-            "scheme": "duo" if (onpolicy and uncertain and diverse) else
-                      "duo-no-o" if not onpolicy else "duo-no-u" if not uncertain else "duo-no-d",
+            "scheme": name,
             "onpolicy_first": float(o_prime[pool.first_episode[index]]),
             "onpolicy_second": float(o_prime[pool.second_episode[index]]),
             "member_probabilities": probabilities[:, index].round(4).tolist(),
