@@ -15,7 +15,6 @@ from ..models import utcnow
 
 router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
 
-RunId = Annotated[int, "run id"]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunPublic)
