@@ -3,6 +3,11 @@
 Positions are absolute step counts (`t = 0, 1, ...`); the stored row of t is `t % capacity`,
 and t is still held while `t >= total - capacity`. Episodes are recorded by their first t and
 length, so segments for queries are cut from whole stored episodes only.
+
+With `reward_members = E > 0` the buffer also keeps every ensemble member's reward of every
+row, as the last relabel (and the steps added since, with the same model) computed them.
+Query selection reads them from here instead of running the ensemble again over the pool:
+they are current from a relabel until a step is added without them.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from .sac import Batch
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, sim_state_dim: int) -> None:
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, sim_state_dim: int, reward_members: int = 0) -> None:
         self.capacity = capacity
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.actions = np.zeros((capacity, action_dim), np.float32)
@@ -26,6 +31,8 @@ class ReplayBuffer:
         self.true_rewards = np.zeros(capacity, np.float32)
         self.not_done = np.zeros(capacity, np.float32)
         self.sim_states = np.zeros((capacity, sim_state_dim), np.float64)
+        self.member_rewards = np.zeros((capacity, reward_members), np.float32)
+        self.members_current = False  # member_rewards hold the current model's rewards of every row
         self.total = 0
         self.episode_starts: list[int] = []  # absolute t of each finished episode's first step
         self.episode_lengths: list[int] = []
@@ -35,8 +42,13 @@ class ReplayBuffer:
     def size(self) -> int:
         return min(self.total, self.capacity)
 
-    def add(self, obs, action, reward: float, true_reward: float, next_obs, terminated: bool, sim_state) -> None:
+    def add(self, obs, action, reward: float, true_reward: float, next_obs, terminated: bool, sim_state,
+            member_rewards=None) -> None:
         row = self.total % self.capacity
+        if member_rewards is None:
+            self.members_current = False
+        else:
+            self.member_rewards[row] = member_rewards
         self.obs[row] = obs
         self.actions[row] = action
         self.rewards[row] = reward
@@ -79,11 +91,21 @@ class ReplayBuffer:
         )
 
     def relabel(self, reward_fn: Callable[[np.ndarray], np.ndarray], chunk: int = 100_000) -> int:
-        """Rewrite the reward of every stored transition, wrapped-around rows included."""
+        """Rewrite the reward of every stored transition, wrapped-around rows included.
+
+        `reward_fn` maps [n, obs+act] inputs to rewards [n], or to every member's rewards
+        [n, E]: then SAC's reward is their mean and the members are kept for query selection."""
+        with_members = False
         for start in range(0, self.size, chunk):
             stop = min(start + chunk, self.size)
             inputs = np.concatenate([self.obs[start:stop], self.actions[start:stop]], axis=1)
-            self.rewards[start:stop] = reward_fn(inputs)
+            rewards = reward_fn(inputs)
+            with_members = rewards.ndim == 2
+            if with_members:
+                self.member_rewards[start:stop] = rewards
+                rewards = rewards.mean(axis=1)
+            self.rewards[start:stop] = rewards
+        self.members_current = with_members
         return self.size
 
     def segment_rows(self, starts: np.ndarray, length: int) -> np.ndarray:
@@ -98,6 +120,12 @@ class ReplayBuffer:
     def segment_true_rewards(self, starts: np.ndarray, length: int) -> np.ndarray:
         return self.true_rewards[self.segment_rows(starts, length)]
 
+    def segment_member_rewards(self, starts: np.ndarray, length: int) -> np.ndarray | None:
+        """Every member's per-step rewards [E, N, H] of segments, or None while not current."""
+        if not self.members_current:
+            return None
+        return np.moveaxis(self.member_rewards[self.segment_rows(starts, length)], -1, 0)
+
     def segment_sim_states(self, start: int, length: int) -> np.ndarray:
         return self.sim_states[self.segment_rows(np.array([start]), length)[0]]
 
@@ -108,7 +136,8 @@ class ReplayBuffer:
             path,
             obs=self.obs, actions=self.actions, next_obs=self.next_obs, rewards=self.rewards,
             true_rewards=self.true_rewards, not_done=self.not_done, sim_states=self.sim_states,
-            counters=np.array([self.total, self._open_episode_start, self.capacity]),
+            member_rewards=self.member_rewards,
+            counters=np.array([self.total, self._open_episode_start, self.capacity, int(self.members_current)]),
             episode_starts=np.asarray(self.episode_starts, np.int64),
             episode_lengths=np.asarray(self.episode_lengths, np.int64),
         )
@@ -116,11 +145,13 @@ class ReplayBuffer:
     @classmethod
     def load(cls, path: Path) -> ReplayBuffer:
         data = np.load(path)
-        total, open_start, capacity = (int(x) for x in data["counters"])
-        buffer = cls(capacity, data["obs"].shape[1], data["actions"].shape[1], data["sim_states"].shape[1])
-        for name in ("obs", "actions", "next_obs", "rewards", "true_rewards", "not_done", "sim_states"):
+        total, open_start, capacity, members_current = (int(x) for x in data["counters"])
+        buffer = cls(capacity, data["obs"].shape[1], data["actions"].shape[1], data["sim_states"].shape[1],
+                     data["member_rewards"].shape[1])
+        for name in ("obs", "actions", "next_obs", "rewards", "true_rewards", "not_done", "sim_states", "member_rewards"):
             getattr(buffer, name)[:] = data[name]
         buffer.total, buffer._open_episode_start = total, open_start
+        buffer.members_current = bool(members_current)
         buffer.episode_starts = data["episode_starts"].tolist()
         buffer.episode_lengths = data["episode_lengths"].tolist()
         return buffer

@@ -40,6 +40,7 @@ class TrainConfig:
     knn_k: int = 5
     recent_episodes: int = 100
     pool_multiplier: int = 10
+    onpolicy_bf16: bool | None = None  # DUO's log pi under bf16 autocast; None: where the hardware has fast bf16
     eval_every_steps: int = 10_000
     eval_episodes: int = 10
     checkpoint_every_steps: int = 10_000

@@ -15,6 +15,7 @@ Checkpoints are written between episodes; `resume=True` continues from the last 
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -59,6 +60,13 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def fast_bf16(device: torch.device) -> bool:
+    """Whether bf16 matmuls are native on `device` (AVX-512 BF16 / AMX on a CPU)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 class Trainer:
     def __init__(self, config: TrainConfig, out_dir: Path, label_source: LabelSource | None = None) -> None:
         self.config = config.validate()
@@ -72,9 +80,12 @@ class Trainer:
         input_dim = self.env.obs_dim + self.env.action_dim
         self.agent = SAC(self.env.obs_dim, self.env.action_dim, config.sac, self.device)
         self.ensemble = RewardEnsemble(input_dim, config.reward, self.device)
-        self.buffer = ReplayBuffer(config.steps, self.env.obs_dim, self.env.action_dim, self.env.sim_state_dim)
+        self.buffer = ReplayBuffer(config.steps, self.env.obs_dim, self.env.action_dim, self.env.sim_state_dim,
+                                   reward_members=config.reward.ensemble_size)
         self.labels = LabelDataset(config.reward.segment_length, input_dim)
         self.label_source = label_source or ScriptedTeacher(config.teacher, np.random.default_rng([config.seed, 1]))
+        bf16 = fast_bf16(self.device) if config.onpolicy_bf16 is None else config.onpolicy_bf16
+        self.log_prob = functools.partial(self.agent.policy_log_prob, bf16=bf16)
         self.entropy_stats = RunningStd()
         self.counters = Counters(next_eval_step=0, next_checkpoint_step=config.checkpoint_every_steps)
         self.pending: dict[int, PendingQuery] = {}
@@ -139,10 +150,11 @@ class Trainer:
 
             sim_state = self.env.sim_state()
             result = self.env.step(action)
-            reward = result.reward
+            reward, members = result.reward, None
             if config.uses_feedback and c.sessions > 0:
-                reward = float(self.ensemble.predict(np.concatenate([obs, action])[None])[0])
-            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state)
+                members = self.ensemble.predict_members(np.concatenate([obs, action])[None])[0]
+                reward = float(members.mean())
+            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state, members)
             episode_return += result.reward
             episode_success = max(episode_success, result.success) if self.env.has_success else math.nan
             obs = result.obs
@@ -177,7 +189,7 @@ class Trainer:
         selection = schemes.select(
             scheme, self.buffer, self.ensemble, num, length, self.rng,
             recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
-            log_prob=self.agent.policy_log_prob,
+            log_prob=self.log_prob,
         )
         queries = []
         for first, second, record in zip(selection.first, selection.second, selection.records):
@@ -210,7 +222,7 @@ class Trainer:
         self.counters.labels += len(answered)
         fit = self.ensemble.fit(self.labels.first, self.labels.second, self.labels.answers, self.rng)
         self.counters.reward_accuracy = fit.accuracy
-        self.buffer.relabel(self.ensemble.predict)
+        self.buffer.relabel(self.ensemble.predict_members)
 
     def _recent_step_reward(self, episodes: int = 10) -> float:
         starts, lengths = self.buffer.stored_episodes(last=episodes)

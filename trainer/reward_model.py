@@ -79,6 +79,15 @@ class RewardEnsemble:
         return out
 
     @torch.no_grad()
+    def predict_members(self, inputs: np.ndarray, chunk: int = 65_536) -> np.ndarray:
+        """Every member's reward of each row of `inputs`: [N, D] -> [N, E]."""
+        out = np.empty((len(inputs), self.config.ensemble_size), dtype=np.float32)
+        for start in range(0, len(inputs), chunk):
+            x = torch.as_tensor(inputs[start : start + chunk], dtype=torch.float32, device=self.device)
+            out[start : start + chunk] = self.member_rewards(x).T.cpu().numpy()
+        return out
+
+    @torch.no_grad()
     def segment_step_rewards(self, segments: np.ndarray) -> np.ndarray:
         """Per-member per-step rewards [E, N, H] of segments [N, H, D]."""
         x = torch.as_tensor(segments, dtype=torch.float32, device=self.device)

@@ -68,7 +68,10 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def distribution_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.trunk(obs).chunk(2, dim=-1)
+        return self.params_of(self.trunk(obs))
+
+    def params_of(self, trunk_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = trunk_out.chunk(2, dim=-1)
         low, high = self.log_std_bounds
         log_std = low + 0.5 * (high - low) * (torch.tanh(log_std) + 1)
         return mean, log_std
@@ -123,13 +126,20 @@ class SAC:
         return (mean_action if deterministic else action)[0].cpu().numpy()
 
     @torch.no_grad()
-    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536) -> np.ndarray:
-        """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau)."""
+    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536, bf16: bool = False) -> np.ndarray:
+        """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau).
+
+        `bf16` runs the actor's MLP under bfloat16 autocast (about twice as fast on a CPU with
+        AMX) and the log-density itself in float32; per-trajectory means keep their order
+        (checked in the tests)."""
         out = np.empty(len(obs), dtype=np.float64)
         for start in range(0, len(obs), chunk):
             o = torch.as_tensor(obs[start : start + chunk], dtype=torch.float32, device=self.device)
             a = torch.as_tensor(actions[start : start + chunk], dtype=torch.float32, device=self.device)
-            out[start : start + chunk] = self.actor.log_prob(o, a).double().cpu().numpy()
+            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=bf16):
+                trunk_out = self.actor.trunk(o)
+            mean, log_std = self.actor.params_of(trunk_out.float())
+            out[start : start + chunk] = squashed_gaussian_log_prob(mean, log_std, a).double().cpu().numpy()
         return out
 
     def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

@@ -76,3 +76,22 @@ def test_sample_returns_typed_tensors():
     batch = buffer.sample(16, np.random.default_rng(0), torch.device("cpu"))
     assert batch.obs.shape == (16, 3) and batch.rewards.shape == (16, 1) and batch.not_done.shape == (16, 1)
     assert torch.equal(batch.next_obs, batch.obs + 1)
+
+
+def test_member_rewards_are_current_from_a_relabel_until_a_step_comes_without_them(tmp_path):
+    buffer = ReplayBuffer(40, 2, 1, 1, reward_members=3)
+    fill(buffer, 30, episode_length=10)
+    assert buffer.segment_member_rewards(np.array([0]), 5) is None  # pre-training rewards only
+    members = lambda x: np.stack([x[:, 0], 2 * x[:, 0], 3 * x[:, 0]], axis=1)  # noqa: E731
+    assert buffer.relabel(members) == 30
+    assert np.allclose(buffer.rewards[:30], 2 * buffer.obs[:30, 0])  # SAC's reward: the members' mean
+    cached = buffer.segment_member_rewards(np.array([10, 20]), 5)
+    assert cached.shape == (3, 2, 5) and cached[2, 1].tolist() == (3 * buffer.obs[20:25, 0]).tolist()
+    buffer.add(np.ones(2), np.zeros(1), 1.0, 0.0, np.ones(2), False, np.zeros(1), member_rewards=np.array([1, 2, 3]))
+    buffer.save(tmp_path / "b.npz")
+    loaded = ReplayBuffer.load(tmp_path / "b.npz")
+    assert loaded.members_current and np.array_equal(loaded.member_rewards, buffer.member_rewards)
+    buffer.add(np.ones(2), np.zeros(1), 1.0, 0.0, np.ones(2), False, np.zeros(1))  # no member rewards: stale
+    assert buffer.segment_member_rewards(np.array([10]), 5) is None
+    buffer.relabel(lambda x: x[:, 0])  # a mean-only relabel does not make them current either
+    assert not buffer.members_current

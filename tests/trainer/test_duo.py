@@ -14,7 +14,7 @@ from trainer.config import preset
 from trainer.loop import Trainer
 from trainer.queries import diversity, uncertainty
 from trainer.queries.candidates import onpolicy_priorities, uniform_pairs
-from trainer.queries.schemes import select, trajectory_log_likelihoods
+from trainer.queries.schemes import select, step_rewards, trajectory_log_likelihoods
 from trainer.reward_model import RewardConfig, RewardEnsemble
 from trainer.sac import SAC, SACConfig
 
@@ -142,3 +142,36 @@ def test_loop_runs_duo(tmp_path):
     trainer = Trainer(config, tmp_path)
     counters = trainer.run(progress=False)
     assert counters.sessions >= 2 and 0 < counters.queries <= 30 and counters.labels == counters.queries
+
+
+def test_bf16_log_density_keeps_the_order_of_trajectories():
+    torch.manual_seed(1)
+    rng = np.random.default_rng(1)
+    agent = SAC(24, 6, SACConfig(hidden_dim=256), torch.device("cpu"))
+    obs = rng.normal(size=(40 * 200, 24)).astype(np.float32)
+    # trajectories whose actions are more or less likely under the policy
+    mean_actions = agent.act(obs[0], deterministic=True)
+    actions = np.tanh(np.arctanh(np.clip(mean_actions, -0.99, 0.99)) +
+                      np.repeat(np.linspace(0.1, 2.0, 40), 200)[:, None] * rng.normal(size=(40 * 200, 6)))
+    actions = actions.astype(np.float32)
+    exact = agent.policy_log_prob(obs, actions).reshape(40, 200).mean(1)
+    fast = agent.policy_log_prob(obs, actions, bf16=True).reshape(40, 200).mean(1)
+    assert np.corrcoef(exact, fast)[0, 1] > 0.999
+    assert np.abs(onpolicy_priorities(exact) - onpolicy_priorities(fast)).max() < 0.1
+
+
+def test_selection_reads_the_buffers_member_rewards_when_current(world):
+    buffer, _, ensemble = world
+    starts = np.array([0, 130, 480])
+    fresh = ensemble.segment_step_rewards(buffer.segment_inputs(starts, 20))
+    stale = ReplayBuffer(1000, 4, 2, 1, reward_members=3)
+    assert np.allclose(step_rewards(buffer, ensemble, starts, 20), fresh)  # no cache: the ensemble runs
+    cached = ReplayBuffer(1000, 4, 2, 1, reward_members=3)
+    for name in ("obs", "actions"):
+        getattr(cached, name)[:] = getattr(buffer, name)
+    cached.total = buffer.total
+    cached.relabel(ensemble.predict_members)
+    assert np.allclose(step_rewards(cached, ensemble, starts, 20), fresh, atol=1e-5)
+    cached.member_rewards[:] = 7.0  # proof that it is read, not recomputed
+    assert np.all(step_rewards(cached, ensemble, starts, 20) == 7.0)
+    assert stale.segment_member_rewards(starts, 20) is None

@@ -36,6 +36,8 @@ def test_smoke_past_pretraining_and_two_feedback_sessions(tmp_path):
     # the last relabel and every later step use the final reward model: all rows agree with it
     inputs = np.concatenate([trainer.buffer.obs, trainer.buffer.actions], axis=1)
     assert np.allclose(trainer.buffer.rewards, trainer.ensemble.predict(inputs), atol=1e-5)
+    assert trainer.buffer.members_current  # and so do the member rewards that selection reads
+    assert np.allclose(trainer.buffer.member_rewards, trainer.ensemble.predict_members(inputs), atol=1e-5)
     assert not np.allclose(trainer.buffer.rewards, trainer.buffer.true_rewards)
     evals = read_csv(tmp_path / "eval.csv")
     assert [int(r["step"]) for r in evals] == [0, 1000, 2000]

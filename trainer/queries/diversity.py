@@ -10,6 +10,11 @@ range and take the K farthest from the straight line between the first and the l
 (the "knee" of a convex decreasing curve). With fewer than three points there is no interior
 point: K_max = 1 gives 1, K_max = 2 gives 2 unless both points have the same inertia.
 If every inertia is 0 (identical queries) K = 1.
+
+The scan seeds every K from one k-means++ sequence of K_max centres (scikit-learn's
+`kmeans_plusplus`): k-means++ picks centres one after another, so its first K centres are a
+k-means++ seeding for K. Seeding once instead of once per K makes the scan over K = 1..100
+several times faster; each K then runs scikit-learn's Lloyd iterations from its seeds.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.cluster import KMeans
+from sklearn.cluster import KMeans, kmeans_plusplus
 
 
 def elbow(inertias: np.ndarray) -> int:
@@ -50,7 +55,8 @@ def representatives(features: np.ndarray, max_k: int, seed: int) -> Clusters:
     """Cluster rows of `features` [N, H] with the elbow-chosen K; the row nearest each centre."""
     features = np.asarray(features, dtype=np.float64)
     max_k = max(1, min(max_k, len(features)))
-    models = [KMeans(n_clusters=k, n_init="auto", random_state=seed).fit(features) for k in range(1, max_k + 1)]
+    seeds, _ = kmeans_plusplus(features, max_k, random_state=seed)
+    models = [KMeans(n_clusters=k, init=seeds[:k], n_init=1).fit(features) for k in range(1, max_k + 1)]
     inertias = np.array([m.inertia_ for m in models])
     k = elbow(inertias)
     model = models[k - 1]

@@ -88,10 +88,23 @@ def select(
     return Selection(pool.first[chosen], pool.second[chosen], records)
 
 
+def step_rewards(buffer: ReplayBuffer, ensemble: RewardEnsemble, starts: np.ndarray, segment_length: int) -> np.ndarray:
+    """Every member's per-step rewards [E, N, H] of segments: the buffer's copy from the last
+    relabel while it is current (the same model), else the ensemble run on the segments."""
+    cached = buffer.segment_member_rewards(starts, segment_length)
+    if cached is not None:
+        return cached
+    return ensemble.segment_step_rewards(buffer.segment_inputs(starts, segment_length))
+
+
+def preference_probabilities(step_first: np.ndarray, step_second: np.ndarray) -> np.ndarray:
+    """P_i[second > first] [E, N] from per-step member rewards [E, N, H]."""
+    return 1.0 / (1.0 + np.exp(-(step_second.sum(-1, dtype=np.float64) - step_first.sum(-1, dtype=np.float64))))
+
+
 def member_probabilities(buffer: ReplayBuffer, ensemble: RewardEnsemble, pairs: Pairs, segment_length: int) -> np.ndarray:
-    return ensemble.preference_probabilities(
-        buffer.segment_inputs(pairs.first, segment_length), buffer.segment_inputs(pairs.second, segment_length)
-    )
+    return preference_probabilities(step_rewards(buffer, ensemble, pairs.first, segment_length),
+                                    step_rewards(buffer, ensemble, pairs.second, segment_length))
 
 
 def trajectory_log_likelihoods(buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb) -> np.ndarray:
@@ -128,11 +141,9 @@ def select_duo(
         if priorities is None:
             notes.append("no trajectory with positive on-policy priority: uniform generation")
     pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities)
-    first_inputs = buffer.segment_inputs(pool.first, segment_length)
-    second_inputs = buffer.segment_inputs(pool.second, segment_length)
-    step_first = ensemble.segment_step_rewards(first_inputs)  # [E, N, H]
-    step_second = ensemble.segment_step_rewards(second_inputs)
-    probabilities = 1.0 / (1.0 + np.exp(-(step_second.sum(-1) - step_first.sum(-1))))
+    step_first = step_rewards(buffer, ensemble, pool.first, segment_length)  # [E, N, H]
+    step_second = step_rewards(buffer, ensemble, pool.second, segment_length)
+    probabilities = preference_probabilities(step_first, step_second)
     intervals = uncertainty.interval_length(probabilities)
     # xi_U: drop consensual pairs, keep the longest intervals
     candidates = np.arange(len(pool.first))
