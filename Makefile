@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run bench-service bench-learning bench-trainer bench-selection clean
+.PHONY: setup test run bench-service bench-learning bench-trainer bench-selection bench-queries clean
 
 setup:
 	@scripts/setup.sh
@@ -24,3 +24,6 @@ bench-trainer: setup
 
 bench-selection: setup
 	.venv/bin/python benchmarks/bench_selection.py
+
+bench-queries: setup
+	.venv/bin/python benchmarks/bench_queries.py $(ARGS)

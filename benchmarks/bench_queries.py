@@ -1,0 +1,254 @@
+"""`make bench-queries`: query efficiency of DUO against the other schemes (issue 4).
+
+Parts, run in this order (each a list of `rlhf train --preset cpu` runs, one per seed):
+
+  walker        duo, entropy, disagreement, uniform and sac (true reward) on walker_walk, budget B
+  entropy-2b    entropy with budget 2B (and twice the queries per session) on walker_walk:
+                does DUO with B reach what entropy reaches with 2B?
+  cheetah       the same five on cheetah_run, budget B
+  teachers      duo and entropy with each irrational B-Pref teacher on walker_walk
+  ablations     duo-no-o, duo-no-u, duo-no-d on walker_walk
+
+Hours of CPU: resumable, in parts, across sessions. A finished run's evaluation curve is kept
+in the repository (benchmarks/results/queries/runs/<env>/<run>.csv) and never run again; an
+interrupted run continues from its checkpoint under --runs-dir. `--max-runs` stops after that
+many new runs, so that a session can do a slice. Every call aggregates whatever is finished:
+summary.csv, one PNG per part, and the Markdown table for the README.
+
+Runs go `--jobs` at a time with one torch thread each (seeds at two threads slow each other
+5-7x). The final return is the last evaluation (5 deterministic episodes at 60k steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "queries"
+BUDGET = 400  # the cpu preset's
+QUERIES_PER_SESSION = 20
+MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "sac")
+IRRATIONAL = ("noisy", "mistake", "skip", "myopic", "equal")
+ABLATIONS = ("duo-no-o", "duo-no-u", "duo-no-d")
+PARTS = ("walker", "entropy-2b", "cheetah", "teachers", "ablations")
+
+
+@dataclass(frozen=True)
+class Run:
+    part: str
+    env: str
+    scheme: str
+    teacher: str
+    budget: int
+    seed: int
+
+    @property
+    def name(self) -> str:
+        if self.scheme == "sac":
+            return f"sac-s{self.seed}"
+        return f"{self.scheme}-{self.teacher}-b{self.budget}-s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        if self.scheme == "sac":
+            return "SAC, true reward"
+        teacher = "" if self.teacher == "oracle" else f", {self.teacher}"
+        budget = "" if self.budget == BUDGET else f", budget {self.budget}"
+        return f"{self.scheme}{teacher}{budget}"
+
+    @property
+    def result(self) -> Path:
+        return RESULTS / "runs" / self.env / f"{self.name}.csv"
+
+    def command(self) -> list[str]:
+        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
+               "--threads", "1", "--no-progress"]
+        if self.scheme != "sac":
+            cmd += ["--teacher", self.teacher, "--budget", str(self.budget),
+                    "--queries-per-session", str(QUERIES_PER_SESSION * self.budget // BUDGET)]
+        return cmd
+
+
+def plan(parts: list[str], seeds: list[int]) -> list[Run]:
+    runs: list[Run] = []
+    for part in parts:
+        for seed in seeds:
+            if part in ("walker", "cheetah"):
+                env = "walker_walk" if part == "walker" else "cheetah_run"
+                runs += [Run(part, env, s, "oracle", BUDGET, seed) for s in MAIN_SCHEMES]
+            elif part == "entropy-2b":
+                runs.append(Run(part, "walker_walk", "entropy", "oracle", 2 * BUDGET, seed))
+            elif part == "teachers":
+                runs += [Run(part, "walker_walk", s, t, BUDGET, seed) for t in IRRATIONAL for s in ("duo", "entropy")]
+            elif part == "ablations":
+                runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for s in ABLATIONS]
+            else:
+                raise SystemExit(f"unknown part {part!r}; choose from {', '.join(PARTS)}")
+    return runs
+
+
+def execute(run: Run, runs_dir: Path) -> bool:
+    """Train one run (resuming its checkpoint); on success keep its curve under RESULTS."""
+    out = runs_dir / run.env / run.name
+    cmd = [sys.executable, "-m", "server", "train", *run.command(), "--out", str(out)]
+    resumed = (out / "checkpoint" / "state.pt").exists()
+    if resumed:
+        cmd.append("--resume")
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"[bench-queries] start {run.env} {run.name}{' (resume)' if resumed else ''}", flush=True)
+    started = time.monotonic()
+    with open(out / "log.txt", "a") as log:
+        code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+    minutes = (time.monotonic() - started) / 60
+    if code != 0 or not (out / "summary.json").exists():
+        print(f"[bench-queries] FAILED ({code}) {run.env} {run.name} after {minutes:.1f} min; see {out / 'log.txt'}",
+              flush=True)
+        return False
+    run.result.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out / "eval.csv", run.result)
+    print(f"[bench-queries] done {run.env} {run.name} in {minutes:.1f} min", flush=True)
+    return True
+
+
+def read_curve(path: Path) -> list[dict]:
+    with open(path) as handle:
+        return [{"step": int(r["step"]), "eval_return": float(r["eval_return"]), "queries": int(r["queries"])}
+                for r in csv.DictReader(handle)]
+
+
+def groups(runs: list[Run]) -> dict[tuple[str, str, str], list[Run]]:
+    """Finished runs grouped by (part, env, label), in plan order."""
+    grouped: dict[tuple[str, str, str], list[Run]] = {}
+    for run in runs:
+        if run.result.exists():
+            grouped.setdefault((run.part, run.env, run.label), []).append(run)
+    return grouped
+
+
+def aggregate(runs: list[Run]) -> list[dict]:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    summary = []
+    for (part, env, label), members in groups(runs).items():
+        curves = [read_curve(r.result) for r in members]
+        finals = [c[-1]["eval_return"] for c in curves]
+        summary.append({
+            "part": part, "env": env, "label": label, "scheme": members[0].scheme, "teacher": members[0].teacher,
+            "budget": 0 if members[0].scheme == "sac" else members[0].budget, "seeds": len(members),
+            "final_step": curves[0][-1]["step"], "final_mean": round(float(np.mean(finals)), 1),
+            "final_std": round(float(np.std(finals)), 1),
+            "queries_asked": round(float(np.mean([c[-1]["queries"] for c in curves])), 1),
+        })
+    with open(RESULTS / "summary.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(summary[0]) if summary else ["part"])
+        writer.writeheader()
+        writer.writerows(summary)
+    (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot(runs)
+    return summary
+
+
+def plot(runs: list[Run]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grouped = groups(runs)
+    figures: dict[tuple[str, str], list[tuple[str, list[Run]]]] = {}
+    for (part, env, label), members in grouped.items():
+        figure = "walker" if part == "entropy-2b" else part  # the 2B curve belongs beside the main ones
+        figures.setdefault((figure, env), []).append((label, members))
+    for (figure, env), series in figures.items():
+        if figure == "teachers":
+            plot_teachers(plt, series)
+            continue
+        if figure == "ablations":
+            series += [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
+        fig, ax = plt.subplots(figsize=(7.5, 4.5))
+        for label, members in series:
+            curves = [read_curve(r.result) for r in members]
+            steps = [p["step"] for p in curves[0]]
+            returns = np.array([[p["eval_return"] for p in c][: len(steps)] for c in curves])
+            mean, std = returns.mean(0), returns.std(0)
+            ax.plot(steps, mean, label=f"{label} ({len(members)} seeds)")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("true episode return (deterministic evaluation)")
+        ax.set_title(f"{env}: {figure}, cpu profile, budget {BUDGET}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(RESULTS / f"{figure}-{env}.png", dpi=120)
+        plt.close(fig)
+
+
+def plot_teachers(plt, series: list[tuple[str, list[Run]]]) -> None:
+    finals = {}
+    for _, members in series:
+        values = [read_curve(r.result)[-1]["eval_return"] for r in members]
+        finals[(members[0].teacher, members[0].scheme)] = (np.mean(values), np.std(values), len(values))
+    teachers = [t for t in IRRATIONAL if any((t, s) in finals for s in ("duo", "entropy"))]
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for offset, scheme in ((-0.2, "duo"), (0.2, "entropy")):
+        xs = [i + offset for i, t in enumerate(teachers) if (t, scheme) in finals]
+        values = [finals[(t, scheme)] for t in teachers if (t, scheme) in finals]
+        ax.bar(xs, [v[0] for v in values], 0.4, yerr=[v[1] for v in values], label=scheme, capsize=3)
+    ax.set_xticks(range(len(teachers)), teachers)
+    ax.set_ylabel("final true return (mean ± std over seeds)")
+    ax.set_title(f"walker_walk, irrational teachers, budget {BUDGET}")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(RESULTS / "teachers-walker_walk.png", dpi=120)
+    plt.close(fig)
+
+
+def markdown(summary: list[dict]) -> str:
+    lines = ["| part | env | run | seeds | final return | queries asked |", "| --- | --- | --- | --- | --- | --- |"]
+    for s in summary:
+        lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | "
+                     f"{s['final_mean']:.0f} ± {s['final_std']:.0f} | {s['queries_asked']:.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated, from: " + ", ".join(PARTS))
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
+    parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-queries")
+    parser.add_argument("--aggregate-only", action="store_true")
+    parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
+    args = parser.parse_args()
+    runs = plan(args.parts.split(","), [int(s) for s in args.seeds.split(",")])
+    todo = [r for r in runs if not r.result.exists()]
+    if args.list:
+        for r in runs:
+            print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<11} {r.env:<12} {r.name}")
+        print(f"{len(runs) - len(todo)} of {len(runs)} finished")
+        return
+    if not args.aggregate_only and todo:
+        todo = todo[: args.max_runs] if args.max_runs is not None else todo
+        print(f"[bench-queries] {len(runs) - len(todo)} of {len(runs)} runs finished or skipped; "
+              f"running {len(todo)}, {args.jobs} at a time", flush=True)
+        with ThreadPoolExecutor(args.jobs) as pool:
+            list(pool.map(lambda run: execute(run, args.runs_dir), todo))
+    summary = aggregate(runs)
+    print(markdown(summary))
+    print(f"results: {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
