@@ -155,6 +155,8 @@ class Query(Base):
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
     status: Mapped[str] = mapped_column(String(16), default="pending")
     selection: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    video: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # width, height, fps, frames of both videos
+    reference_step_reward: Mapped[float | None] = mapped_column(Float)  # scripted teachers' threshold scale
     video_first: Mapped[str | None] = mapped_column(ForeignKey("videos.sha256"))
     video_second: Mapped[str | None] = mapped_column(ForeignKey("videos.sha256"))
     labels_wanted: Mapped[int] = mapped_column(Integer, default=1)

@@ -180,6 +180,8 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
             batch_id=batch.id,
             run_id=run.id,
             selection=query_in.selection,
+            video=query_in.video.model_dump() if query_in.video is not None else None,
+            reference_step_reward=query_in.reference_step_reward,
             labels_wanted=run.labels_per_query,
             max_skips=run.max_skips,
             segments=[

@@ -154,9 +154,22 @@ class SegmentPublic(Output):
     true_rewards: list[float] | None = None
 
 
+class VideoMeta(Input):
+    """How both videos of a query were made: one frame per step of its segments."""
+
+    width: int = Field(ge=16, le=4096)
+    height: int = Field(ge=16, le=4096)
+    fps: float = Field(gt=0, le=240)
+    frames: int = Field(ge=1, le=10_000)
+
+
 class QueryIn(Input):
     segments: list[SegmentIn] = Field(min_length=2, max_length=2)
     selection: JsonObject = Field(default_factory=dict)
+    video: VideoMeta | None = None
+    reference_step_reward: FiniteFloat | None = Field(
+        None, description="Mean true reward per step of recent episodes: scripted teachers scale their skip and "
+        "equal thresholds by it. Returned only to teacher and admin callers.")
 
 
 class BatchCreate(Input):
@@ -190,7 +203,9 @@ class QueryPublic(BaseModel):
     status: QueryStatus
     segments: list[SegmentPublic]
     videos: Videos
+    video: VideoMeta | None = None
     selection: dict[str, Any] = Field(default_factory=dict)
+    reference_step_reward: float | None = None
     n_labels: int = 0
     n_skips: int = 0
     labels: list[LabelPublic] = Field(default_factory=list)
@@ -205,6 +220,8 @@ class AssignedQuery(BaseModel):
     status: QueryStatus
     segments: list[SegmentPublic]
     videos: Videos
+    video: VideoMeta | None = None
+    reference_step_reward: float | None = Field(None, description="Only for teacher and admin callers.")
     lease_expires_at: datetime
     assignment_id: int
 

@@ -18,7 +18,7 @@ def segment_public(segment: Segment, caller: Principal) -> schemas.SegmentPublic
         start_step=segment.start_step,
         length=segment.length,
         episode=segment.episode,
-        true_rewards=segment.true_rewards if caller.role in SEES_TRUE_REWARDS else None,
+        true_rewards=_truth(segment.true_rewards, caller),
     )
 
 
@@ -39,6 +39,11 @@ def label_public(label: Label, annotator_name: str | None = None) -> schemas.Lab
     )
 
 
+def _truth(value, caller: Principal):
+    """Ground-truth-derived values are for teacher and admin callers only."""
+    return value if caller.role in SEES_TRUE_REWARDS else None
+
+
 def _url(media: MediaStore, sha256: str | None, ttl_s: int) -> str | None:
     return None if sha256 is None else media.signed_url(sha256, ttl_s)
 
@@ -54,7 +59,9 @@ def query_public(
         status=effective_status(query, now),
         segments=[segment_public(s, caller) for s in query.segments],
         videos=schemas.Videos(left=_url(media, query.video_first, ttl_s), right=_url(media, query.video_second, ttl_s)),
+        video=query.video,
         selection=query.selection,
+        reference_step_reward=_truth(query.reference_step_reward, caller),
         n_labels=query.n_labels,
         n_skips=query.n_skips,
         labels=[label_public(label) for label in labels],
@@ -76,6 +83,8 @@ def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: i
         status=effective_status(query, now),
         segments=segments,
         videos=schemas.Videos(left=_url(media, videos[0], ttl_s), right=_url(media, videos[1], ttl_s)),
+        video=query.video,
+        reference_step_reward=_truth(query.reference_step_reward, caller),
         lease_expires_at=assignment.expires_at,
         assignment_id=assignment.id,
     )

@@ -130,6 +130,8 @@ def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Requ
                         "status": query.status,
                         "segments": [views.segment_public(s, caller).model_dump() for s in query.segments],
                         "videos": {"first": query.video_first, "second": query.video_second},
+                        "video": query.video,
+                        "reference_step_reward": query.reference_step_reward,
                         "selection": query.selection,
                         "labels": [views.label_public(x).model_dump(mode="json") for x in labels[query.id]],
                     }

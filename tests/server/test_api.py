@@ -6,7 +6,7 @@ import json
 import time
 
 from server.repository import canonical_outcome
-from tests.server.conftest import WEBM_HEAD, auth, fake_mp4
+from tests.server.conftest import WEBM_HEAD, auth, fake_mp4, segments
 
 
 def test_healthz(client):
@@ -82,6 +82,23 @@ def test_true_rewards_only_for_teacher_and_admin(api):
     assert all(s["true_rewards"] is None for q in trainer_batch["queries"] for s in q["segments"])
     assert all(s["true_rewards"] is not None for q in admin_batch["queries"] for s in q["segments"])
     assert "selection" not in labeler_view and admin_batch["queries"][0]["selection"] == {"interval": 0.0}
+
+
+def test_video_metadata_for_all_and_reference_reward_for_teachers(api):
+    run = api.create_run()
+    query = {"segments": [segments(0, 5, [1.0] * 5), segments(10, 5, [0.0] * 5)],
+             "video": {"width": 224, "height": 224, "fps": 30, "frames": 5}, "reference_step_reward": 0.42}
+    batch = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [query, query]},
+                            headers=auth(api.trainer)).json()
+    for q in batch["queries"]:
+        for side in ("left", "right"):
+            assert api.upload(q["id"], side, fake_mp4(f"{q['id']}{side}")).status_code == 200
+    teacher_view, labeler_view = api.next(api.teacher).json(), api.next(api.labeler).json()
+    assert teacher_view["video"] == labeler_view["video"] == {"width": 224, "height": 224, "fps": 30.0, "frames": 5}
+    assert teacher_view["reference_step_reward"] == 0.42 and labeler_view["reference_step_reward"] is None
+    bad = {**query, "video": {"width": 224, "height": 224, "fps": 0, "frames": 5}}
+    response = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [bad]}, headers=auth(api.trainer))
+    assert response.status_code == 422 and "fps" in response.text
 
 
 def test_canonical_outcome_table():

@@ -1,0 +1,136 @@
+"""Re-rendering chosen segments off-screen from the simulator states kept in the buffer.
+
+MuJoCo renders through `MUJOCO_GL=egl` (set in trainer/envs.py): Mesa's software EGL on a
+machine without a GPU, NVIDIA's EGL driver on one with. A `SegmentRenderer` owns one
+environment (for its model) and one `mujoco.Renderer`; the first render in a process creates
+the GL context (0.3-0.9 s), so a renderer is made once and kept.
+
+Visuals are set for speed on a software rasteriser: no multi-sampling (`offsamples = 0`), no
+shadows, no reflections; llvmpipe then draws a 224x224 dm_control frame in a few ms.
+
+Cameras. dm_control: the domain's tracking camera (`side` for walker and cheetah, camera 0
+elsewhere). Meta-World: `corner`, which sees the gripper and the object; Meta-World's corner
+cameras come out upside down, so their frames are turned 180 degrees.
+
+Videos are H.264 in MP4, yuv420p, with the moov atom first (`-movflags +faststart`), which a
+plain `<video>` element plays in current browsers; encoded by imageio-ffmpeg. A segment of H
+steps gives exactly H frames, at the task's real-time rate capped at `max_fps`.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from .envs import DMControlEnv, MetaWorldEnv, make_env
+
+TRACKING_CAMERAS = {"walker": "side", "cheetah": "side", "hopper": "cam0", "humanoid": "side", "quadruped": "x"}
+METAWORLD_CAMERA = "corner"
+
+
+@dataclass(frozen=True)
+class VideoSpec:
+    width: int = 224
+    height: int = 224
+    max_fps: int = 30
+
+    def __post_init__(self) -> None:
+        if self.width % 16 or self.height % 16 or not (16 <= self.width <= 1024 and 16 <= self.height <= 1024):
+            raise ValueError(f"video size {self.width}x{self.height}: each side a multiple of 16, from 16 to 1024")
+
+
+class SegmentRenderer:
+    """Frames of a segment from its per-step simulator states, for one task."""
+
+    def __init__(self, env_name: str, spec: VideoSpec = VideoSpec()) -> None:
+        import mujoco
+
+        self.spec = spec
+        self.env = make_env(env_name, seed=0)
+        self._flip = False
+        if isinstance(self.env, DMControlEnv):
+            physics = self.env.physics
+            self._model, self._data = physics.model.ptr, physics.data.ptr
+            domain = env_name.split("_")[0]
+            camera = TRACKING_CAMERAS.get(domain)
+            names = [physics.model.id2name(i, "camera") for i in range(physics.model.ncam)]
+            self.camera = camera if camera in names else (0 if names else -1)
+            timestep = self.env._env.control_timestep()
+        elif isinstance(self.env, MetaWorldEnv):
+            self._model, self._data = self.env.model, self.env.data
+            self.camera, self._flip = METAWORLD_CAMERA, True
+            timestep = self._model.opt.timestep * self.env._env.frame_skip
+        else:  # pragma: no cover - make_env only makes the two
+            raise TypeError(f"no renderer for {type(self.env).__name__}")
+        self.fps = int(min(spec.max_fps, max(1, round(1.0 / timestep))))
+        self._model.vis.quality.offsamples = 0
+        self._model.vis.global_.offwidth = max(self._model.vis.global_.offwidth, spec.width)
+        self._model.vis.global_.offheight = max(self._model.vis.global_.offheight, spec.height)
+        self._renderer = mujoco.Renderer(self._model, spec.height, spec.width)
+        self._scene_flags = {mujoco.mjtRndFlag.mjRND_SHADOW: 0, mujoco.mjtRndFlag.mjRND_REFLECTION: 0}
+
+    def frames(self, sim_states: np.ndarray) -> np.ndarray:
+        """[H, height, width, 3] uint8 frames, one per simulator state."""
+        out = np.empty((len(sim_states), self.spec.height, self.spec.width, 3), np.uint8)
+        for i, state in enumerate(sim_states):
+            self.env.set_sim_state(state)
+            self._renderer.update_scene(self._data, camera=self.camera)
+            for flag, value in self._scene_flags.items():
+                self._renderer.scene.flags[flag] = value
+            frame = self._renderer.render()
+            out[i] = frame[::-1, ::-1] if self._flip else frame
+        return out
+
+    def close(self) -> None:
+        renderer, self._renderer = getattr(self, "_renderer", None), None
+        if renderer is not None:
+            renderer.close()
+
+    def __enter__(self) -> SegmentRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
+    """H.264/MP4 (yuv420p, moov first) of [N, H, W, 3] uint8 frames; one output frame per input."""
+    import imageio_ffmpeg
+
+    height, width = frames.shape[1:3]
+    fd, path = tempfile.mkstemp(suffix=".mp4")
+    os.close(fd)
+    try:
+        writer = imageio_ffmpeg.write_frames(
+            path, (width, height), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
+            quality=None, macro_block_size=16, ffmpeg_log_level="error",
+            output_params=["-movflags", "+faststart", "-preset", "veryfast", "-crf", "23", "-g", str(len(frames))],
+        )
+        writer.send(None)
+        for frame in frames:
+            writer.send(np.ascontiguousarray(frame))
+        writer.close()
+        with open(path, "rb") as handle:
+            return handle.read()
+    finally:
+        os.unlink(path)
+
+
+def decode_frames(data: bytes) -> np.ndarray:
+    """Every frame of an encoded video, [N, H, W, 3] uint8 (for tests and checks)."""
+    import imageio_ffmpeg
+
+    fd, path = tempfile.mkstemp(suffix=".mp4")
+    with os.fdopen(fd, "wb") as handle:
+        handle.write(data)
+    try:
+        reader = imageio_ffmpeg.read_frames(path, pix_fmt="rgb24")
+        meta = reader.__next__()
+        width, height = meta["size"]
+        frames = [np.frombuffer(f, np.uint8).reshape(height, width, 3) for f in reader]
+        return np.stack(frames) if frames else np.zeros((0, height, width, 3), np.uint8)
+    finally:
+        os.unlink(path)
