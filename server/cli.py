@@ -104,9 +104,10 @@ def token_create(
 
 
 def _register_trainer_commands() -> None:
-    from trainer.cli import train
+    from trainer.cli import teacher, train
 
     app.command("train")(train)
+    app.command("teacher")(teacher)
 
 
 _register_trainer_commands()

@@ -29,8 +29,14 @@ def train(
     threads: Annotated[Optional[int], typer.Option(help="torch threads (1 when running seeds side by side).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the run folder's last checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    server: Annotated[Optional[str], typer.Option(help="Labeling service URL: queries go there as videos and labels come from it (people or `rlhf teacher`); without it an in-process teacher answers.")] = None,
+    token: Annotated[Optional[str], typer.Option(envvar="RLHF_TOKEN", help="A trainer token for --server (or RLHF_TOKEN).")] = None,
+    wait: Annotated[bool, typer.Option(help="With --server: wait in each session until its batch is labelled (PEBBLE's way); --no-wait keeps training and folds labels in as they come.")] = True,
+    label_timeout: Annotated[float, typer.Option(min=0, help="Seconds a session waits for its labels before training on.")] = 3600.0,
+    video_size: Annotated[int, typer.Option(min=16, max=1024, help="Width and height of the videos, a multiple of 16.")] = 224,
+    run_name: Annotated[Optional[str], typer.Option(help="The run's name in the service.")] = None,
 ) -> None:
-    """Train PEBBLE with a query scheme and an in-process scripted teacher (or SAC on the true reward)."""
+    """Train PEBBLE with a query scheme and scripted or human labels (or SAC on the true reward)."""
     from . import config as config_module
     from .loop import train as run_training
     from .teachers import TEACHERS
@@ -50,6 +56,87 @@ def train(
         make_env(env, seed)  # an unknown task fails here, before anything is written
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    counters = run_training(config, out, resume=resume, progress=progress)
+    source = None
+    if server is not None:
+        if not token:
+            raise typer.BadParameter("--server needs a trainer token (--token or RLHF_TOKEN)", param_hint="--token")
+        source = _service_source(config, out, server, token, resume=resume, wait=wait, timeout_s=label_timeout,
+                                 video_size=video_size, run_name=run_name)
+    counters = run_training(config, out, resume=resume, progress=progress, label_source=source)
     typer.echo(f"done: {counters.step} steps, {counters.episode} episodes, {counters.queries} queries, "
                f"{counters.labels} labels; results in {out}")
+
+
+def _service_source(config, out: Path, server: str, token: str, *, resume: bool, wait: bool, timeout_s: float,
+                    video_size: int, run_name: str | None):
+    """The service-backed label source; the service run is made once and kept in out/service-run.json."""
+    import json
+    from dataclasses import asdict
+
+    from .envs import make_env
+    from .render import VideoSpec, video_fps
+    from .service import RenderWorker, ServiceClient, ServiceError, ServiceLabelSource
+
+    try:
+        spec = VideoSpec(video_size, video_size)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--video-size") from exc
+    client = ServiceClient(server, token, retry_for_s=60.0)
+    try:
+        role = client.me()["role"]
+        if role not in ("trainer", "admin"):
+            raise typer.BadParameter(f"the token's role is {role!r}; the trainer needs a 'trainer' token",
+                                     param_hint="--token")
+        marker = Path(out) / "service-run.json"
+        if resume and marker.exists():
+            run = client.get_run(json.loads(marker.read_text())["run_id"])
+        else:
+            run = client.create_run(config.env, config.scheme, run_name, asdict(config))
+            Path(out).mkdir(parents=True, exist_ok=True)
+            marker.write_text(json.dumps({"run_id": run["id"], "server": server}))
+    except ServiceError as exc:
+        client.close()
+        raise typer.BadParameter(str(exc), param_hint="--server") from exc
+    client.retry_for_s = 600.0
+    typer.echo(f"service run {run['id']} at {server}", err=True)
+    fps = video_fps(make_env(config.env, config.seed))
+    renderer = RenderWorker(config.env, server, token, spec.width, spec.height)
+    return ServiceLabelSource(
+        client, run["id"], max_skips=run["max_skips"], renderer=renderer, wait=wait, timeout_s=timeout_s,
+        video={"width": spec.width, "height": spec.height, "fps": fps},
+    )
+
+
+def teacher(
+    preset: Annotated[str, typer.Option(help="oracle, noisy, mistake, skip, myopic or equal.")] = "oracle",
+    server: Annotated[str, typer.Option(help="Labeling service URL.")] = "http://127.0.0.1:8000",
+    token: Annotated[Optional[str], typer.Option(envvar="RLHF_TOKEN", help="A teacher token (or RLHF_TOKEN).")] = None,
+    run: Annotated[Optional[int], typer.Option("--run", min=1, help="Label only this run's queries.")] = None,
+    seed: Annotated[int, typer.Option(help="Seeds the noisy and mistake teachers' draws.")] = 0,
+    max_labels: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many labels.")] = None,
+    idle_exit: Annotated[Optional[float], typer.Option(min=0, help="Stop after this many seconds with nothing to label.")] = None,
+    poll: Annotated[float, typer.Option(min=0.01, help="Seconds between polls while nothing is ready.")] = 0.5,
+) -> None:
+    """A scripted B-Pref teacher that labels over REST, as a person would (the `teacher` role)."""
+    from . import teachers
+    from .rest_teacher import RestTeacher
+    from .service import ServiceClient, ServiceError
+
+    if preset not in teachers.TEACHERS:
+        raise typer.BadParameter(f"unknown teacher {preset!r}; choose from {', '.join(teachers.TEACHERS)}",
+                                 param_hint="--preset")
+    if not token:
+        raise typer.BadParameter("a teacher token is needed (--token or RLHF_TOKEN)", param_hint="--token")
+    client = ServiceClient(server, token, retry_for_s=60.0)
+    worker = RestTeacher(client, preset, run_id=run, seed=seed, poll_s=poll)
+    try:
+        worker.check_role()
+        client.retry_for_s = 600.0
+        typer.echo(f"{preset} teacher labelling at {server}" + (f", run {run}" if run else ""), err=True)
+        stats = worker.run(max_labels=max_labels, idle_exit_s=idle_exit)
+    except ServiceError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--server/--token") from exc
+    finally:
+        client.close()
+    typer.echo(f"labelled {stats.labels} queries ({', '.join(f'{k} {v}' for k, v in stats.by_choice.items())}); "
+               f"{stats.conflicts} lost to expired leases")

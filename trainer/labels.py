@@ -25,6 +25,8 @@ class PendingQuery:
     first_true_rewards: np.ndarray  # [H]
     second_true_rewards: np.ndarray
     selection: dict = field(default_factory=dict)
+    first_sim_states: np.ndarray | None = None  # [H, sim_state_dim], for rendering the pair
+    second_sim_states: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -34,12 +36,16 @@ class SessionContext:
 
 
 class LabelSource(Protocol):
-    def submit(self, queries: list[PendingQuery], context: SessionContext) -> None: ...
-    def collect(self) -> list[tuple[int, float]]: ...
+    asynchronous: bool  # True: the loop keeps training and folds answers in as they come
+
+    def submit(self, queries: list[PendingQuery], context: SessionContext) -> object: ...
+    def collect(self, wait: bool = False) -> list[tuple[int, float]]: ...
 
 
 class ScriptedTeacher:
     """An in-process B-Pref teacher: answers every submitted query at once."""
+
+    asynchronous = False
 
     def __init__(self, name: str, rng: np.random.Generator) -> None:
         if name not in teachers.TEACHERS:
@@ -62,7 +68,7 @@ class ScriptedTeacher:
         )
         self._answered += [(q.key, float(a)) for q, a in zip(queries, answers)]
 
-    def collect(self) -> list[tuple[int, float]]:
+    def collect(self, wait: bool = False) -> list[tuple[int, float]]:
         answered, self._answered = self._answered, []
         return answered
 

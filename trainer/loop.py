@@ -163,6 +163,8 @@ class Trainer:
 
             if result.terminated or result.truncated:
                 self.buffer.end_episode()
+                if self.pending:  # answers that came after their session (people, or a timeout)
+                    self.absorb_labels()
                 c.episode += 1
                 rate = (c.step - steps_at_start) / max(time.monotonic() - started, 1e-9)
                 self._log_train(episode_return, episode_success, rate)
@@ -204,6 +206,8 @@ class Trainer:
                 first_true_rewards=self.buffer.segment_true_rewards(np.array([first]), length)[0],
                 second_true_rewards=self.buffer.segment_true_rewards(np.array([second]), length)[0],
                 selection={**record, "session": c.sessions},
+                first_sim_states=self.buffer.segment_sim_states(int(first), length),
+                second_sim_states=self.buffer.segment_sim_states(int(second), length),
             ))
             c.next_query_key += 1
         self.pending.update((q.key, q) for q in queries)
@@ -211,11 +215,13 @@ class Trainer:
         c.queries += len(queries)
         c.sessions += 1
         c.steps_since_session = 0
-        self.absorb_labels()
+        self.absorb_labels(wait=True)
         return True
 
-    def absorb_labels(self) -> None:
-        answered = [(self.pending.pop(key), answer) for key, answer in self.label_source.collect() if key in self.pending]
+    def absorb_labels(self, wait: bool = False) -> None:
+        """Train on whatever answers have come in (`wait`: the source may block for them first)."""
+        collected = self.label_source.collect(wait=wait)
+        answered = [(self.pending.pop(key), answer) for key, answer in collected if key in self.pending]
         if not answered:
             return
         self.labels.add([q for q, _ in answered], [a for _, a in answered])
@@ -257,6 +263,9 @@ class Trainer:
         }
         self.eval_rows.append(row)
         _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
+        report = getattr(self.label_source, "report", None)
+        if report is not None:  # the dashboard's learning curves
+            report(c.step, {k: v for k, v in row.items() if k != "step"})
         return row
 
     def _log_train(self, episode_return: float, success: float, rate: float) -> None:
@@ -325,14 +334,23 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, out_dir, label_source)
-    if resume and not trainer.load_checkpoint():
-        raise FileNotFoundError(f"no checkpoint to resume in {out_dir / 'checkpoint'}")
-    if not resume:
-        for name in ("train.csv", "eval.csv"):
-            (out_dir / name).unlink(missing_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
-    counters = trainer.run(progress=progress)
-    (out_dir / "summary.json").write_text(json.dumps({**asdict(counters), "final_eval": trainer.eval_rows[-1]}, indent=2))
+    try:
+        if resume and not trainer.load_checkpoint():
+            raise FileNotFoundError(f"no checkpoint to resume in {out_dir / 'checkpoint'}")
+        if not resume:
+            for name in ("train.csv", "eval.csv"):
+                (out_dir / name).unlink(missing_ok=True)
+        (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+        counters = trainer.run(progress=progress)
+        finish = getattr(trainer.label_source, "finish", None)
+        if finish is not None:
+            finish()
+    finally:
+        close = getattr(trainer.label_source, "close", None)
+        if close is not None:
+            close()
+    summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending)}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters
 
 

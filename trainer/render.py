@@ -42,6 +42,15 @@ class VideoSpec:
             raise ValueError(f"video size {self.width}x{self.height}: each side a multiple of 16, from 16 to 1024")
 
 
+def video_fps(env, max_fps: int = VideoSpec.max_fps) -> int:
+    """Frames per second of a segment's video: the task's real-time rate, at most `max_fps`."""
+    if isinstance(env, DMControlEnv):
+        timestep = env._env.control_timestep()
+    else:
+        timestep = env.model.opt.timestep * env._env.frame_skip
+    return int(min(max_fps, max(1, round(1.0 / timestep))))
+
+
 class SegmentRenderer:
     """Frames of a segment from its per-step simulator states, for one task."""
 
@@ -58,14 +67,12 @@ class SegmentRenderer:
             camera = TRACKING_CAMERAS.get(domain)
             names = [physics.model.id2name(i, "camera") for i in range(physics.model.ncam)]
             self.camera = camera if camera in names else (0 if names else -1)
-            timestep = self.env._env.control_timestep()
         elif isinstance(self.env, MetaWorldEnv):
             self._model, self._data = self.env.model, self.env.data
             self.camera, self._flip = METAWORLD_CAMERA, True
-            timestep = self._model.opt.timestep * self.env._env.frame_skip
         else:  # pragma: no cover - make_env only makes the two
             raise TypeError(f"no renderer for {type(self.env).__name__}")
-        self.fps = int(min(spec.max_fps, max(1, round(1.0 / timestep))))
+        self.fps = video_fps(self.env, spec.max_fps)
         self._model.vis.quality.offsamples = 0
         self._model.vis.global_.offwidth = max(self._model.vis.global_.offwidth, spec.width)
         self._model.vis.global_.offheight = max(self._model.vis.global_.offheight, spec.height)

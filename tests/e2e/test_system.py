@@ -1,0 +1,165 @@
+"""The whole system as real processes: `rlhf serve`, `rlhf train --server` and `rlhf teacher`.
+
+The trainer runs the tiny preset with DUO; its render worker uploads real MuJoCo videos; the
+REST teacher labels them as a person would. Then the trainer's counters are checked against
+the service's, and every uploaded video is decoded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from server import repository
+from server.db import Database, make_engine
+from tests.conftest import ROOT, ServiceProcess, fresh_database_url, free_port
+from trainer.render import decode_frames
+
+TINY = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "duo", "--steps", "1600", "--no-progress",
+        "--video-size", "96"]
+
+
+def token(database_url: str, role: str, name: str) -> str:
+    database = Database(make_engine(database_url, pool_size=1))
+    try:
+        with database.session(write=True) as session:
+            _, plain = repository.create_annotator(session, name, role)
+            session.commit()
+    finally:
+        database.dispose()
+    return plain
+
+
+class System:
+    def __init__(self, request, tmp_path: Path) -> None:
+        self.tmp = tmp_path
+        self.database_url = fresh_database_url(request, "sqlite", tmp_path)
+        self.service = ServiceProcess(self.database_url, tmp_path / "media", free_port(), tmp_path / "service.log")
+        self.admin = token(self.database_url, "admin", "root")
+        self.trainer_token = token(self.database_url, "trainer", "trainer")
+        self.teacher_token = token(self.database_url, "teacher", "oracle")
+        self.procs: list[subprocess.Popen] = []
+
+    def spawn(self, args: list[str], log: str) -> subprocess.Popen:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        handle = open(self.tmp / log, "ab")
+        proc = subprocess.Popen([sys.executable, "-m", "server", *args], stdout=handle, stderr=subprocess.STDOUT,
+                                env=env, cwd=ROOT)
+        self.procs.append(proc)
+        return proc
+
+    def trainer(self, out: Path, *extra: str) -> subprocess.Popen:
+        return self.spawn(["train", *TINY, "--server", self.service.url, "--token", self.trainer_token,
+                           "--out", str(out), *extra], "trainer.log")
+
+    def teacher(self, *extra: str) -> subprocess.Popen:
+        return self.spawn(["teacher", "--preset", "oracle", "--server", self.service.url, "--token", self.teacher_token,
+                           "--poll", "0.2", *extra], "teacher.log")
+
+    def get(self, path: str, **params) -> dict | list:
+        response = httpx.get(f"{self.service.url}{path}", params=params, timeout=30,
+                             headers={"Authorization": f"Bearer {self.admin}"})
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def log(self, name: str) -> str:
+        path = self.tmp / name
+        return path.read_text()[-3000:] if path.exists() else ""
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        self.service.stop()
+
+
+@pytest.fixture
+def system(request, tmp_path):
+    s = System(request, tmp_path)
+    s.service.start()
+    yield s
+    s.close()
+
+
+def wait_for(proc: subprocess.Popen, timeout_s: float, system: System) -> None:
+    try:
+        code = proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"trainer did not finish in {timeout_s} s:\n{system.log('trainer.log')}\n{system.log('teacher.log')}")
+    assert code == 0, f"trainer exited {code}:\n{system.log('trainer.log')}\n{system.log('service.log')}"
+
+
+def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
+    system.teacher()
+    trainer = system.trainer(tmp_path / "run")
+    wait_for(trainer, 420, system)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    run_id = json.loads((tmp_path / "run" / "service-run.json").read_text())["run_id"]
+    run = system.get(f"/api/v1/runs/{run_id}")
+    # labels reached the trainer and the ensemble trained on them; both sides count the same
+    assert summary["queries"] > 0 and summary["labels"] == summary["queries"] and summary["pending"] == 0
+    assert 0.5 <= summary["reward_accuracy"] <= 1.0
+    assert (run["n_queries"], run["n_labels"], run["n_labeled"]) == (summary["queries"],) * 3
+    assert run["status"] == "finished" and run["method"] == "duo"
+    curves = system.get(f"/api/v1/runs/{run_id}/metrics")
+    assert {p["name"] for p in curves} >= {"eval_return", "reward_accuracy", "queries"}
+    # every uploaded video decodes: one frame per step, not blank, and the two sides differ
+    batches = system.get(f"/api/v1/runs/{run_id}/batches")
+    assert len(batches) == summary["sessions"]
+    decoded = 0
+    for batch in batches:
+        for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
+            assert query["status"] == "labeled" and query["video"]["frames"] == query["segments"][0]["length"]
+            assert "interval_length" in query["selection"] or query["selection"]["scheme"] == "uniform"
+            frames = [decode_frames(httpx.get(f"{system.service.url}{query['videos'][side]}", timeout=30).content)
+                      for side in ("left", "right")]
+            for f, segment in zip(frames, query["segments"]):
+                assert f.shape == (segment["length"], 96, 96, 3)
+                assert f.std() > 10 and len(np.unique(f.reshape(-1, 3), axis=0)) > 50  # a scene, not a flat colour
+                assert np.abs(np.diff(f.astype(np.int16), axis=0)).mean() > 0.1  # the body moves
+            assert np.abs(frames[0].astype(np.int16) - frames[1]).mean() > 1.0
+            decoded += 1
+    assert decoded == summary["queries"]
+
+
+def test_service_restart_while_the_trainer_waits_loses_and_doubles_nothing(system, tmp_path):
+    trainer = system.trainer(tmp_path / "run")  # no teacher yet: the first session waits for labels
+    deadline = time.monotonic() + 240
+    run_id = None
+    while time.monotonic() < deadline:
+        marker = tmp_path / "run" / "service-run.json"
+        if marker.exists():
+            run_id = json.loads(marker.read_text())["run_id"]
+            if system.get(f"/api/v1/runs/{run_id}")["n_queries"] > 0:
+                break
+        assert trainer.poll() is None, system.log("trainer.log")
+        time.sleep(0.5)
+    else:
+        pytest.fail(f"no batch posted:\n{system.log('trainer.log')}")
+    system.service.kill()  # the trainer is now waiting on a dead service
+    time.sleep(3)
+    system.service.start()
+    teacher = system.teacher()
+    wait_for(trainer, 420, system)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    run = system.get(f"/api/v1/runs/{run_id}")
+    labels = system.get(f"/api/v1/runs/{run_id}/labels", after=0)["labels"]
+    assert summary["labels"] == summary["queries"] == run["n_queries"] == run["n_labels"] == len(labels)
+    assert len({label["query_id"] for label in labels}) == len(labels)  # each query labelled once
+    assert "retrying" in system.log("trainer.log")  # it did see the service go away
+    teacher.terminate()
+    assert teacher.wait(20) == 0
+    assert f"labelled {len(labels)} queries" in system.log("teacher.log")

@@ -1,0 +1,70 @@
+"""Off-screen rendering (MuJoCo on EGL) of stored simulator states, on both task families."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer.envs import make_env
+from trainer.render import SegmentRenderer, VideoSpec, decode_frames, encode_mp4, video_fps
+
+
+def rollout_states(name: str, steps: int, seed: int = 0) -> np.ndarray:
+    env = make_env(name, seed)
+    env.reset()
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(steps):
+        states.append(env.sim_state())
+        env.step(rng.uniform(-1, 1, env.action_dim))
+    return np.array(states)
+
+
+def body_pixels(frame: np.ndarray, family: str) -> int:
+    """Pixels of the body's own colour: walker's orange limbs, the Sawyer arm's red."""
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    if family == "dmc":
+        return int(np.sum((r > 150) & (g > 80) & (g < 200) & (b < 120)))
+    return int(np.sum((r > 120) & (g < 60) & (b < 60)))
+
+
+@pytest.mark.parametrize("name, family", [("walker_walk", "dmc"), ("drawer-open", "metaworld")])
+def test_frames_show_the_body_and_follow_the_states(name, family):
+    states = rollout_states(name, 30)
+    with SegmentRenderer(name, VideoSpec(96, 96)) as renderer:
+        frames = renderer.frames(states)
+        again = renderer.frames(states[:1])
+    assert frames.shape == (30, 96, 96, 3) and frames.dtype == np.uint8
+    assert np.array_equal(again[0], frames[0])  # a state always renders the same picture
+    for frame in frames[[0, -1]]:
+        assert frame.std() > 10 and len(np.unique(frame.reshape(-1, 3), axis=0)) > 100  # not blank, not one colour
+        assert body_pixels(frame, family) > 40  # the body is in the picture
+    assert np.abs(frames[-1].astype(int) - frames[0]).mean() > 1.0  # it moved
+
+
+def test_metaworld_frames_are_upright():
+    """Meta-World's corner camera is upside down; turned, the floor is below the arm."""
+    states = rollout_states("drawer-open", 1)
+    with SegmentRenderer("drawer-open", VideoSpec(96, 96)) as renderer:
+        frame = renderer.frames(states)[0]
+    arm_rows = np.nonzero((frame[..., 0] > 120) & (frame[..., 1] < 60) & (frame[..., 2] < 60))[0]
+    assert arm_rows.mean() < 45  # the arm stands up from the table: upside down, its mean row is about 62
+
+
+def test_video_plays_in_a_browser_format_and_keeps_every_frame():
+    states = rollout_states("walker_walk", 50)
+    with SegmentRenderer("walker_walk", VideoSpec(96, 96)) as renderer:
+        frames = renderer.frames(states)
+        fps = renderer.fps
+    data = encode_mp4(frames, fps)
+    assert data[4:8] == b"ftyp" and data.index(b"moov") < data.index(b"mdat")  # moov first: plays while loading
+    assert b"avc1" in data[:4096]  # H.264
+    decoded = decode_frames(data)
+    assert decoded.shape == frames.shape
+    assert np.abs(decoded.astype(int) - frames).mean() < 8  # lossy, but the same pictures
+    assert fps == video_fps(make_env("walker_walk", 0)) == 30  # walker runs at 40 Hz: capped at 30
+
+
+def test_bad_video_size_is_refused():
+    with pytest.raises(ValueError, match="multiple of 16"):
+        VideoSpec(100, 96)

@@ -1,0 +1,111 @@
+"""`rlhf teacher`: a B-Pref scripted teacher as its own process, labelling over REST.
+
+It takes the path a person's labels take: `GET /api/v1/queries/next` (with the `teacher` role,
+which also returns the segments' true rewards and the reference step reward), then
+`POST /api/v1/queries/{id}/labels` with a choice in the order it was shown (left = segments[0]).
+The answer comes from the same label function as the in-process teacher (trainer/teachers.py),
+with the thresholds of that module computed from the query's reference step reward.
+
+A 409 on the label (the lease ran out and someone else answered) is counted and passed over;
+an unreachable service is retried with back-off by the client.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import teachers
+from .service import ServiceClient, ServiceError
+
+log = logging.getLogger("rlhf.teacher")
+CHOICES = {teachers.FIRST: "left", teachers.SECOND: "right", teachers.EQUAL: "equal"}
+
+
+def choice_for(answer: float) -> str:
+    """The shown-order choice for an answer P[right better] (NaN: skip)."""
+    return "skip" if math.isnan(answer) else CHOICES[float(answer)]
+
+
+@dataclass
+class TeacherStats:
+    labels: int = 0
+    conflicts: int = 0
+    by_choice: dict[str, int] | None = None
+
+
+class RestTeacher:
+    def __init__(self, client: ServiceClient, preset: str, *, run_id: int | None = None, seed: int = 0,
+                 poll_s: float = 0.5) -> None:
+        if preset not in teachers.TEACHERS:
+            raise ValueError(f"unknown teacher {preset!r}; choose from {', '.join(teachers.TEACHERS)}")
+        self.client = client
+        self.config = teachers.TEACHERS[preset]
+        self.run_id = run_id
+        self.rng = np.random.default_rng(seed)
+        self.poll_s = poll_s
+        self.stats = TeacherStats(by_choice={c: 0 for c in ("left", "right", "equal", "skip")})
+        self._stop = False
+
+    def check_role(self) -> None:
+        role = self.client.me()["role"]
+        if role not in ("teacher", "admin"):
+            raise ServiceError(f"the token's role is {role!r}; a scripted teacher needs a 'teacher' token "
+                               f"(it reads the segments' true rewards)")
+
+    def answer(self, query: dict) -> str:
+        left, right = query["segments"]
+        if left.get("true_rewards") is None or right.get("true_rewards") is None:
+            raise ServiceError(f"query {query['id']} has no true rewards: the trainer did not send them")
+        limits = teachers.thresholds(self.config, query.get("reference_step_reward") or 0.0, left["length"])
+        answer = teachers.label_pairs(np.array([left["true_rewards"]]), np.array([right["true_rewards"]]),
+                                      self.config, limits, self.rng)[0]
+        return choice_for(answer)
+
+    def label_one(self) -> bool:
+        """Label the next ready query; False when none is waiting."""
+        params = {"run_id": self.run_id} if self.run_id is not None else {}
+        started = time.monotonic()
+        response = self.client.request("GET", "/api/v1/queries/next", params=params)
+        if response.status_code == 204:
+            return False
+        query = response.json()
+        choice = self.answer(query)
+        body = {"choice": choice, "response_ms": int((time.monotonic() - started) * 1000)}
+        try:
+            self.client.request("POST", f"/api/v1/queries/{query['id']}/labels", json=body)
+        except ServiceError as exc:
+            if ": 409 " not in str(exc):
+                raise
+            self.stats.conflicts += 1  # the lease ran out and the query went to someone else
+            log.warning("query %d: %s", query["id"], exc)
+            return True
+        self.stats.labels += 1
+        self.stats.by_choice[choice] += 1
+        return True
+
+    def run(self, *, max_labels: int | None = None, idle_exit_s: float | None = None) -> TeacherStats:
+        """Label until stopped (SIGINT/SIGTERM), `max_labels` are given or nothing came for `idle_exit_s`."""
+        previous = signal.signal(signal.SIGTERM, lambda *_: self.stop())
+        idle_since = time.monotonic()
+        try:
+            while not self._stop and (max_labels is None or self.stats.labels < max_labels):
+                if self.label_one():
+                    idle_since = time.monotonic()
+                    continue
+                if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
+                    break
+                time.sleep(self.poll_s)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        return self.stats
+
+    def stop(self) -> None:
+        self._stop = True

@@ -1,0 +1,383 @@
+"""The trainer's side of the labeling service: an HTTP client, a render worker, a label source.
+
+`ServiceClient` speaks the REST contract (api.md) with httpx and retries with back-off while
+the service is unreachable or answers 502/503/504; every call it retries is safe to repeat
+(the batch POST carries an Idempotency-Key, video PUTs store by content hash, the label feed
+is read by cursor). A 4xx is a `ServiceError` naming the call and the service's detail.
+
+`RenderWorker` is a separate process (spawned, so it shares no torch or GL state with the
+trainer): it re-renders each chosen pair from its simulator states, encodes both videos and
+uploads them, so that rendering never runs inside the env-step loop. It keeps one renderer
+alive (the GL context costs most of a second) and uses one llvmpipe thread.
+
+`ServiceLabelSource` is the loop's label source when a service is used. `submit` posts the
+session's batch (segments, true rewards, selection records, video metadata, the reference
+step reward the scripted teachers scale by) and hands the pair to the worker; `collect` reads
+the label feed from its cursor and turns canonical outcomes into training targets: `first`
+0.0, `second` 1.0, `equal` 0.5; `skip` is not trained on, and a query skipped `max_skips`
+times is answered NaN (final, ignored). The first label that is not a skip answers a query;
+later ones (runs with several labels per query) are counted by the service, not trained on.
+
+Two waiting modes: `wait` (PEBBLE's behaviour) blocks in the session until the batch is
+answered or `timeout_s` passes, then trains on; otherwise the loop keeps training and folds
+labels in at every episode's end. The source's state (run id, cursor, query ids, skips) goes
+into the trainer's checkpoint, so a resumed trainer reads on from where its checkpoint was,
+and no label is lost or used twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+
+from .labels import PendingQuery, SessionContext
+
+log = logging.getLogger("rlhf.trainer.service")
+OUTCOME_TARGETS = {"first": 0.0, "second": 1.0, "equal": 0.5}
+RETRY_STATUSES = {502, 503, 504}
+
+
+class ServiceError(RuntimeError):
+    pass
+
+
+class ServiceClient:
+    def __init__(self, url: str, token: str, *, timeout_s: float = 30.0, retry_for_s: float = 600.0) -> None:
+        self.url = url.rstrip("/")
+        self.retry_for_s = retry_for_s
+        self._http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout_s)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def request(self, method: str, path: str, **kwargs) -> httpx.Response:
+        deadline, delay = time.monotonic() + self.retry_for_s, 0.25
+        while True:
+            problem: str
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except httpx.TransportError as exc:
+                problem = f"{type(exc).__name__}: {exc}"
+            else:
+                if response.status_code not in RETRY_STATUSES:
+                    if response.status_code >= 400:
+                        try:
+                            detail = response.json().get("detail")
+                        except ValueError:
+                            detail = response.text[:200]
+                        raise ServiceError(f"{method} {path}: {response.status_code} {detail}")
+                    return response
+                problem = f"HTTP {response.status_code}"
+            if time.monotonic() + delay > deadline:
+                raise ServiceError(f"{method} {path}: the service at {self.url} did not answer for "
+                                   f"{self.retry_for_s:.0f} s ({problem})")
+            log.warning("%s %s: %s; retrying in %.1f s", method, path, problem, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 10.0)
+
+    def me(self) -> dict:
+        return self.request("GET", "/api/v1/me").json()
+
+    def create_run(self, env: str, method: str, name: str | None, config: dict) -> dict:
+        body = {"env": env, "method": method, "config": config} | ({"name": name} if name else {})
+        return self.request("POST", "/api/v1/runs", json=body).json()
+
+    def get_run(self, run_id: int) -> dict:
+        return self.request("GET", f"/api/v1/runs/{run_id}").json()
+
+    def post_batch(self, run_id: int, queries: list[dict], key: str) -> dict:
+        return self.request("POST", f"/api/v1/runs/{run_id}/batches", json={"queries": queries},
+                            headers={"Idempotency-Key": key}).json()
+
+    def put_video(self, query_id: int, side: str, data: bytes) -> bool:
+        """Upload one video; False when the query's videos were already fixed (a re-upload)."""
+        try:
+            self.request("PUT", f"/api/v1/queries/{query_id}/videos/{side}", content=data,
+                         headers={"Content-Type": "video/mp4"})
+        except ServiceError as exc:
+            if ": 409 " in str(exc):
+                return False
+            raise
+        return True
+
+    def labels(self, run_id: int, after: int) -> tuple[list[dict], int]:
+        feed = self.request("GET", f"/api/v1/runs/{run_id}/labels", params={"after": after}).json()
+        return feed["labels"], feed["next_after"]
+
+    def post_metrics(self, run_id: int, step: int, values: dict[str, float]) -> None:
+        values = {k: float(v) for k, v in values.items() if v is not None and math.isfinite(float(v))}
+        if values:
+            self.request("POST", f"/api/v1/runs/{run_id}/metrics", json={"step": step, "values": values})
+
+
+# the render worker
+
+
+@dataclass(frozen=True)
+class RenderJob:
+    query_id: int
+    first_states: np.ndarray  # [H, sim_state_dim]
+    second_states: np.ndarray
+
+
+@dataclass(frozen=True)
+class RenderDone:
+    query_id: int
+    ok: bool
+    error: str = ""
+    render_s: float = 0.0
+    encode_s: float = 0.0
+    upload_s: float = 0.0
+
+
+def _render_worker(env_name: str, width: int, height: int, url: str, token: str, jobs, results) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # one llvmpipe thread: training holds the other core
+    from .render import SegmentRenderer, VideoSpec, encode_mp4
+
+    client = ServiceClient(url, token)
+    with SegmentRenderer(env_name, VideoSpec(width, height)) as renderer:
+        while (job := jobs.get()) is not None:
+            try:
+                started = time.perf_counter()
+                frames = [renderer.frames(job.first_states), renderer.frames(job.second_states)]
+                rendered = time.perf_counter()
+                videos = [encode_mp4(f, renderer.fps) for f in frames]
+                encoded = time.perf_counter()
+                for side, data in zip(("left", "right"), videos):
+                    client.put_video(job.query_id, side, data)
+                results.put(RenderDone(job.query_id, True, render_s=rendered - started, encode_s=encoded - rendered,
+                                       upload_s=time.perf_counter() - encoded))
+            except Exception as exc:  # reported to the trainer, which logs it; the worker goes on
+                results.put(RenderDone(job.query_id, False, error=f"{type(exc).__name__}: {exc}"))
+    client.close()
+
+
+class RenderWorker:
+    def __init__(self, env_name: str, url: str, token: str, width: int = 224, height: int = 224) -> None:
+        context = mp.get_context("spawn")
+        self._jobs = context.Queue()
+        self._results = context.Queue()
+        self._process = context.Process(
+            target=_render_worker, args=(env_name, width, height, url, token, self._jobs, self._results),
+            name="rlhf-render", daemon=True,
+        )
+        self._process.start()
+        self.outstanding: set[int] = set()
+        self.done: list[RenderDone] = []
+
+    def submit(self, job: RenderJob) -> None:
+        self.outstanding.add(job.query_id)
+        self._jobs.put(job)
+
+    def poll(self, timeout_s: float = 0.0) -> list[RenderDone]:
+        finished = []
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                remaining = max(0.0, deadline - time.monotonic())
+                result = self._results.get(timeout=remaining) if remaining > 0 else self._results.get_nowait()
+            except queue.Empty:
+                break
+            self.outstanding.discard(result.query_id)
+            if not result.ok:
+                log.error("rendering query %d failed: %s", result.query_id, result.error)
+            finished.append(result)
+        self.done += finished
+        if not self._process.is_alive() and self.outstanding:
+            raise ServiceError(f"the render worker exited (code {self._process.exitcode}) with "
+                               f"{len(self.outstanding)} pair(s) not uploaded")
+        return finished
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until every submitted pair is uploaded (True) or `timeout_s` passes."""
+        deadline = time.monotonic() + timeout_s
+        while self.outstanding and time.monotonic() < deadline:
+            self.poll(timeout_s=min(0.5, max(0.0, deadline - time.monotonic())))
+        return not self.outstanding
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self._jobs.put(None)
+            self._process.join(timeout=30)
+        if self._process.is_alive():
+            self._process.terminate()
+
+
+# the label source
+
+
+@dataclass
+class SourceState:
+    run_id: int
+    after: int = 0  # the label feed's cursor
+    batches_posted: int = 0
+    keys: dict[int, int] = field(default_factory=dict)  # service query id -> trainer key, while unanswered
+    skips: dict[int, int] = field(default_factory=dict)
+    answered: list[tuple[int, float]] = field(default_factory=list)  # read but not yet collected
+
+
+class ServiceLabelSource:
+    def __init__(
+        self,
+        client: ServiceClient,
+        run_id: int,
+        *,
+        max_skips: int,
+        renderer: RenderWorker | None = None,
+        wait: bool = True,
+        timeout_s: float = 3600.0,
+        poll_s: float = 1.0,
+        send_true_rewards: bool = True,
+        video: dict | None = None,
+    ) -> None:
+        self.client = client
+        self.state = SourceState(run_id)
+        self.max_skips = max_skips
+        self.renderer = renderer
+        self.wait = wait
+        self.timeout_s = timeout_s
+        self.poll_s = poll_s
+        self.send_true_rewards = send_true_rewards
+        self.video = video  # width, height, fps of the rendered videos
+        self.progress_from = 10  # batches of this many pairs or more show a rendering progress bar
+        self.pending_queries: dict[int, PendingQuery] = {}  # by service id, for re-rendering on resume
+
+    @property
+    def asynchronous(self) -> bool:
+        return not self.wait
+
+    @property
+    def run_id(self) -> int:
+        return self.state.run_id
+
+    def submit(self, queries: list[PendingQuery], context: SessionContext) -> list[int]:
+        if not queries:
+            return []
+        body = [self._query_body(q, context) for q in queries]
+        batch = self.client.post_batch(self.run_id, body, key=f"session-{self.state.batches_posted}")
+        self.state.batches_posted += 1
+        ids = [q["id"] for q in batch["queries"]]
+        for query_id, query in zip(ids, queries):
+            self.state.keys[query_id] = query.key
+            self.pending_queries[query_id] = query
+            self._render(query_id, query)
+        return ids
+
+    def _query_body(self, query: PendingQuery, context: SessionContext) -> dict:
+        segments = []
+        for start, rewards in ((query.first_start, query.first_true_rewards), (query.second_start, query.second_true_rewards)):
+            segment = {"start_step": int(start), "length": int(len(rewards))}
+            if self.send_true_rewards:
+                segment["true_rewards"] = [float(r) for r in rewards]
+            segments.append(segment)
+        body = {"segments": segments, "selection": _jsonable(query.selection),
+                "reference_step_reward": float(context.mean_step_reward)}
+        if self.video is not None:
+            body["video"] = {**self.video, "frames": int(len(query.first_true_rewards))}
+        return body
+
+    def _render(self, query_id: int, query: PendingQuery) -> None:
+        if self.renderer is not None and query.first_sim_states is not None:
+            self.renderer.submit(RenderJob(query_id, query.first_sim_states, query.second_sim_states))
+
+    def collect(self, wait: bool = False) -> list[tuple[int, float]]:
+        """Answers read so far; with `wait` (and the source in waiting mode), first block until
+        every submitted query is answered or the timeout passes."""
+        self._read_feed()
+        if wait and self.wait:
+            deadline = time.monotonic() + self.timeout_s
+            bar = None
+            if self.renderer is not None and len(self.renderer.outstanding) >= self.progress_from:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(self.renderer.outstanding), desc="rendering pairs", unit="pair", leave=False)
+            while self.state.keys and time.monotonic() < deadline:
+                if self.renderer is not None:
+                    done = self.renderer.poll(timeout_s=self.poll_s)
+                    if bar is not None:
+                        bar.update(len(done))
+                else:
+                    time.sleep(self.poll_s)
+                self._read_feed()
+            if bar is not None:
+                bar.close()
+            if self.state.keys:
+                log.warning("%d queries still unanswered after %.0f s; training on, they are folded in later",
+                            len(self.state.keys), self.timeout_s)
+        elif self.renderer is not None:
+            self.renderer.poll()
+        answered, self.state.answered = self.state.answered, []
+        return answered
+
+    def _read_feed(self) -> None:
+        while True:
+            labels, next_after = self.client.labels(self.run_id, self.state.after)
+            for label in labels:
+                query_id = label["query_id"]
+                if query_id not in self.state.keys:
+                    continue  # answered already, or not this trainer's query
+                if label["outcome"] == "skip":
+                    self.state.skips[query_id] = self.state.skips.get(query_id, 0) + 1
+                    if self.state.skips[query_id] < self.max_skips:
+                        continue
+                    answer = math.nan  # skipped for good: final, never trained on
+                else:
+                    answer = OUTCOME_TARGETS[label["outcome"]]
+                self.state.answered.append((self.state.keys.pop(query_id), answer))
+                self.state.skips.pop(query_id, None)
+                self.pending_queries.pop(query_id, None)
+            self.state.after = next_after
+            if not labels:
+                return
+
+    def finish(self, status: str = "finished") -> None:
+        """Mark the service run finished (it stays `running` if the trainer stops early, to resume)."""
+        try:
+            self.client.request("PATCH", f"/api/v1/runs/{self.run_id}", json={"status": status})
+        except ServiceError as exc:
+            log.warning("run %d not marked %s: %s", self.run_id, status, exc)
+
+    def report(self, step: int, values: dict[str, float]) -> None:
+        try:
+            self.client.post_metrics(self.run_id, step, values)
+        except ServiceError as exc:  # curves are for people to look at; training goes on
+            log.warning("metrics at step %d not stored: %s", step, exc)
+
+    def state_dict(self) -> dict:
+        s = self.state
+        return {"run_id": s.run_id, "after": s.after, "batches_posted": s.batches_posted, "keys": dict(s.keys),
+                "skips": dict(s.skips), "answered": list(s.answered), "pending_queries": dict(self.pending_queries)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["run_id"] != self.run_id:
+            raise ValueError(f"the checkpoint belongs to service run {state['run_id']}, not {self.run_id}")
+        self.state = SourceState(state["run_id"], state["after"], state["batches_posted"], dict(state["keys"]),
+                                 dict(state["skips"]), list(state["answered"]))
+        self.pending_queries = dict(state["pending_queries"])
+        for query_id, query in self.pending_queries.items():  # uploads lost in the crash; a repeat is harmless
+            self._render(query_id, query)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+        self.client.close()
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(float(value)) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
