@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run bench-service bench-learning bench-trainer bench-selection bench-queries clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render clean
 
 setup:
 	@scripts/setup.sh
@@ -8,6 +8,9 @@ test: setup
 	.venv/bin/pytest
 
 run: setup
+	.venv/bin/rlhf demo $(ARGS)
+
+serve: setup
 	.venv/bin/rlhf serve --host 127.0.0.1 --port 8000 --admin-token
 
 bench-service: setup
@@ -27,3 +30,6 @@ bench-selection: setup
 
 bench-queries: setup
 	.venv/bin/python benchmarks/bench_queries.py $(ARGS)
+
+bench-render: setup
+	.venv/bin/python benchmarks/bench_render.py

@@ -105,9 +105,11 @@ def token_create(
 
 def _register_trainer_commands() -> None:
     from trainer.cli import teacher, train
+    from trainer.demo import demo
 
     app.command("train")(train)
     app.command("teacher")(teacher)
+    app.command("demo")(demo)
 
 
 _register_trainer_commands()

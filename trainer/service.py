@@ -50,10 +50,12 @@ class ServiceError(RuntimeError):
 
 
 class ServiceClient:
-    def __init__(self, url: str, token: str, *, timeout_s: float = 30.0, retry_for_s: float = 600.0) -> None:
+    def __init__(self, url: str, token: str, *, timeout_s: float = 30.0, retry_for_s: float = 600.0,
+                 http: httpx.Client | None = None) -> None:
         self.url = url.rstrip("/")
         self.retry_for_s = retry_for_s
-        self._http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout_s)
+        self._http = http or httpx.Client(base_url=self.url, timeout=timeout_s)
+        self._http.headers["Authorization"] = f"Bearer {token}"
 
     def close(self) -> None:
         self._http.close()

@@ -17,9 +17,11 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from sqlalchemy import select
 
 from server import repository
 from server.db import Database, make_engine
+from server.models import Run
 from tests.conftest import ROOT, ServiceProcess, fresh_database_url, free_port
 from trainer.render import decode_frames
 
@@ -131,6 +133,10 @@ def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
                 assert f.std() > 10 and len(np.unique(f.reshape(-1, 3), axis=0)) > 50  # a scene, not a flat colour
                 assert np.abs(np.diff(f.astype(np.int16), axis=0)).mean() > 0.1  # the body moves
             assert np.abs(frames[0].astype(np.int16) - frames[1]).mean() > 1.0
+            # the oracle's canonical outcome names the segment with the larger true return
+            first, second = (sum(s["true_rewards"]) for s in query["segments"])
+            (label,) = query["labels"]
+            assert label["source"] == "scripted" and label["outcome"] == ("second" if second > first else "first")
             decoded += 1
     assert decoded == summary["queries"]
 
@@ -163,3 +169,24 @@ def test_service_restart_while_the_trainer_waits_loses_and_doubles_nothing(syste
     teacher.terminate()
     assert teacher.wait(20) == 0
     assert f"labelled {len(labels)} queries" in system.log("teacher.log")
+
+
+def test_demo_runs_the_loop_with_nobody_at_the_keyboard(tmp_path):
+    port = free_port()
+    done = subprocess.run(
+        [sys.executable, "-m", "server", "demo", "--preset", "tiny", "--steps", "1200", "--teacher", "oracle",
+         "--exit-when-done", "--port", str(port), "--data-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=420, cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr + (tmp_path / "logs" / "trainer.log").read_text()[-2000:]
+    assert f"label pairs at     http://127.0.0.1:{port}/" in done.stdout
+    assert "labeler token      rlhf_" in done.stdout and "training done" in done.stdout
+    database = Database(make_engine(f"sqlite:///{tmp_path / 'rlhf.sqlite3'}", pool_size=1))
+    try:
+        with database.session(write=False) as session:
+            counts = repository.table_counts(session)
+            (run,) = repository.run_public(session, list(session.scalars(select(Run))))
+    finally:
+        database.dispose()
+    assert run.n_queries > 0 and run.n_labels == run.n_queries and run.status == "finished"
+    assert counts["videos"] == 2 * run.n_queries  # every pair rendered and stored

@@ -1,0 +1,124 @@
+"""The trainer's service label source against the real app: outcomes, skips, cursor, retries."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from tests.server.conftest import auth, fake_mp4, make_token
+from trainer.labels import PendingQuery, SessionContext
+from trainer.service import ServiceClient, ServiceError, ServiceLabelSource
+
+
+def pending(key: int, start: int, length: int = 5) -> PendingQuery:
+    inputs = np.zeros((length, 3), np.float32)
+    return PendingQuery(key, start, start + 100, inputs, inputs, np.full(length, 1.0), np.full(length, 0.0),
+                        selection={"scheme": "duo", "interval_length": np.float32(0.25), "k": np.int64(3)})
+
+
+@pytest.fixture
+def link(app, api):
+    http = TestClient(app)
+    client = ServiceClient("http://testserver", api.trainer, http=http)
+    run = client.create_run("walker_walk", "duo", None, {})
+    source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], wait=False)
+    yield api, source, run
+    http.close()
+
+
+def answer(api, token: str, start_of_wanted: int | None, choice_if_none: str = "equal") -> dict:
+    """Take the next query and label it so that its canonical outcome names the segment starting at
+    `start_of_wanted` (None: answer `choice_if_none`), whatever side the service showed it on."""
+    query = api.next(token).json()
+    if start_of_wanted is None:
+        choice = choice_if_none
+    else:
+        choice = "left" if query["segments"][0]["start_step"] == start_of_wanted else "right"
+    response = api.label(token, query["id"], choice)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def upload_all(api, query_ids):
+    for query_id in query_ids:
+        for side in ("left", "right"):
+            assert api.upload(query_id, side, fake_mp4(f"{query_id}{side}")).status_code == 200
+
+
+def test_outcomes_become_targets_whatever_side_was_shown(link):
+    api, source, run = link
+    ids = source.submit([pending(7, 0), pending(8, 1000), pending(9, 2000)], SessionContext(0.3, 5))
+    upload_all(api, ids)
+    answer(api, api.labeler, 0)  # the first segment of query 7
+    answer(api, api.labeler, 1100)  # the second segment of query 8
+    answer(api, api.labeler, None, "equal")  # query 9
+    assert sorted(source.collect()) == [(7, 0.0), (8, 1.0), (9, 0.5)]
+    assert source.collect() == []  # nothing is handed over twice
+    batch = api.client.get(f"/api/v1/runs/{run['id']}/batches", headers=auth(api.admin)).json()[0]
+    query = api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()["queries"][0]
+    assert query["selection"] == {"scheme": "duo", "interval_length": 0.25, "k": 3}
+    assert query["reference_step_reward"] == pytest.approx(0.3) and query["segments"][0]["true_rewards"] == [1.0] * 5
+
+
+def test_skips_wait_for_another_answer_until_the_limit(link, database):
+    api, source, run = link
+    (query_id,) = source.submit([pending(1, 0)], SessionContext(0.0, 5))
+    upload_all(api, [query_id])
+    labelers = [make_token(database, "labeler", f"l{i}") for i in range(run["max_skips"])]
+    answer(api, labelers[0], None, "skip")
+    assert source.collect() == []  # skipped once: it goes back to the pool, no answer yet
+    for token in labelers[1:]:
+        answer(api, token, None, "skip")
+    (answered,) = source.collect()
+    assert answered[0] == 1 and math.isnan(answered[1])  # skipped for good: final, never trained on
+
+
+def test_a_resumed_source_reads_on_from_its_cursor_and_reposts_nothing(link, app):
+    api, source, run = link
+    context = SessionContext(0.0, 5)
+    ids = source.submit([pending(1, 0), pending(2, 1000)], context)
+    upload_all(api, ids)
+    checkpoint = source.state_dict()  # taken after the post, before any label
+    answer(api, api.labeler, 0)
+    assert source.collect() == [(1, 0.0)]
+    # a trainer that crashed here resumes from the checkpoint: same batch, same labels, once
+    resumed = ServiceLabelSource(ServiceClient("http://testserver", api.trainer, http=TestClient(app)), run["id"],
+                                 max_skips=run["max_skips"], wait=False)
+    resumed.load_state_dict(checkpoint)
+    answer(api, api.labeler, 1100)
+    assert sorted(resumed.collect()) == [(1, 0.0), (2, 1.0)]
+    stale = ServiceLabelSource(resumed.client, run["id"], max_skips=3, wait=False)
+    stale.load_state_dict({**checkpoint, "batches_posted": 0})  # a session repeated after a crash
+    assert stale.submit([pending(1, 0), pending(2, 1000)], context) == ids  # the Idempotency-Key returns the same batch
+    counts = api.counts()
+    assert counts["queries"] == 2 and counts["labels"] == 2
+
+
+def test_a_wrong_run_checkpoint_is_refused(link):
+    _, source, run = link
+    with pytest.raises(ValueError, match="belongs to service run"):
+        source.load_state_dict({**source.state_dict(), "run_id": run["id"] + 1})
+
+
+def test_client_errors_name_the_call_and_the_detail(link):
+    _, source, _ = link
+    segments = [{"start_step": 0, "length": 5}] * 2
+    with pytest.raises(ServiceError, match=r"POST /api/v1/runs/999999/batches: 404 .*run"):
+        source.client.post_batch(999999, [{"segments": segments}], key="k")
+    with pytest.raises(ServiceError, match=r"422 .*at least 2 items"):
+        source.client.post_batch(source.run_id, [{"segments": []}], key="k")
+
+
+def test_an_unreachable_service_is_retried_then_reported():
+    from tests.conftest import free_port
+
+    client = ServiceClient(f"http://127.0.0.1:{free_port()}", "rlhf_x", retry_for_s=1.0)
+    started = time.monotonic()
+    with pytest.raises(ServiceError, match=r"did not answer for 1 s \(ConnectError"):
+        client.me()
+    assert 0.5 < time.monotonic() - started < 5  # it backed off and retried within its window
+    client.close()
