@@ -46,6 +46,15 @@ def lookup(session: Session, token: str) -> Principal | None:
     return None if row is None else Principal(row.id, row.name, row.role)
 
 
+def lookup_id(session: Session, annotator_id: int) -> Principal | None:
+    row = session.execute(
+        select(Annotator.id, Annotator.name, Annotator.role).where(
+            Annotator.id == annotator_id, Annotator.revoked_at.is_(None)
+        )
+    ).first()
+    return None if row is None else Principal(row.id, row.name, row.role)
+
+
 class TokenCache:
     """Remembers successful lookups for `ttl_s` so a busy labeler costs no query per request.
 

@@ -9,13 +9,11 @@ from fastapi import Depends, HTTPException, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
-from .auth import Principal, hash_token, lookup
+from . import sessions
+from .auth import Principal, hash_token, lookup, lookup_id
 from .media import MediaStore
 from .schemas import DB_INT_MAX
 from .settings import Settings
-
-SESSION_COOKIE = "rlhf_token"
-
 
 # The dependencies below are `async def` so that FastAPI runs them on the event loop rather
 # than sending each to the thread pool: they do no blocking work (a session connects lazily,
@@ -57,12 +55,15 @@ def bearer_token(request: Request) -> str | None:
         if scheme.lower() != "bearer" or not token.strip():
             raise HTTPException(401, "Authorization header must be 'Bearer <token>'", {"WWW-Authenticate": "Bearer"})
         return token.strip()
-    return request.cookies.get(SESSION_COOKIE)
+    return None
 
 
 async def current_principal(request: Request) -> Principal:
     token = bearer_token(request)
     if token is None:
+        cookie = request.cookies.get(sessions.COOKIE)
+        if cookie is not None:
+            return await _session_principal(request, cookie)
         raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'", {"WWW-Authenticate": "Bearer"})
     token_hash = hash_token(token)
     cache = request.app.state.token_cache
@@ -78,6 +79,26 @@ async def current_principal(request: Request) -> Principal:
 def _lookup(request: Request, token: str) -> Principal | None:
     with request.app.state.db.session(write=False) as session:
         return lookup(session, token)
+
+
+async def _session_principal(request: Request, cookie: str) -> Principal:
+    annotator_id = sessions.annotator_of(request.app.state.media.secret, cookie)
+    if annotator_id is None:
+        raise HTTPException(401, "the session has expired or is invalid: log in again", {"WWW-Authenticate": "Bearer"})
+    cache = request.app.state.token_cache
+    key = f"session:{cookie}"
+    principal = cache.get(key)
+    if principal is None:
+        principal = await run_in_threadpool(_lookup_id, request, annotator_id)
+        if principal is None:
+            raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
+        cache.put(key, principal)
+    return principal
+
+
+def _lookup_id(request: Request, annotator_id: int) -> Principal | None:
+    with request.app.state.db.session(write=False) as session:
+        return lookup_id(session, annotator_id)
 
 
 def require(*roles: str):

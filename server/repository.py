@@ -13,7 +13,7 @@ Locking. On SQLite every write transaction already holds the database's write lo
 from __future__ import annotations
 
 import secrets
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
@@ -331,8 +331,29 @@ class Lease:
     assignment: Assignment
 
 
-def next_query(session: Session, caller: Principal, run_id: int | None, lease_s: float) -> Lease | None:
-    """Lease the oldest query this annotator may label; the same one again while its lease holds."""
+def _available(caller: Principal, now: datetime, run_id: int | None, exclude: Sequence[int] = ()):
+    """Queries this annotator could be leased now: free (or their leases ran out), not yet labelled by them."""
+    condition = and_(
+        or_(Query.status == "ready", and_(Query.status == "assigned", Query.lease_expires_at <= now)),
+        ~exists().where(Label.query_id == Query.id, Label.annotator_id == caller.id),
+    )
+    if run_id is not None:
+        condition = and_(condition, Query.run_id == run_id)
+    if exclude:
+        condition = and_(condition, Query.id.notin_(list(exclude)))
+    return condition
+
+
+def waiting_count(session: Session, caller: Principal, run_id: int | None) -> int:
+    return session.scalar(select(func.count()).select_from(Query).where(_available(caller, utcnow(), run_id)))
+
+
+def next_query(session: Session, caller: Principal, run_id: int | None, lease_s: float,
+               exclude: Sequence[int] = ()) -> Lease | None:
+    """Lease the oldest query this annotator may label; the same one again while its lease holds.
+
+    `exclude`: queries the caller holds but does not want back yet (the web UI's answer that
+    is still within its undo window)."""
     now = utcnow()
     held = (
         select(Assignment, Query)
@@ -348,21 +369,13 @@ def next_query(session: Session, caller: Principal, run_id: int | None, lease_s:
     )
     if run_id is not None:
         held = held.where(Query.run_id == run_id)
+    if exclude:
+        held = held.where(Query.id.notin_(list(exclude)))
     row = session.execute(held).first()
     if row is not None:
         return Lease(query=row.Query, assignment=row.Assignment)
 
-    candidate = (
-        select(Query)
-        .where(
-            or_(Query.status == "ready", and_(Query.status == "assigned", Query.lease_expires_at <= now)),
-            ~exists().where(Label.query_id == Query.id, Label.annotator_id == caller.id),
-        )
-        .order_by(Query.id)
-        .limit(1)
-    )
-    if run_id is not None:
-        candidate = candidate.where(Query.run_id == run_id)
+    candidate = select(Query).where(_available(caller, now, run_id, exclude)).order_by(Query.id).limit(1)
     query = session.scalars(_for_update(session, candidate, skip_locked=True, of=Query)).first()
     if query is None:
         return None
@@ -452,6 +465,53 @@ def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label
             select(Label).where(Label.run_id == run.id, Label.id > after).order_by(Label.id).limit(limit)
         )
     )
+
+
+def run_stats(session: Session, run: Run) -> dict:
+    """Label counts of a run and, per annotator: labels, median response time, how often they
+    chose the left side of a strict answer, and agreement with the true returns where known."""
+    rows = session.execute(
+        select(Label.annotator_id, Annotator.name, Label.source, Label.choice, Label.outcome, Label.response_ms,
+               Label.query_id)
+        .join(Annotator, Annotator.id == Label.annotator_id)
+        .where(Label.run_id == run.id)
+        .order_by(Label.id)
+    ).all()
+    returns: dict[int, list[float | None]] = {}
+    for query_id, position, rewards in session.execute(
+        select(Segment.query_id, Segment.position, Segment.true_rewards)
+        .join(Query, Query.id == Segment.query_id)
+        .where(Query.run_id == run.id)
+    ):
+        returns.setdefault(query_id, [None, None])[position] = None if rewards is None else float(sum(rewards))
+    choices = {c: 0 for c in ("left", "right", "equal", "skip")}
+    people: dict[int, dict] = {}
+    for row in rows:
+        choices[row.choice] += 1
+        person = people.setdefault(row.annotator_id, {"annotator_id": row.annotator_id, "name": row.name,
+                                                       "source": row.source, "labels": 0, "times": [], "left": 0,
+                                                       "strict": 0, "agree": 0, "judged": 0})
+        person["labels"] += 1
+        if row.response_ms is not None:
+            person["times"].append(row.response_ms)
+        if row.choice in ("left", "right"):
+            person["strict"] += 1
+            person["left"] += row.choice == "left"
+            first, second = returns.get(row.query_id, [None, None])
+            if first is not None and second is not None and first != second:
+                person["judged"] += 1
+                person["agree"] += row.outcome == ("second" if second > first else "first")
+    annotators = []
+    for p in people.values():
+        times = sorted(p["times"])
+        annotators.append({
+            "annotator_id": p["annotator_id"], "name": p["name"], "source": p["source"], "labels": p["labels"],
+            "median_response_ms": times[len(times) // 2] if times else None,
+            "left_share": p["left"] / p["strict"] if p["strict"] else None,
+            "agreement": p["agree"] / p["judged"] if p["judged"] else None,
+            "judged": p["judged"],
+        })
+    return {"run_id": run.id, "labels": len(rows), "choices": choices, "annotators": annotators}
 
 
 def labels_of_queries(session: Session, query_ids: list[int]) -> dict[int, list[Label]]:

@@ -18,6 +18,7 @@ RunStatus = Literal["running", "finished", "failed", "stopped"]
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.:@+-]*$")
 MAX_JSON_CHARS = 64_000
 DB_INT_MAX = 2**31 - 1  # the largest value an INTEGER column holds on PostgreSQL (ids, steps)
+DbId = Annotated[int, Field(ge=1, le=DB_INT_MAX)]
 
 
 def _check_name(value: str) -> str:
@@ -82,6 +83,10 @@ class AnnotatorCreated(AnnotatorPublic):
 
 class Whoami(AnnotatorPublic):
     pass
+
+
+class SessionCreate(Input):
+    token: str = Field(min_length=1, max_length=200, description="The token to log in with.")
 
 
 # runs and metrics
@@ -239,6 +244,28 @@ class BatchPublic(BaseModel):
 
 
 # labels
+
+
+class AnnotatorStats(BaseModel):
+    annotator_id: int
+    name: str
+    source: str
+    labels: int
+    median_response_ms: int | None = Field(description="Median time from `next` to the label.")
+    left_share: float | None = Field(description="Share of 'left' among this annotator's left/right answers (position bias).")
+    agreement: float | None = Field(description="Share of strict answers that name the segment with the larger true return.")
+    judged: int = Field(description="Strict answers on pairs whose true returns are known and differ.")
+
+
+class RunStats(BaseModel):
+    run_id: int
+    labels: int
+    choices: dict[str, int]
+    annotators: list[AnnotatorStats]
+
+
+class Waiting(BaseModel):
+    ready: int = Field(description="Queries the caller could be given now.")
 
 
 class LabelIn(Input):

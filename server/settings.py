@@ -22,6 +22,7 @@ class Settings(BaseSettings):
     lease_s: float = Field(300.0, gt=0, description="How long a query handed out by `next` stays with its annotator.")
     max_skips_per_query: int = Field(3, ge=1, description="Skips after which a query is final (default per run).")
     media_url_ttl_s: int = Field(6 * 3600, gt=0, description="Lifetime of a signed video URL.")
+    session_s: int = Field(7 * 24 * 3600, gt=0, description="Lifetime of a browser session after logging in.")
     secret_key: str | None = Field(None, description="Signs video URLs and sessions; generated into the media folder if unset.")
     sqlite_synchronous: Literal["OFF", "NORMAL", "FULL"] = Field(
         "FULL", description="SQLite's synchronous pragma. FULL: a 201 survives power loss; NORMAL: survives a process crash."

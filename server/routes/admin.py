@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, status
+from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from .. import repository as repo
-from .. import schemas
+from .. import schemas, sessions
+from ..auth import lookup
 from ..deps import AdminDep, AnyRoleDep, Id, ReadSession, WriteSession
 
 router = APIRouter(prefix="/api/v1", tags=["annotators"])
@@ -16,6 +17,29 @@ def whoami(caller: AnyRoleDep, session: ReadSession):
     from ..models import Annotator
 
     return schemas.Whoami.model_validate(session.get(Annotator, caller.id))
+
+
+@router.post("/session", response_model=schemas.Whoami)
+def log_in(data: schemas.SessionCreate, request: Request, response: Response, session: ReadSession):
+    """Log in with a token: the answer sets a session cookie (HttpOnly, SameSite=Strict) for the web UI."""
+    from ..models import Annotator
+
+    principal = lookup(session, data.token)
+    if principal is None:
+        raise HTTPException(401, "that token is not valid, or it was revoked", {"WWW-Authenticate": "Bearer"})
+    settings = request.app.state.settings
+    cookie = sessions.make_cookie(request.app.state.media.secret, principal.id, settings.session_s)
+    response.set_cookie(sessions.COOKIE, cookie, max_age=settings.session_s, httponly=True, samesite="strict", path="/",
+                        secure=request.url.scheme == "https")
+    return schemas.Whoami.model_validate(session.get(Annotator, principal.id))
+
+
+@router.delete("/session", status_code=status.HTTP_204_NO_CONTENT)
+def log_out() -> Response:
+    """Forget the session cookie."""
+    response = Response(status_code=status.HTTP_204_NO_CONTENT)
+    response.delete_cookie(sessions.COOKIE, path="/")
+    return response
 
 
 @router.post("/annotators", status_code=status.HTTP_201_CREATED, response_model=schemas.AnnotatorCreated)

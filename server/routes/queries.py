@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from .. import repository as repo
 from .. import schemas, views
 from ..auth import Principal
-from ..deps import Id, LabelerDep, MediaDep, SettingsDep, TrainerDep, WriteSession
+from ..deps import Id, LabelerDep, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..media import MediaError, check_video
 from ..models import utcnow
 
@@ -29,11 +29,12 @@ def next_query(
     media: MediaDep,
     settings: SettingsDep,
     run_id: Annotated[int | None, Query(ge=1, le=schemas.DB_INT_MAX, description="Only queries of this run.")] = None,
+    exclude: Annotated[list[schemas.DbId], Query(max_length=20, description="Query ids not to hand back now.")] = [],  # noqa: B006
 ):
     """Lease the next query to the caller, in the order they are shown it."""
     if run_id is not None:
         repo.get_run(session, caller, run_id)
-    lease = repo.next_query(session, caller, run_id, settings.lease_s)
+    lease = repo.next_query(session, caller, run_id, settings.lease_s, exclude)
     if lease is None:
         session.rollback()
         return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -41,6 +42,16 @@ def next_query(
     answer = views.assigned_public(lease, caller, media, settings.media_url_ttl_s, utcnow())
     session.commit()
     return answer
+
+
+@router.get("/waiting", response_model=schemas.Waiting)
+def waiting(
+    caller: LabelerDep,
+    session: ReadSession,
+    run_id: Annotated[int | None, Query(ge=1, le=schemas.DB_INT_MAX, description="Only queries of this run.")] = None,
+):
+    """How many queries the caller could be given now (for the labelling page's progress)."""
+    return schemas.Waiting(ready=repo.waiting_count(session, caller, run_id))
 
 
 @router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic)

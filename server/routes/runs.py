@@ -110,6 +110,12 @@ def label_feed(
     return schemas.LabelFeed(labels=[views.label_public(x) for x in labels], next_after=labels[-1].id if labels else after)
 
 
+@router.get("/{run_id}/stats", response_model=schemas.RunStats)
+def run_stats(run_id: Id, caller: TrainerDep, session: ReadSession):
+    """Label distribution and per-annotator figures (for the dashboard)."""
+    return repo.run_stats(session, repo.get_run(session, caller, run_id))
+
+
 @router.get("/{run_id}/export", response_class=StreamingResponse, responses={200: {"content": {"application/x-ndjson": {}}}})
 def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Request):
     """Every query of the run, one JSON object a line, with its segments, selection and labels."""

@@ -295,7 +295,9 @@ def every_endpoint(w: World) -> Iterator[dict]:
     yield w.req("GET", f"/api/v1/runs/{w.run}/export", None)
     yield w.req("GET", f"/api/v1/batches/{w.batch}", None)
     yield w.req("POST", f"/api/v1/batches/{w.batch}/close", None)
+    yield w.req("GET", f"/api/v1/runs/{w.run}/stats", None)
     yield w.req("GET", "/api/v1/queries/next", None)
+    yield w.req("GET", "/api/v1/queries/waiting", None)
     yield w.req("POST", f"/api/v1/queries/{w.leased}/labels", None, json={"choice": "left"})
     yield w.upload(w.pending, "left", who=None)
 
@@ -331,9 +333,9 @@ def test_a_wrong_session_cookie_is_401(world):
     requests = list(every_endpoint(world))
     before = snapshot(api)
     for request in requests:
-        api.client.cookies.set("rlhf_token", "rlhf_forged")
+        api.client.cookies.set("rlhf_session", "1.99999999999.forged")
         try:
-            send_rejected(api, request, 401, "unknown or revoked token", before)
+            send_rejected(api, request, 401, "session has expired or is invalid", before)
         finally:
             api.client.cookies.clear()
 
@@ -825,7 +827,9 @@ def test_oversize_stream_is_cut_off_at_the_limit(world):
 def test_every_endpoint_is_covered(world):
     """`every_endpoint` (the 401 tests) names each /api/v1 route of the app: a new route must join it."""
     requests = list(every_endpoint(world))
-    paths = {p: methods for p, methods in world.client.app.openapi()["paths"].items() if p.startswith("/api/v1")}
+    public = {"/api/v1/session"}  # logging in and out need no credentials (tested in test_webui_api)
+    paths = {p: methods for p, methods in world.client.app.openapi()["paths"].items()
+             if p.startswith("/api/v1") and p not in public}
     assert len(paths) >= 12, paths
     for path, methods in paths.items():
         pattern = re.compile(re.sub(r"\{[^}]+\}", "[^/]+", path))

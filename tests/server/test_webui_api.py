@@ -1,0 +1,83 @@
+"""The API the web UI needs: session login, the waiting count, `exclude`, and run statistics."""
+
+from __future__ import annotations
+
+from tests.server.conftest import auth
+
+
+def test_log_in_sets_a_session_cookie_that_acts_for_the_token(api):
+    bad = api.client.post("/api/v1/session", json={"token": "rlhf_wrong"})
+    assert bad.status_code == 401 and "not valid" in bad.json()["detail"] and "rlhf_session" not in bad.cookies
+    response = api.client.post("/api/v1/session", json={"token": api.labeler})
+    assert response.status_code == 200 and response.json()["role"] == "labeler"
+    set_cookie = response.headers["set-cookie"].lower()
+    assert "httponly" in set_cookie and "samesite=strict" in set_cookie
+    me = api.client.get("/api/v1/me")  # no Authorization header: the cookie
+    assert me.status_code == 200 and me.json()["name"] == "alice"
+    assert api.client.get("/api/v1/runs").status_code == 403  # a labeler's session is a labeler
+    assert api.client.delete("/api/v1/session").status_code == 204
+    api.client.cookies.clear()
+    assert api.client.get("/api/v1/me").status_code == 401
+
+
+def test_a_revoked_annotators_session_stops_working(api):
+    api.client.post("/api/v1/session", json={"token": api.labeler})
+    me = api.client.get("/api/v1/me").json()
+    cookie = api.client.cookies.get("rlhf_session")
+    api.client.cookies.clear()
+    assert api.client.post(f"/api/v1/annotators/{me['id']}/revoke", headers=auth(api.admin)).status_code == 200
+    api.client.cookies.set("rlhf_session", cookie)
+    assert api.client.get("/api/v1/me").status_code == 401
+
+
+def test_a_tampered_session_cookie_is_refused(api):
+    api.client.post("/api/v1/session", json={"token": api.labeler})
+    annotator_id, expires, signature = api.client.cookies.get("rlhf_session").split(".")
+    api.client.cookies.clear()
+    api.client.cookies.set("rlhf_session", f"{int(annotator_id) - 2}.{expires}.{signature}")  # someone else's id
+    response = api.client.get("/api/v1/me")
+    assert response.status_code == 401 and "log in again" in response.json()["detail"]
+
+
+def test_waiting_counts_what_the_caller_could_be_given(api):
+    run = api.create_run()
+    api.ready_batch(run["id"], 3)
+    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.labeler)).json() == {"ready": 3}
+    first = api.next(api.labeler).json()
+    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.labeler)).json() == {"ready": 2}
+    assert api.label(api.labeler, first["id"], "left").status_code == 201
+    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.teacher)).json() == {"ready": 2}
+
+
+def test_exclude_leaves_a_held_query_for_later(api):
+    run = api.create_run()
+    api.ready_batch(run["id"], 2)
+    held = api.next(api.labeler).json()
+    other = api.next(api.labeler, exclude=held["id"]).json()
+    assert other["id"] != held["id"]
+    assert api.next(api.labeler).json()["id"] == held["id"]  # held queries come back first
+    assert api.label(api.labeler, held["id"], "right").status_code == 201  # its lease still holds
+    assert api.next(api.labeler, exclude=[held["id"], other["id"]]).status_code == 204
+
+
+def test_run_stats_count_choices_position_bias_and_agreement(api, database):
+    from tests.server.conftest import make_token
+
+    run = api.create_run(labels_per_query=2)
+    api.ready_batch(run["id"], 4)  # every posted first segment has return 5, the second 0
+    bob = make_token(database, "labeler", "bob")
+    for _ in range(4):
+        query = api.next(api.labeler).json()
+        left_is_first = query["segments"][0]["start_step"] % 100 == 0
+        api.label(api.labeler, query["id"], "left" if left_is_first else "right", response_ms=1000)  # always right
+    for choice in ("left", "left", "equal", "skip"):
+        query = api.next(bob).json()
+        api.label(bob, query["id"], choice, response_ms=3000)
+    stats = api.client.get(f"/api/v1/runs/{run['id']}/stats", headers=auth(api.admin)).json()
+    assert stats["labels"] == 8 and sum(stats["choices"].values()) == 8
+    assert stats["choices"]["equal"] == 1 and stats["choices"]["skip"] == 1
+    alice = next(a for a in stats["annotators"] if a["name"] == "alice")
+    bob_row = next(a for a in stats["annotators"] if a["name"] == "bob")
+    assert alice["agreement"] == 1.0 and alice["judged"] == 4 and alice["median_response_ms"] == 1000
+    assert bob_row["left_share"] == 1.0 and bob_row["labels"] == 4 and bob_row["judged"] == 2
+    assert api.client.get(f"/api/v1/runs/{run['id']}/stats", headers=auth(api.labeler)).status_code == 403
