@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 
 # Debian packages the project needs: MuJoCo's off-screen rendering through EGL (Mesa's software
 # driver where there is no GPU).
-APT_PACKAGES=(libegl1 libopengl0 libgl1-mesa-dri)
+APT_PACKAGES=(libegl1 libopengl0 libgl1-mesa-dri chromium)  # EGL for MuJoCo; Chromium for the web UI tests
 
 missing=()
 for package in "${APT_PACKAGES[@]}"; do

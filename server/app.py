@@ -5,12 +5,14 @@ from __future__ import annotations
 import logging
 import math
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import FastAPI, HTTPException, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
@@ -109,7 +111,24 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
 
     for module in (runs, batches, queries, admin):
         app.include_router(module.router)
+    _mount_webui(app)
     return app
+
+
+def _mount_webui(app: FastAPI) -> None:
+    """The labelling page at /, the dashboard at /admin, their assets under /ui (webui/)."""
+    import webui
+
+    root = Path(webui.__file__).parent
+    app.mount("/ui", StaticFiles(directory=root / "static"), name="ui")
+
+    @app.get("/", include_in_schema=False)
+    def label_page() -> FileResponse:
+        return FileResponse(root / "label.html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/admin", include_in_schema=False)
+    def admin_page() -> FileResponse:
+        return FileResponse(root / "admin.html", headers={"Cache-Control": "no-cache"})
 
 
 def create_app_from_env() -> FastAPI:

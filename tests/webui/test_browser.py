@@ -1,0 +1,258 @@
+"""The web UI in a real browser: Debian's Chromium driven by Playwright, against a real service
+process with real MuJoCo videos. Screenshots go to test-artifacts/."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT, ServiceProcess, free_port, fresh_database_url
+from tests.e2e.test_system import token
+from trainer.envs import make_env
+from trainer.render import SegmentRenderer, VideoSpec, encode_mp4
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARTIFACTS = ROOT / "test-artifacts"
+SIZE, LENGTH, QUERIES = 128, 30, 8
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
+
+
+@pytest.fixture(scope="module")
+def clips() -> list[bytes]:
+    """Real videos of walker_walk segments, two per query."""
+    env = make_env("walker_walk", 0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    states = []
+    for _ in range(LENGTH * 2 * QUERIES):
+        states.append(env.sim_state())
+        env.step(rng.uniform(-1, 1, env.action_dim))
+    with SegmentRenderer("walker_walk", VideoSpec(SIZE, SIZE)) as renderer:
+        return [encode_mp4(renderer.frames(np.array(states[i : i + LENGTH])), renderer.fps)
+                for i in range(0, len(states), LENGTH)]
+
+
+class World:
+    def __init__(self, request, tmp_path: Path, clips: list[bytes]) -> None:
+        url = fresh_database_url(request, "sqlite", tmp_path)
+        self.service = ServiceProcess(url, tmp_path / "media", free_port(), tmp_path / "service.log").start()
+        self.admin = token(url, "admin", "root")
+        self.trainer = token(url, "trainer", "trainer")
+        self.labeler = token(url, "labeler", "alice")
+        http = self.http(self.trainer)
+        self.run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "browser-run",
+                                                   "config": {"budget": 40}}).json()
+        queries = []
+        for i in range(QUERIES):  # the first segment always has the larger true return
+            queries.append({"segments": [{"start_step": 1000 * i, "length": LENGTH, "true_rewards": [1.0] * LENGTH},
+                                         {"start_step": 1000 * i + 500, "length": LENGTH, "true_rewards": [0.0] * LENGTH}],
+                            "selection": {"scheme": "duo", "interval_length": 0.1 * i, "cluster": i % 3, "k": 3},
+                            "video": {"width": SIZE, "height": SIZE, "fps": 30, "frames": LENGTH}})
+        self.batch = http.post(f"/api/v1/runs/{self.run['id']}/batches", json={"queries": queries}).json()
+        for q, (first, second) in zip(self.batch["queries"], zip(clips[::2], clips[1::2])):
+            for side, data in (("left", first), ("right", second)):
+                assert http.put(f"/api/v1/queries/{q['id']}/videos/{side}", content=data,
+                                headers={"Content-Type": "video/mp4"}).status_code == 200
+        for step, value in ((0, 20.0), (5000, 80.0), (10000, 150.0)):
+            http.post(f"/api/v1/runs/{self.run['id']}/metrics",
+                      json={"step": step, "values": {"eval_return": value, "reward_accuracy": 0.5 + step / 40000}})
+        self.first_start = {q["id"]: q["segments"][0]["start_step"] for q in self.batch["queries"]}
+
+    def http(self, bearer: str) -> httpx.Client:
+        return httpx.Client(base_url=self.service.url, headers={"Authorization": f"Bearer {bearer}"}, timeout=30)
+
+    def label_of(self, query_id: int, timeout_s: float = 10.0) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        with self.http(self.admin) as http:
+            while True:
+                batch = http.get(f"/api/v1/batches/{self.batch['id']}").json()
+                labels = next(q["labels"] for q in batch["queries"] if q["id"] == query_id)
+                if labels or time.monotonic() > deadline:
+                    return labels[0] if labels else None
+                time.sleep(0.1)
+
+
+@pytest.fixture
+def world(request, tmp_path, clips):
+    w = World(request, tmp_path, clips)
+    yield w
+    w.service.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+            "--disable-sync", "--no-first-run", "--autoplay-policy=no-user-gesture-required"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    context = browser.new_context(viewport={"width": 1280, "height": 860})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    yield page
+    context.close()
+    assert not errors, f"errors in the page: {errors}"
+
+
+def log_in(page, url: str, secret: str) -> None:
+    page.goto(url)
+    page.fill("#token", secret)
+    page.click("#login-form button[type=submit]")
+
+
+BOTH_PLAY = """() => ['left', 'right'].every(id => { const v = document.getElementById(id);
+  return v.readyState >= 2 && v.duration > 0.5 && v.videoWidth === %d && !v.paused; })""" % SIZE
+
+
+def shown(page) -> tuple[int, int]:
+    """(query id, start step of the left segment) of the pair on screen."""
+    page.wait_for_function("() => document.getElementById('pair').dataset.queryId")
+    pair = page.locator("#pair")
+    return int(pair.get_attribute("data-query-id")), int(pair.get_attribute("data-left-start"))
+
+
+def expected_outcome(world: World, query_id: int, left_start: int, choice: str) -> str:
+    left_is_first = left_start == world.first_start[query_id]
+    if choice in ("equal", "skip"):
+        return choice
+    return "first" if (choice == "left") == left_is_first else "second"
+
+
+def test_labelling_page(world, page):
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.goto(f"{world.service.url}/?undo_ms=300")
+    page.fill("#token", "rlhf_not-a-token")
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#login-error:has-text('not valid')")
+    page.fill("#token", world.labeler)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("body[data-ready=true]")
+    page.wait_for_function(BOTH_PLAY, timeout=15000)  # both videos load and play
+    t0 = page.evaluate("document.getElementById('left').currentTime")
+    page.wait_for_timeout(400)
+    assert page.evaluate("document.getElementById('left').currentTime") != t0  # time moves
+    assert "waiting in the queue" in page.inner_text("#status")
+    page.screenshot(path=str(ARTIFACTS / "label-page.png"))
+
+    # keyboard and click answers, stored with the canonical outcome whichever side was shown where
+    seen_swapped, seen_straight, done = False, False, set()
+    for attempt, how in enumerate(["ArrowLeft", "click-right", "ArrowRight", "click-left", "ArrowLeft", "ArrowRight"]):
+        query_id, left_start = shown(page)
+        page.wait_for_function(BOTH_PLAY, timeout=15000)
+        choice = "left" if how.endswith("Left") or how == "click-left" else "right"
+        if how.startswith("click"):
+            page.click(f"#answer-{choice}")
+        else:
+            page.keyboard.press(how)
+        label = world.label_of(query_id)
+        assert label is not None, f"no label stored for query {query_id}"
+        assert label["choice"] == choice and label["outcome"] == expected_outcome(world, query_id, left_start, choice)
+        assert label["swapped"] == (left_start != world.first_start[query_id])
+        seen_swapped |= label["swapped"]
+        seen_straight |= not label["swapped"]
+        done.add(query_id)
+        page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{query_id}'")
+        if seen_swapped and seen_straight and attempt >= 1:
+            break
+    assert seen_swapped and seen_straight, "the service never swapped (or always swapped) the sides"
+    page.wait_for_selector(f"#status:has-text('You labelled {len(done)} in this sitting')")
+
+    # undo: within the window the same pair comes back and nothing is stored
+    page.goto(f"{world.service.url}/?undo_ms=3000")
+    page.wait_for_selector("body[data-ready=true]")
+    query_id, left_start = shown(page)
+    page.keyboard.press("ArrowRight")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{query_id}'")
+    page.keyboard.press("u")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{query_id}'")
+    page.wait_for_timeout(3500)
+    assert world.label_of(query_id, timeout_s=0) is None
+    page.keyboard.press("=")  # equal, this time kept
+    assert world.label_of(query_id, timeout_s=10)["outcome"] == "equal"
+    # space pauses both
+    page.wait_for_function(BOTH_PLAY, timeout=15000)
+    page.keyboard.press(" ")
+    page.wait_for_function("() => document.getElementById('left').paused && document.getElementById('right').paused")
+
+
+def test_an_answer_survives_the_service_going_down(world, page):
+    log_in(page, f"{world.service.url}/?undo_ms=200", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    query_id, left_start = shown(page)
+    page.wait_for_function(BOTH_PLAY, timeout=15000)
+    world.service.kill()
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_selector("#banner:has-text(\"Can't reach the labeling service\")", timeout=10000)
+    # the answer waits in the outbox (localStorage: it would survive a reload) until the service is back
+    page.wait_for_function(f"() => JSON.parse(localStorage.getItem('rlhf.outbox') || '[]')"
+                           f".some(a => a.query_id === {query_id} && a.choice === 'left')", timeout=10000)
+    page.wait_for_selector("#status:has-text('1 answer(s) not yet sent')", timeout=10000)
+    world.service.start()
+    label = world.label_of(query_id, timeout_s=30)
+    assert label is not None and label["outcome"] == expected_outcome(world, query_id, left_start, "left")
+    page.wait_for_function("() => JSON.parse(localStorage.getItem('rlhf.outbox') || '[]').length === 0", timeout=30000)
+
+
+def test_phone_width_keeps_every_control_on_screen(world, browser):
+    context = browser.new_context(viewport={"width": 390, "height": 844}, is_mobile=True, has_touch=True)
+    page = context.new_page()
+    log_in(page, f"{world.service.url}/", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    page.wait_for_function(BOTH_PLAY, timeout=15000)
+    for selector in ("#left", "#right", "#answer-left", "#answer-right", "#answer-equal", "#answer-skip", "#undo"):
+        box = page.locator(selector).bounding_box()
+        assert box and box["x"] >= 0 and box["x"] + box["width"] <= 391, selector
+    for selector in ("#answer-left", "#answer-right", "#answer-equal", "#answer-skip", "#undo", "#play", "#speed"):
+        assert page.locator(selector).get_attribute("aria-label"), f"{selector} has no accessible name"
+    page.screenshot(path=str(ARTIFACTS / "label-phone.png"), full_page=True)
+    context.close()
+
+
+def test_dashboard(world, page):
+    with world.http(world.labeler) as http:  # one label, for the distribution and annotator table
+        query = http.get("/api/v1/queries/next").json()
+        http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left", "response_ms": 1200})
+    log_in(page, f"{world.service.url}/admin", world.labeler)
+    page.wait_for_selector("#login-error:has-text('needs a admin token')")
+    page.fill("#token", world.admin)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("text=browser-run")
+    assert "8 / 40" in page.inner_text("#view")  # queries asked of the budget
+    page.click("text=browser-run")
+    page.wait_for_selector(".batch-progress")
+    assert page.inner_text(".batch-progress") == f"1 / {QUERIES}"
+    assert "Invalid" not in page.inner_text("#view")
+    page.wait_for_function("() => Chart.getChart('chart-return')?.data.datasets[0].data.length === 3")
+    assert page.evaluate("Chart.getChart('chart-choices').data.datasets[0].data") == [1, 0, 0, 0]
+    people = page.inner_text("#people")
+    assert "alice" in people and "1.2 s" in people and "100% left" in people
+    page.screenshot(path=str(ARTIFACTS / "dashboard-run.png"), full_page=True)
+    page.click(".batch-progress")
+    page.wait_for_selector(".query video")
+    assert page.locator(".query").count() == QUERIES
+    assert "interval length" in page.inner_text(".queries") and "cluster" in page.inner_text(".queries")
+    page.wait_for_function("() => [...document.querySelectorAll('.query video')].slice(0, 2).every(v => v.readyState >= 2)")
+    page.screenshot(path=str(ARTIFACTS / "dashboard-batch.png"), full_page=True)
+    page.goto(f"{world.service.url}/admin#tokens")
+    page.fill("#new-name", "carol")
+    page.click("#new-token button[type=submit]")
+    made = page.inner_text("#made-token")
+    assert made.startswith("rlhf_")
+    with httpx.Client(base_url=world.service.url, headers={"Authorization": f"Bearer {made}"}) as http:
+        assert http.get("/api/v1/me").json()["name"] == "carol"
+        page.click("button[aria-label='revoke carol']")
+        page.wait_for_function("() => !document.querySelector(\"button[aria-label='revoke carol']\")")
+        assert http.get("/api/v1/me").status_code == 401

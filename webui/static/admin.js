@@ -1,0 +1,218 @@
+// The admin dashboard: runs, a run's batches, curves and annotators, a batch's queries with
+// their videos and selection records, and token management. Hash routes: #runs, #run/ID,
+// #batch/ID, #tokens. Views refresh every few seconds while shown.
+
+import { $, api, fmt, session, show } from "./common.js";
+
+const view = $("view");
+const charts = [];
+let refreshTimer = null;
+
+// the service's times are UTC; some carry their offset already
+const when = (iso) => new Date(/[zZ]|[+-]\d\d:\d\d$/.test(iso) ? iso : iso + "Z");
+const esc = (value) => String(value ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+
+function banner(text) {
+  $("banner").textContent = text ?? "";
+  show($("banner"), Boolean(text));
+}
+
+function clearCharts() {
+  while (charts.length) charts.pop().destroy();
+}
+
+function lineChart(canvas, title, points, color) {
+  const chart = new Chart(canvas, {
+    type: "line",
+    data: { datasets: [{ label: title, data: points, borderColor: color, backgroundColor: color, pointRadius: 2, tension: 0.1 }] },
+    options: {
+      animation: false, maintainAspectRatio: false, parsing: false,
+      scales: { x: { type: "linear", title: { display: true, text: "environment steps" } }, y: { title: { display: true, text: title } } },
+      plugins: { legend: { display: false }, title: { display: true, text: title } },
+    },
+  });
+  charts.push(chart);
+  return chart;
+}
+
+// --- runs ----------------------------------------------------------------------------------
+
+async function runsView() {
+  const runs = await api("GET", "/api/v1/runs");
+  const rows = runs.map((r) => {
+    const budget = r.config?.budget;
+    return `<tr class="clickable" tabindex="0" data-href="#run/${r.id}">
+      <td>${r.id}</td><td><a href="#run/${r.id}">${esc(r.name)}</a></td><td>${esc(r.env)}</td><td>${esc(r.method)}</td>
+      <td>${esc(r.status)}</td><td>${r.n_queries}${budget ? ` / ${budget}` : ""}
+        ${budget ? `<progress max="${budget}" value="${r.n_queries}" aria-label="budget used"></progress>` : ""}</td>
+      <td>${r.n_labeled} / ${r.n_queries}</td><td>${r.n_labels}</td></tr>`;
+  }).join("");
+  view.innerHTML = `<div class="card"><h2>Runs</h2>
+    <table aria-label="Runs"><thead><tr><th>id</th><th>name</th><th>env</th><th>scheme</th><th>status</th>
+      <th>queries asked / budget</th><th>labelled</th><th>labels</th></tr></thead>
+    <tbody>${rows || `<tr><td colspan="8" class="muted">No runs yet.</td></tr>`}</tbody></table></div>`;
+  for (const row of view.querySelectorAll("tr[data-href]")) {
+    const go = () => { location.hash = row.dataset.href; };
+    row.addEventListener("click", go);
+    row.addEventListener("keydown", (e) => { if (e.key === "Enter") go(); });
+  }
+}
+
+// --- one run -------------------------------------------------------------------------------
+
+async function runView(runId, first) {
+  const [run, batches, metrics, stats] = await Promise.all([
+    api("GET", `/api/v1/runs/${runId}`), api("GET", `/api/v1/runs/${runId}/batches`),
+    api("GET", `/api/v1/runs/${runId}/metrics`), api("GET", `/api/v1/runs/${runId}/stats`),
+  ]);
+  const series = {};
+  for (const m of metrics) (series[m.name] ??= []).push({ x: m.step, y: m.value });
+  const success = (series.eval_success ?? []).some((p) => Number.isFinite(p.y));
+  const batchRows = batches.map((b) => `<tr class="clickable" tabindex="0" data-href="#batch/${b.id}">
+      <td><a href="#batch/${b.id}">${b.index}</a></td><td>${esc(b.status)}</td>
+      <td><progress max="${b.n_queries}" value="${b.n_labeled}" aria-label="batch ${b.index} labelled"></progress>
+        <span class="batch-progress">${b.n_labeled} / ${b.n_queries}</span></td>
+      <td>${when(b.created_at).toLocaleString()}</td></tr>`).join("");
+  const people = stats.annotators.map((a) => `<tr><td>${esc(a.name)}</td><td>${esc(a.source)}</td><td>${a.labels}</td>
+      <td>${a.median_response_ms === null ? "–" : (a.median_response_ms / 1000).toFixed(1) + " s"}</td>
+      <td>${a.left_share === null ? "–" : Math.round(a.left_share * 100) + "% left"}</td>
+      <td>${a.agreement === null ? "–" : Math.round(a.agreement * 100) + "%"} <span class="muted">(${a.judged})</span></td></tr>`).join("");
+  if (first) {
+    clearCharts();
+    view.innerHTML = `<p><a href="#runs">← Runs</a></p>
+      <div class="card"><h2 id="run-title"></h2><p id="run-summary" class="muted"></p>
+        <p><a href="/api/v1/runs/${run.id}/export" download>Export queries and labels (JSON Lines)</a></p></div>
+      <div class="card"><h3>Learning curves</h3><div class="charts">
+        <div class="chart"><canvas id="chart-return" aria-label="true return or success rate against environment steps" role="img"></canvas></div>
+        <div class="chart"><canvas id="chart-accuracy" aria-label="reward model accuracy against environment steps" role="img"></canvas></div>
+        <div class="chart"><canvas id="chart-choices" aria-label="label distribution" role="img"></canvas></div></div></div>
+      <div class="card"><h3>Batches</h3><table aria-label="Batches"><thead><tr><th>batch</th><th>status</th><th>labelled</th><th>created</th></tr></thead>
+        <tbody id="batch-rows"></tbody></table></div>
+      <div class="card"><h3>Annotators</h3><table aria-label="Annotators"><thead><tr><th>name</th><th>source</th><th>labels</th>
+        <th>median response</th><th>position bias</th><th>agreement with true reward</th></tr></thead><tbody id="people"></tbody></table></div>`;
+    lineChart($("chart-return"), success ? "success rate" : "true return", series[success ? "eval_success" : "eval_return"] ?? [], "#1f6feb");
+    lineChart($("chart-accuracy"), "reward model accuracy", series.reward_accuracy ?? [], "#1a7f37");
+    charts.push(new Chart($("chart-choices"), {
+      type: "bar",
+      data: { labels: ["left", "right", "equal", "skip"], datasets: [{ label: "labels", data: [], backgroundColor: ["#1f6feb", "#8250df", "#9a6700", "#8c959f"] }] },
+      options: { animation: false, maintainAspectRatio: false, plugins: { legend: { display: false }, title: { display: true, text: "label distribution" } } },
+    }));
+  }
+  $("run-title").textContent = `Run ${run.id}: ${run.name}`;
+  $("run-summary").textContent = `${run.env} · ${run.method} · ${run.status} · ${run.n_queries} queries asked` +
+    (run.config?.budget ? ` of a budget of ${run.config.budget}` : "") + ` · ${run.n_labels} labels`;
+  $("batch-rows").innerHTML = batchRows || `<tr><td colspan="4" class="muted">No batches yet.</td></tr>`;
+  $("people").innerHTML = people || `<tr><td colspan="6" class="muted">No labels yet.</td></tr>`;
+  const [returns, accuracy, choices] = charts;
+  returns.data.datasets[0].data = series[success ? "eval_success" : "eval_return"] ?? [];
+  accuracy.data.datasets[0].data = series.reward_accuracy ?? [];
+  choices.data.datasets[0].data = ["left", "right", "equal", "skip"].map((c) => stats.choices[c]);
+  for (const chart of charts) chart.update();
+  for (const row of view.querySelectorAll("tr[data-href]")) {
+    row.onclick = () => { location.hash = row.dataset.href; };
+    row.onkeydown = (e) => { if (e.key === "Enter") location.hash = row.dataset.href; };
+  }
+}
+
+// --- one batch -----------------------------------------------------------------------------
+
+const RECORD_FIELDS = [
+  ["scheme", "scheme"], ["onpolicy_first", "on-policiness O′ (left)"], ["onpolicy_second", "on-policiness O′ (right)"],
+  ["interval_length", "interval length"], ["score", "score"], ["cluster", "cluster"], ["cluster_size", "cluster size"],
+  ["k", "K chosen"], ["kept_by_uncertainty", "kept by ξ_U"], ["pool_size", "pool"], ["session", "session"],
+];
+
+async function batchView(batchId, first) {
+  const batch = await api("GET", `/api/v1/batches/${batchId}`);
+  const cards = batch.queries.map((q) => {
+    const record = RECORD_FIELDS.filter(([key]) => q.selection?.[key] !== undefined && q.selection[key] !== null)
+      .map(([key, name]) => `<dt>${name}</dt><dd>${esc(fmt(q.selection[key], 3))}</dd>`).join("");
+    const members = q.selection?.member_probabilities ? `<dt>members' P[right]</dt><dd>${q.selection.member_probabilities.map((p) => fmt(p, 2)).join(", ")}</dd>` : "";
+    const labels = q.labels.map((l) => `${esc(l.annotator)}: ${esc(l.outcome)}`).join("; ") || "none yet";
+    return `<article class="card query" aria-label="query ${q.id}">
+      <strong>Query ${q.id}</strong> <span class="muted">${esc(q.status)}</span>
+      <div class="videos">
+        ${q.videos.left ? `<video src="${q.videos.left}" muted loop autoplay playsinline aria-label="query ${q.id}, first segment"></video>` : `<span class="muted">no video yet</span>`}
+        ${q.videos.right ? `<video src="${q.videos.right}" muted loop autoplay playsinline aria-label="query ${q.id}, second segment"></video>` : `<span class="muted">no video yet</span>`}
+      </div>
+      <dl>${record}${members}<dt>steps</dt><dd>${q.segments.map((s) => s.start_step).join(" vs ")}</dd><dt>labels</dt><dd>${labels}</dd></dl>
+    </article>`;
+  }).join("");
+  if (first || view.querySelectorAll(".query").length !== batch.queries.length) {
+    view.innerHTML = `<p><a href="#run/${batch.run_id}">← Run ${batch.run_id}</a></p>
+      <div class="card"><h2>Batch ${batch.index} of run ${batch.run_id}</h2>
+      <p id="batch-summary"></p></div><div class="queries">${cards}</div>`;
+  } else {  // keep the playing videos; refresh the text
+    view.querySelectorAll(".query dl").forEach((dl, i) => {
+      dl.outerHTML = new DOMParser().parseFromString(cards, "text/html").querySelectorAll(".query dl")[i].outerHTML;
+    });
+  }
+  $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled`;
+}
+
+// --- tokens --------------------------------------------------------------------------------
+
+async function tokensView(_id, first) {
+  const annotators = await api("GET", "/api/v1/annotators");
+  if (first) {
+    view.innerHTML = `<div class="card"><h2>Tokens</h2>
+      <form id="new-token"><label for="new-name">Make a token for</label>
+        <input id="new-name" required placeholder="name" autocomplete="off">
+        <label for="new-role" class="visually-hidden">role</label>
+        <select id="new-role"><option>labeler</option><option>teacher</option><option>trainer</option><option>admin</option></select>
+        <button class="primary" type="submit">Make token</button></form>
+      <p id="new-token-out" role="status"></p>
+      <table aria-label="Annotators"><thead><tr><th>id</th><th>name</th><th>role</th><th>made</th><th>state</th><th></th></tr></thead>
+      <tbody id="annotator-rows"></tbody></table></div>`;
+    $("new-token").onsubmit = async (event) => {
+      event.preventDefault();
+      try {
+        const made = await api("POST", "/api/v1/annotators", { name: $("new-name").value.trim(), role: $("new-role").value });
+        $("new-token-out").innerHTML = `Token for ${esc(made.name)} (${made.role}), shown once: <span class="token" id="made-token">${esc(made.token)}</span>`;
+        $("new-name").value = "";
+        tokensView(null, false);
+      } catch (e) {
+        $("new-token-out").textContent = `Not made: ${e.message}`;
+      }
+    };
+  }
+  $("annotator-rows").innerHTML = annotators.map((a) => `<tr><td>${a.id}</td><td>${esc(a.name)}</td><td>${a.role}</td>
+      <td>${when(a.created_at).toLocaleDateString()}</td><td>${a.revoked_at ? "revoked" : "active"}</td>
+      <td>${a.revoked_at ? "" : `<button type="button" data-revoke="${a.id}" aria-label="revoke ${esc(a.name)}">Revoke</button>`}</td></tr>`).join("");
+  for (const button of view.querySelectorAll("[data-revoke]")) {
+    button.onclick = async () => {
+      try { await api("POST", `/api/v1/annotators/${button.dataset.revoke}/revoke`); } catch (e) { banner(`Not revoked: ${e.message}`); }
+      tokensView(null, false);
+    };
+  }
+}
+
+// --- routing -------------------------------------------------------------------------------
+
+const ROUTES = { runs: runsView, run: runView, batch: batchView, tokens: tokensView };
+
+async function route() {
+  clearInterval(refreshTimer);
+  const [name, id] = (location.hash.slice(1) || "runs").split("/");
+  const render = ROUTES[name] ?? runsView;
+  const draw = async (first) => {
+    try {
+      await render(id, first);
+      banner(null);
+    } catch (e) {
+      banner(e.status === 0 ? "The service cannot be reached; retrying." : `Could not load this view: ${e.message}`);
+    }
+    document.body.dataset.ready = "true";
+  };
+  clearCharts();
+  await draw(true);
+  refreshTimer = setInterval(() => draw(false), 5000);
+}
+
+async function main() {
+  await session({ roles: ["admin"] });
+  addEventListener("hashchange", route);
+  route();
+}
+
+main();

@@ -1,0 +1,81 @@
+// Shared by the labelling page and the dashboard: API calls over the session cookie, login.
+
+export class ApiError extends Error {
+  constructor(status, detail) {
+    super(typeof detail === "string" ? detail : JSON.stringify(detail));
+    this.status = status;
+  }
+}
+
+// status 0: the service could not be reached at all
+export async function api(method, path, body, { keepalive = false } = {}) {
+  let response;
+  try {
+    response = await fetch(path, {
+      method,
+      credentials: "same-origin",
+      keepalive,
+      headers: body === undefined ? {} : { "Content-Type": "application/json" },
+      body: body === undefined ? undefined : JSON.stringify(body),
+    });
+  } catch (error) {
+    throw new ApiError(0, "the service cannot be reached");
+  }
+  if (response.status === 204) return null;
+  let data = null;
+  try { data = await response.json(); } catch { data = null; }
+  if (!response.ok) throw new ApiError(response.status, data?.detail ?? response.statusText);
+  return data;
+}
+
+export const $ = (id) => document.getElementById(id);
+
+export function show(element, visible) { element.hidden = !visible; }
+
+// Resolves with the caller (`/api/v1/me`) once logged in; shows the login form until then.
+export async function session({ roles, onLogout }) {
+  const loginSection = $("login");
+  const error = $("login-error");
+  const logout = $("logout");
+  logout.onclick = async () => {
+    try { await api("DELETE", "/api/v1/session"); } catch { /* the cookie goes either way */ }
+    onLogout?.();
+    location.reload();
+  };
+  const accept = (me) => {
+    if (!roles.includes(me.role)) {
+      error.textContent = `This token is a ${me.role} token; this page needs a ${roles.join(" or ")} token.`;
+      return false;
+    }
+    $("who").textContent = `${me.name} (${me.role})`;
+    show(logout, true);
+    show(loginSection, false);
+    return true;
+  };
+  try {
+    const me = await api("GET", "/api/v1/me");
+    if (accept(me)) return me;
+  } catch (e) {
+    if (e.status !== 401) error.textContent = `The service answered: ${e.message}`;
+  }
+  show(loginSection, true);
+  $("token").focus();
+  return new Promise((resolve) => {
+    $("login-form").onsubmit = async (event) => {
+      event.preventDefault();
+      error.textContent = "";
+      try {
+        const me = await api("POST", "/api/v1/session", { token: $("token").value.trim() });
+        if (accept(me)) resolve(me);
+      } catch (e) {
+        error.textContent = e.status === 401 ? "That token is not valid, or it was revoked." :
+          e.status === 0 ? "The service cannot be reached. Try again in a moment." : `Login failed: ${e.message}`;
+      }
+    };
+  });
+}
+
+export function fmt(value, digits = 2) {
+  if (value === null || value === undefined || Number.isNaN(value)) return "–";
+  return typeof value === "number" ? (Number.isInteger(value) ? String(value) : value.toFixed(digits)) : String(value);
+}

@@ -1,0 +1,254 @@
+// The labelling page: one pair at a time, synchronised videos, keys, undo, an outbox that
+// keeps every answer until the service has acknowledged it.
+//
+// An answer is held for UNDO_MS before it is sent: `u` takes it back while the pair is still
+// leased to this person (nothing was stored). The next pair is fetched at once, asking the
+// service not to hand back the held one. Answers not yet acknowledged live in localStorage
+// (the outbox), so a reload, a lost connection or a restarting service loses none of them.
+
+import { $, api, session, show } from "./common.js";
+
+const params = new URLSearchParams(location.search);
+const UNDO_MS = Number(params.get("undo_ms") ?? 2500);
+const RUN_ID = params.get("run");
+const OUTBOX_KEY = "rlhf.outbox";
+const SPEED_KEY = "rlhf.speed";
+
+const left = $("left");
+const right = $("right");
+const videos = [left, right];
+let current = null;      // the pair on screen (an AssignedQuery)
+let shownAt = 0;
+let held = null;         // {query, choice, response_ms, timer} within its undo window
+let labelled = 0;        // in this sitting
+let polling = null;
+let flushing = false;
+
+// --- messages ----------------------------------------------------------------------------
+
+function banner(text, kind = "error") {
+  const element = $("banner");
+  element.textContent = text ?? "";
+  element.className = kind === "info" ? "banner info" : "banner";
+  show(element, Boolean(text));
+}
+
+async function refreshStatus() {
+  let waiting = "";
+  try {
+    const w = await api("GET", "/api/v1/queries/waiting" + (RUN_ID ? `?run_id=${RUN_ID}` : ""));
+    waiting = ` · ${w.ready} waiting in the queue`;
+  } catch { /* the banner reports connection problems */ }
+  const pending = outbox().length;
+  $("status").textContent = `You labelled ${labelled} in this sitting${waiting}` +
+    (pending ? ` · ${pending} answer(s) not yet sent` : "");
+}
+
+// --- the outbox --------------------------------------------------------------------------
+
+function outbox() {
+  try { return JSON.parse(localStorage.getItem(OUTBOX_KEY) ?? "[]"); } catch { return []; }
+}
+
+function saveOutbox(items) { localStorage.setItem(OUTBOX_KEY, JSON.stringify(items)); }
+
+function enqueue(answer) {
+  saveOutbox([...outbox().filter((a) => a.query_id !== answer.query_id), answer]);
+}
+
+async function flush({ keepalive = false } = {}) {
+  if (flushing) return;
+  flushing = true;
+  let delay = 1000;
+  try {
+    while (outbox().length) {
+      const answer = outbox()[0];
+      try {
+        await api("POST", `/api/v1/queries/${answer.query_id}/labels`,
+          { choice: answer.choice, response_ms: answer.response_ms }, { keepalive });
+        labelled += 1;
+        saveOutbox(outbox().slice(1));
+        banner(null);
+      } catch (e) {
+        if (e.status === 409 && /already labeled/.test(e.message)) {
+          saveOutbox(outbox().slice(1));  // it was stored before the connection dropped
+        } else if (e.status === 409 || e.status === 404 || e.status === 422) {
+          saveOutbox(outbox().slice(1));
+          banner(`Your answer to pair ${answer.query_id} was not stored: ${e.message}.`, "info");
+        } else if (e.status === 401) {
+          banner("Your session has ended: log in again; your answers are kept until then.");
+          return;
+        } else {  // unreachable or 5xx: keep it and try again
+          banner(`Can't reach the labeling service (${e.message}). Your answer is kept and will be sent when it is back.`);
+          await new Promise((r) => setTimeout(r, delay));
+          delay = Math.min(delay * 2, 15000);
+        }
+      }
+    }
+  } finally {
+    flushing = false;
+    refreshStatus();
+  }
+}
+
+// --- the pair ----------------------------------------------------------------------------
+
+function setSpeed(rate) {
+  for (const v of videos) v.playbackRate = rate;
+  localStorage.setItem(SPEED_KEY, String(rate));
+  $("speed").value = String(rate);
+}
+
+function playing() { return !left.paused; }
+
+function setPlaying(on) {
+  for (const v of videos) (on ? v.play() : v.pause())?.catch?.(() => {});
+  $("play").innerHTML = on ? "Pause <kbd>space</kbd>" : "Play <kbd>space</kbd>";
+  $("play").setAttribute("aria-label", on ? "Pause both (space)" : "Play both (space)");
+}
+
+function restart() {
+  for (const v of videos) v.currentTime = 0;
+  setPlaying(true);
+}
+
+// keep the right video on the left one's clock (they have the same length)
+left.addEventListener("timeupdate", () => {
+  if (Math.abs(right.currentTime - left.currentTime) > 0.15 && right.readyState >= 2) right.currentTime = left.currentTime;
+});
+
+function display(query) {
+  current = query;
+  const pair = $("pair");
+  pair.dataset.queryId = query.id;
+  pair.dataset.leftStart = query.segments[0].start_step;
+  pair.dataset.rightStart = query.segments[1].start_step;
+  left.src = query.videos.left;
+  right.src = query.videos.right;
+  const rate = Number(localStorage.getItem(SPEED_KEY) ?? 1);
+  for (const v of videos) { v.defaultPlaybackRate = rate; v.playbackRate = rate; }
+  setPlaying(true);
+  shownAt = performance.now();
+  show($("empty"), false);
+  show($("work"), true);
+  setAnswering(true);
+}
+
+function setAnswering(enabled) {
+  for (const id of ["answer-left", "answer-right", "answer-equal", "answer-skip"]) $(id).disabled = !enabled;
+}
+
+function nothingWaiting() {
+  current = null;
+  for (const v of videos) { v.removeAttribute("src"); v.load(); }
+  $("pair").dataset.queryId = "";
+  show($("work"), false);
+  show($("empty"), true);
+  if (!polling) polling = setInterval(loadNext, 2000);
+}
+
+async function loadNext() {
+  const query = new URLSearchParams();
+  if (RUN_ID) query.set("run_id", RUN_ID);
+  if (held) query.append("exclude", held.query.id);
+  try {
+    const next = await api("GET", "/api/v1/queries/next?" + query);
+    if (next === null) {
+      if (current === null || held?.query.id === current.id) nothingWaiting();
+    } else {
+      if (polling) { clearInterval(polling); polling = null; }
+      display(next);
+    }
+    if (!outbox().length) banner(null);
+  } catch (e) {
+    banner(e.status === 0 || e.status >= 500 ? `Can't reach the labeling service (${e.message}); retrying.` :
+      `Could not get the next pair: ${e.message}`);
+    if (!polling) polling = setInterval(loadNext, 2000);
+  }
+  refreshStatus();
+}
+
+// --- answers and undo ----------------------------------------------------------------------
+
+function commitHeld() {
+  if (!held) return;
+  clearTimeout(held.timer);
+  enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+  held = null;
+  $("undo").disabled = true;
+  $("toast").textContent = "";
+  flush();
+}
+
+const WORDS = { left: "Left is better", right: "Right is better", equal: "Equally good", skip: "Can't tell" };
+
+function answer(choice) {
+  if (!current || (held && held.query.id === current.id)) return;
+  commitHeld();  // an earlier answer still in its window goes now
+  const response_ms = Math.round(performance.now() - shownAt);
+  held = { query: current, choice, response_ms, timer: setTimeout(commitHeld, UNDO_MS) };
+  $("undo").disabled = false;
+  $("toast").textContent = `“${WORDS[choice]}” for pair ${current.id}: sent in ${(UNDO_MS / 1000).toFixed(1)} s. Press U to undo.`;
+  setAnswering(false);
+  loadNext();
+}
+
+function undo() {
+  if (!held) {
+    $("toast").textContent = "Nothing to undo: an answer can be taken back only in the seconds before it is sent.";
+    return;
+  }
+  clearTimeout(held.timer);
+  const query = held.query;
+  held = null;
+  $("undo").disabled = true;
+  $("toast").textContent = `Answer to pair ${query.id} taken back.`;
+  if (polling) { clearInterval(polling); polling = null; }
+  display(query);  // still leased to this person; the pair fetched meanwhile comes back next
+}
+
+// --- wiring ------------------------------------------------------------------------------
+
+function wire() {
+  for (const button of document.querySelectorAll("[data-choice]")) {
+    button.addEventListener("click", () => answer(button.dataset.choice));
+  }
+  $("undo").addEventListener("click", undo);
+  $("play").addEventListener("click", () => setPlaying(!playing()));
+  $("restart").addEventListener("click", restart);
+  $("speed").addEventListener("change", (e) => setSpeed(Number(e.target.value)));
+  document.addEventListener("keydown", (event) => {
+    if (event.target.closest?.("input, select, textarea") || event.metaKey || event.ctrlKey || event.altKey) return;
+    const actions = {
+      ArrowLeft: () => answer("left"), ArrowRight: () => answer("right"), ArrowDown: () => answer("equal"),
+      "=": () => answer("equal"), s: () => answer("skip"), S: () => answer("skip"), u: undo, U: undo,
+      " ": () => setPlaying(!playing()),
+    };
+    const action = actions[event.key];
+    if (action) { event.preventDefault(); action(); }
+  });
+  // leaving the page sends an answer still in its undo window (and it stays in the outbox)
+  addEventListener("pagehide", () => {
+    if (held) {
+      clearTimeout(held.timer);
+      enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+      held = null;
+    }
+    if (outbox().length) flush({ keepalive: true });
+  });
+  addEventListener("online", () => flush());
+  setInterval(refreshStatus, 5000);
+  setInterval(() => { if (outbox().length) flush(); }, 10000);
+}
+
+async function main() {
+  await session({ roles: ["labeler", "teacher", "admin"] });
+  show($("labeler"), true);
+  $("speed").value = localStorage.getItem(SPEED_KEY) ?? "1";
+  wire();
+  await flush();
+  await loadNext();
+  document.body.dataset.ready = "true";
+}
+
+main();
