@@ -17,7 +17,7 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 
 # torch's CPU build first, in its own layer: a plain `torch` from PyPI would pull the CUDA wheels.
-RUN pip install torch==2.12.0 --index-url https://download.pytorch.org/whl/cpu
+RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
 # The project, with the trainer's packages (torch>=2.13 is already satisfied by the CPU build).
 WORKDIR /src

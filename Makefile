@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render bench-webui clean
 
 setup:
 	@scripts/setup.sh
@@ -33,3 +33,6 @@ bench-queries: setup
 
 bench-render: setup
 	.venv/bin/python benchmarks/bench_render.py
+
+bench-webui: setup
+	.venv/bin/python benchmarks/bench_webui.py

@@ -23,6 +23,8 @@ let held = null;         // {query, choice, response_ms, timer} within its undo 
 let labelled = 0;        // in this sitting
 let polling = null;
 let flushing = false;
+// page timings (ms since navigation), read by `make bench-webui`
+const timings = (window.rlhfTimings = { ready: null, shown: [], playing: [], answered: [] });
 
 // --- messages ----------------------------------------------------------------------------
 
@@ -129,6 +131,11 @@ function display(query) {
   for (const v of videos) { v.defaultPlaybackRate = rate; v.playbackRate = rate; }
   setPlaying(true);
   shownAt = performance.now();
+  timings.shown.push(shownAt);
+  let started = 0;
+  for (const v of videos) {
+    v.addEventListener("playing", () => { if (++started === 2) timings.playing.push(performance.now()); }, { once: true });
+  }
   show($("empty"), false);
   show($("work"), true);
   setAnswering(true);
@@ -185,6 +192,7 @@ const WORDS = { left: "Left is better", right: "Right is better", equal: "Equall
 function answer(choice) {
   if (!current || (held && held.query.id === current.id)) return;
   commitHeld();  // an earlier answer still in its window goes now
+  timings.answered.push(performance.now());
   const response_ms = Math.round(performance.now() - shownAt);
   held = { query: current, choice, response_ms, timer: setTimeout(commitHeld, UNDO_MS) };
   $("undo").disabled = false;
@@ -249,6 +257,7 @@ async function main() {
   await flush();
   await loadNext();
   document.body.dataset.ready = "true";
+  timings.ready = performance.now();
 }
 
 main();
