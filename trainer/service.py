@@ -264,7 +264,12 @@ class ServiceLabelSource:
         if not queries:
             return []
         body = [self._query_body(q, context) for q in queries]
-        batch = self.client.post_batch(self.run_id, body, key=f"session-{self.state.batches_posted}")
+        key = f"session-{self.state.batches_posted}"
+        batch = self.client.post_batch(self.run_id, body, key=key)
+        stored = [[s["start_step"] for s in q["segments"]] for q in batch["queries"]]
+        if stored != [[s["start_step"] for s in q["segments"]] for q in body]:
+            # a repeated session (after a resume) must be the same session, or labels would be misplaced
+            raise ServiceError(f"run {self.run_id} already has a different batch under Idempotency-Key {key!r}")
         self.state.batches_posted += 1
         ids = [q["id"] for q in batch["queries"]]
         for query_id, query in zip(ids, queries):

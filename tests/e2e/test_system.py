@@ -190,3 +190,32 @@ def test_demo_runs_the_loop_with_nobody_at_the_keyboard(tmp_path):
         database.dispose()
     assert run.n_queries > 0 and run.n_labels == run.n_queries and run.status == "finished"
     assert counts["videos"] == 2 * run.n_queries  # every pair rendered and stored
+
+
+def test_a_trainer_killed_mid_batch_resumes_and_uses_each_label_once(system, tmp_path):
+    out = tmp_path / "run"
+    trainer = system.trainer(out, "--checkpoint-every-steps", "500")
+    deadline = time.monotonic() + 240
+    run_id = None
+    while time.monotonic() < deadline:  # wait until a batch is posted and nobody has labelled it yet
+        marker = out / "service-run.json"
+        if marker.exists():
+            run_id = json.loads(marker.read_text())["run_id"]
+            if system.get(f"/api/v1/runs/{run_id}")["n_queries"] > 0 and (out / "checkpoint" / "state.pt").exists():
+                break
+        assert trainer.poll() is None, system.log("trainer.log")
+        time.sleep(0.5)
+    else:
+        pytest.fail(f"no batch posted:\n{system.log('trainer.log')}")
+    trainer.kill()  # mid-batch: its queries are in the service, unlabelled
+    trainer.wait(20)
+    posted = system.get(f"/api/v1/runs/{run_id}")["n_queries"]
+    system.teacher()
+    resumed = system.trainer(out, "--checkpoint-every-steps", "500", "--resume")
+    wait_for(resumed, 420, system)
+    summary = json.loads((out / "summary.json").read_text())
+    run = system.get(f"/api/v1/runs/{run_id}")
+    labels = system.get(f"/api/v1/runs/{run_id}/labels", after=0)["labels"]
+    assert run["n_queries"] >= posted and len(system.get("/api/v1/runs")) == 1  # the same run, no batch twice
+    assert summary["labels"] == summary["queries"] == run["n_queries"] == len(labels) == run["n_labeled"]
+    assert len({label["query_id"] for label in labels}) == len(labels)

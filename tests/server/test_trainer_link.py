@@ -96,6 +96,10 @@ def test_a_resumed_source_reads_on_from_its_cursor_and_reposts_nothing(link, app
     assert stale.submit([pending(1, 0), pending(2, 1000)], context) == ids  # the Idempotency-Key returns the same batch
     counts = api.counts()
     assert counts["queries"] == 2 and counts["labels"] == 2
+    other = ServiceLabelSource(resumed.client, run["id"], max_skips=3, wait=False)
+    other.load_state_dict({**checkpoint, "batches_posted": 0})
+    with pytest.raises(ServiceError, match="different batch under Idempotency-Key 'session-0'"):
+        other.submit([pending(1, 5), pending(2, 1000)], context)  # not the session that was posted
 
 
 def test_a_wrong_run_checkpoint_is_refused(link):

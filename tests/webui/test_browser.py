@@ -256,3 +256,33 @@ def test_dashboard(world, page):
         page.click("button[aria-label='revoke carol']")
         page.wait_for_function("() => !document.querySelector(\"button[aria-label='revoke carol']\")")
         assert http.get("/api/v1/me").status_code == 401
+
+
+def test_with_nothing_waiting_the_page_says_so_and_picks_up_new_pairs(world, page, clips):
+    bob = token(world.service.database_url, "labeler", "bob")
+    with world.http(bob) as http:  # someone else labels everything first
+        while (query := http.get("/api/v1/queries/next")).status_code == 200:
+            http.post(f"/api/v1/queries/{query.json()['id']}/labels", json={"choice": "equal"})
+    log_in(page, f"{world.service.url}/", world.labeler)
+    page.wait_for_selector("#empty:has-text('No pairs are waiting')")
+    assert "0 waiting in the queue" in page.inner_text("#status")
+    with world.http(world.trainer) as http:  # the trainer sends a new batch: it appears by itself
+        segments = [{"start_step": 90_000, "length": LENGTH}, {"start_step": 90_500, "length": LENGTH}]
+        batch = http.post(f"/api/v1/runs/{world.run['id']}/batches", json={"queries": [{"segments": segments}]}).json()
+        for side, data in (("left", clips[0]), ("right", clips[1])):
+            http.put(f"/api/v1/queries/{batch['queries'][0]['id']}/videos/{side}", content=data,
+                     headers={"Content-Type": "video/mp4"})
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{batch['queries'][0]['id']}'",
+                           timeout=10000)
+    page.wait_for_function(BOTH_PLAY, timeout=15000)
+    assert page.locator("#empty").is_hidden()
+
+
+def test_dashboard_export_link_downloads_the_run(world, page):
+    log_in(page, f"{world.service.url}/admin#run/{world.run['id']}", world.admin)
+    page.wait_for_selector("a[download]")
+    href = page.get_attribute("a[download]", "href")
+    response = page.request.get(f"{world.service.url}{href}")  # the page's session cookie
+    lines = [line for line in response.text().splitlines() if line]
+    assert response.status == 200 and len(lines) == 1 + QUERIES
+    assert '"type": "run"' in lines[0] and '"selection"' in lines[1]
