@@ -72,8 +72,8 @@ class MediaStore:
         final = self.path_for(sha256, content_type)
         if final.exists() and final.stat().st_size == len(data):
             return sha256
-        final.parent.mkdir(parents=True, exist_ok=True)
         try:
+            final.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=final.parent, prefix=".upload-")
             try:
                 with os.fdopen(fd, "wb") as handle:

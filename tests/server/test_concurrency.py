@@ -1,4 +1,7 @@
-"""32 concurrent labelers against the service as a real process: every query labelled exactly once."""
+"""Concurrent labelers against the service as a real process: every query labelled exactly once.
+
+32 labelers on one worker process (SQLite and PostgreSQL), and 64 labelers on four worker
+processes against PostgreSQL (leases and the feed's order must hold across processes)."""
 
 from __future__ import annotations
 
@@ -19,6 +22,16 @@ pytestmark = pytest.mark.slow
 
 
 def test_concurrent_labelers_label_each_query_once(service_process, database):
+    check_labelers(service_process, database, NUM_LABELERS)
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)
+def test_64_labelers_on_four_workers_label_each_query_once(service_process, database):
+    service_process.workers = 4
+    check_labelers(service_process, database, 64)
+
+
+def check_labelers(service_process, database, NUM_LABELERS: int) -> None:  # noqa: N803 (reads as the constant)
     service = service_process.start()
     trainer = make_token(database, "trainer", "trainer")
     with httpx.Client(base_url=service.url, timeout=30) as http:
