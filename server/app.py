@@ -20,6 +20,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from .auth import TokenCache
 from .db import Database
 from .media import MediaError, MediaStore
+from .models import Video
 from .repository import ServiceError
 from .routes import admin, batches, queries, runs
 from .settings import Settings
@@ -107,6 +108,10 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
             path = store.path_for(sha256, content_type)
             if path.exists():
                 return FileResponse(path, media_type=content_type, headers={"Cache-Control": "private, max-age=3600"})
+        with request.app.state.db.session(write=False) as session:
+            video = session.get(Video, sha256)
+        if video is not None and video.pruned_at is not None:
+            raise HTTPException(410, "the video was pruned (rlhf media prune) after its query was final")
         raise HTTPException(404, "no such video")
 
     for module in (runs, batches, queries, admin):

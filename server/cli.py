@@ -103,6 +103,52 @@ def token_create(
     typer.echo(_make_token(settings, role, name))
 
 
+media_app = typer.Typer(help="Stored videos.", no_args_is_help=True)
+app.add_typer(media_app, name="media")
+
+
+@media_app.command("prune")
+def media_prune(
+    older_than_days: Annotated[float, typer.Option(min=0, help="Keep videos of queries finished more recently.")] = 7.0,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only say what would be deleted.")] = False,
+    database_url: DatabaseOpt = None,
+    media_dir: Annotated[Optional[Path], typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+) -> None:
+    """Delete the video files of labelled or expired queries (and of none), keeping every database row.
+
+    The export needs only the database (queries, segments, labels, selection records and the
+    videos' hashes), so it is unchanged; a pruned video's URL answers 410."""
+    from datetime import timedelta
+
+    from . import migrate, repository
+    from .db import Database
+    from .media import MediaStore
+    from .models import utcnow
+
+    settings = _settings(database_url, media_dir)
+    migrate.upgrade(settings.database_url)
+    database = Database.from_settings(settings)
+    store = MediaStore(settings.media_dir, settings.secret_key)
+    removed = freed = 0
+    try:
+        with database.session(write=True) as session:
+            now = utcnow()
+            for video in repository.prunable_videos(session, now - timedelta(days=older_than_days)):
+                path = store.path_for(video.sha256, video.content_type)
+                if not dry_run:
+                    path.unlink(missing_ok=True)
+                    video.pruned_at = now
+                removed += 1
+                freed += video.size_bytes
+            if not dry_run:
+                session.commit()
+    finally:
+        database.dispose()
+
+    verb = "would delete" if dry_run else "deleted"
+    typer.echo(f"{verb} {removed} video file(s), {freed / 1e6:.1f} MB")
+
+
 def _register_trainer_commands() -> None:
     from trainer.cli import teacher, train
     from trainer.demo import demo

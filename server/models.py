@@ -137,6 +137,7 @@ class Video(Base):
     content_type: Mapped[str] = mapped_column(String(32))
     size_bytes: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    pruned_at: Mapped[datetime | None]  # the file was deleted by `rlhf media prune`; the row stays for the export
 
 
 class Query(Base):

@@ -550,3 +550,15 @@ def table_counts(session: Session) -> dict[str, int]:
     from .models import Base
 
     return {name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()}
+
+
+def prunable_videos(session: Session, before: datetime) -> list[Video]:
+    """Stored videos no open query needs: every query showing them is labelled or expired
+    (finished before `before`), or none refers to them and they are older than `before`."""
+    open_use = exists().where(
+        or_(Query.video_first == Video.sha256, Query.video_second == Video.sha256),
+        or_(Query.status.notin_(("labeled", "expired")), Query.finished_at.is_(None), Query.finished_at >= before),
+    )
+    return list(session.scalars(
+        select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use).order_by(Video.created_at)
+    ))

@@ -75,3 +75,32 @@ def test_token_create_reads_the_database_from_the_environment(tmp_path):
     result = rlhf("token", "create", "--role", "trainer", "--name", "t1", env=env)
     assert result.returncode == 0, result.stderr
     assert db_path.exists()
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_media_prune_deletes_only_videos_no_open_query_needs(database_url, api, settings):
+    from tests.server.conftest import auth
+
+    run = api.create_run()
+    labelled, waiting = api.ready_batch(run["id"], 2)["queries"]
+    query = api.next(api.labeler).json()
+    assert query["id"] == labelled["id"] and api.label(api.labeler, query["id"], "left").status_code == 201
+    files = sorted(p.name for p in settings.media_dir.rglob("*.mp4"))
+    assert len(files) == 4
+    export_before = api.client.get(f"/api/v1/runs/{run['id']}/export", headers=auth(api.admin)).text
+    env = {"RLHF_DATABASE_URL": database_url, "RLHF_MEDIA_DIR": str(settings.media_dir)}
+    dry = rlhf("media", "prune", "--older-than-days", "0", "--dry-run", env=env)
+    assert dry.returncode == 0 and "would delete 2 video file(s)" in dry.stdout
+    assert len(list(settings.media_dir.rglob("*.mp4"))) == 4
+    done = rlhf("media", "prune", "--older-than-days", "0", env=env)
+    assert done.returncode == 0 and "deleted 2 video file(s)" in done.stdout, done.stderr
+    left = sorted(p.name for p in settings.media_dir.rglob("*.mp4"))
+    assert left == sorted(f"{u.split('/')[-1].split('?')[0]}.mp4" for u in waiting["videos"].values())  # the open query's
+    assert api.client.get(f"/api/v1/runs/{run['id']}/export", headers=auth(api.admin)).text == export_before
+    gone = api.client.get(labelled["videos"]["left"])
+    assert gone.status_code == 410 and "pruned" in gone.json()["detail"]
+    assert api.client.get(waiting["videos"]["left"]).status_code == 200
+    again = rlhf("media", "prune", "--older-than-days", "0", env=env)
+    assert "deleted 0 video file(s)" in again.stdout
+    recent = rlhf("media", "prune", env=env)  # the default keeps a week
+    assert "deleted 0" in recent.stdout

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-import time
+import tempfile
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
@@ -18,6 +18,9 @@ from schemathesis.specs.openapi.checks import (
 
 CHECKS = [not_a_server_error]
 
+_tmp = tempfile.mkdtemp()
+SPEC_APP = create_app(Settings(database_url=f"sqlite:///{_tmp}/spec.sqlite3", media_dir=f"{_tmp}/media"))
+schema = schemathesis.openapi.from_asgi("/openapi.json", SPEC_APP).include(path_regex="^/api/v1/")
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def world(request, tmp_path_factory):
@@ -34,15 +37,7 @@ def world(request, tmp_path_factory):
     database.dispose()
 
 
-@pytest.fixture(scope="module")
-def fuzz_schema(world):
-    return schemathesis.openapi.from_asgi("/openapi.json", world.client.app).include(path_regex="^/api/v1/")
-
-
-schema = schemathesis.pytest.from_fixture("fuzz_schema")
-
-
 @schema.parametrize()
 @settings(max_examples=20, derandomize=True, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 def test_fuzz(case, world):
-    case.call_and_validate(headers=auth(world.admin), checks=CHECKS)
+    case.call_and_validate(headers=auth(world.admin), checks=CHECKS, app=world.client.app)
