@@ -22,10 +22,12 @@ from .db import Database
 from .media import MediaError, MediaStore
 from .models import Video
 from .repository import ServiceError
+from .schemas import error_responses
 from .routes import admin, batches, queries, runs
 from .settings import Settings
 
 log = logging.getLogger("rlhf.server")
+VIDEO_TYPES = ("video/mp4", "video/webm")
 
 
 def _json_safe(value):
@@ -82,7 +84,7 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         return JSONResponse({"detail": "the database is unavailable; try again shortly"}, status_code=503,
                             headers={"Retry-After": "1"})
 
-    @app.get("/healthz", tags=["health"])
+    @app.get("/healthz", tags=["health"], responses=error_responses(503))
     def healthz(request: Request) -> dict[str, str]:
         try:
             with request.app.state.db.session(write=False) as session:
@@ -91,7 +93,18 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
             raise HTTPException(503, "the database does not answer") from exc
         return {"status": "ok"}
 
-    @app.get("/media/{sha256}", tags=["media"], response_class=FileResponse)
+    @app.get(
+        "/media/{sha256}",
+        tags=["media"],
+        response_class=FileResponse,
+        responses={
+            200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
+            206: {"description": "The part of the video a Range header asked for.",
+                  "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
+            416: {"description": "The Range header asks for bytes the video does not have."},
+            **error_responses(403, 404, 410, 422, 503),
+        },
+    )
     def media_file(
         sha256: str,
         request: Request,

@@ -344,8 +344,15 @@ def _available(caller: Principal, now: datetime, run_id: int | None, exclude: Se
     return condition
 
 
-def waiting_count(session: Session, caller: Principal, run_id: int | None) -> int:
-    return session.scalar(select(func.count()).select_from(Query).where(_available(caller, utcnow(), run_id)))
+def waiting_count(session: Session, caller: Principal, run_id: int | None) -> tuple[int, list[tuple[Run, int]]]:
+    """What the caller could be given now: in all (or in `run_id`), and per running run."""
+    now = utcnow()
+    total = session.scalar(select(func.count()).select_from(Query).where(_available(caller, now, run_id)))
+    per_run = dict(session.execute(
+        select(Query.run_id, func.count()).where(_available(caller, now, None)).group_by(Query.run_id)
+    ).all())
+    runs = session.scalars(select(Run).where(or_(Run.status == "running", Run.id.in_(list(per_run)))).order_by(Run.id))
+    return total, [(run, per_run.get(run.id, 0)) for run in runs]
 
 
 def next_query(session: Session, caller: Principal, run_id: int | None, lease_s: float,

@@ -264,8 +264,17 @@ class RunStats(BaseModel):
     annotators: list[AnnotatorStats]
 
 
+class RunWaiting(BaseModel):
+    run_id: int
+    name: str
+    env: str
+    ready: int
+
+
 class Waiting(BaseModel):
-    ready: int = Field(description="Queries the caller could be given now.")
+    ready: int = Field(description="Queries the caller could be given now (in the run asked for, if any).")
+    runs: list[RunWaiting] = Field(default_factory=list, description="Running runs (and any with queries waiting), "
+                                   "with what the caller could be given in each: for picking a run to label.")
 
 
 class LabelIn(Input):
@@ -276,3 +285,48 @@ class LabelIn(Input):
 class LabelFeed(BaseModel):
     labels: list[LabelPublic]
     next_after: int = Field(description="Pass as `after` to read on from here.")
+
+
+# errors, as the OpenAPI document declares them
+
+
+class Error(BaseModel):
+    """Every error answer but a malformed request's: what went wrong, in words."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    loc: list[str | int] = Field(description="Where: `body`, `query`, `path` or `header`, then the field's path.")
+    msg: str
+    type: str
+    input: Any = None
+    ctx: dict[str, Any] | None = None
+
+
+class ValidationFailed(BaseModel):
+    """A malformed request (422): FastAPI's list of problems, or one sentence (an empty upload)."""
+
+    detail: list[ValidationIssue] | str
+
+
+ERROR_DESCRIPTIONS = {
+    401: "No token or session, an unknown or revoked one, or an Authorization header that is not 'Bearer <token>'.",
+    403: "The caller's role may not do this, the run belongs to another trainer, or the video link is invalid.",
+    404: "No row with that id.",
+    409: "The request conflicts with the current state (see `detail`).",
+    410: "The video was pruned after its query was final (`rlhf media prune`).",
+    413: "The video is larger than the service takes.",
+    415: "The body is not an MP4 or WebM video, or does not match its Content-Type.",
+    422: "The request is malformed: a parameter or the body fails validation.",
+    503: "The database is unavailable or overloaded; retry after `Retry-After` seconds.",
+    507: "The video could not be stored (disk full or similar).",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The `responses=` entries for the error answers a route can give, each `{"detail": ...}`."""
+    return {
+        code: {"model": ValidationFailed if code == 422 else Error, "description": ERROR_DESCRIPTIONS[code]}
+        for code in codes
+    }

@@ -6,20 +6,21 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from .. import repository as repo
 from .. import schemas, sessions
+from ..schemas import error_responses
 from ..auth import lookup
 from ..deps import AdminDep, AnyRoleDep, Id, ReadSession, WriteSession
 
 router = APIRouter(prefix="/api/v1", tags=["annotators"])
 
 
-@router.get("/me", response_model=schemas.Whoami)
+@router.get("/me", response_model=schemas.Whoami, responses=error_responses(401, 503))
 def whoami(caller: AnyRoleDep, session: ReadSession):
     from ..models import Annotator
 
     return schemas.Whoami.model_validate(session.get(Annotator, caller.id))
 
 
-@router.post("/session", response_model=schemas.Whoami)
+@router.post("/session", response_model=schemas.Whoami, responses=error_responses(401, 422, 503))
 def log_in(data: schemas.SessionCreate, request: Request, response: Response, session: ReadSession):
     """Log in with a token: the answer sets a session cookie (HttpOnly, SameSite=Strict) for the web UI."""
     from ..models import Annotator
@@ -42,7 +43,8 @@ def log_out() -> Response:
     return response
 
 
-@router.post("/annotators", status_code=status.HTTP_201_CREATED, response_model=schemas.AnnotatorCreated)
+@router.post("/annotators", status_code=status.HTTP_201_CREATED, response_model=schemas.AnnotatorCreated,
+             responses=error_responses(401, 403, 422, 503))
 def create_annotator(data: schemas.AnnotatorCreate, caller: AdminDep, session: WriteSession):
     """Make an annotator and its token. The token is in this answer only."""
     annotator, token = repo.create_annotator(session, data.name, data.role)
@@ -50,12 +52,13 @@ def create_annotator(data: schemas.AnnotatorCreate, caller: AdminDep, session: W
     return schemas.AnnotatorCreated(**schemas.AnnotatorPublic.model_validate(annotator).model_dump(), token=token)
 
 
-@router.get("/annotators", response_model=list[schemas.AnnotatorPublic])
+@router.get("/annotators", response_model=list[schemas.AnnotatorPublic], responses=error_responses(401, 403, 503))
 def list_annotators(caller: AdminDep, session: ReadSession):
     return [schemas.AnnotatorPublic.model_validate(a) for a in repo.list_annotators(session)]
 
 
-@router.post("/annotators/{annotator_id}/revoke", response_model=schemas.AnnotatorPublic)
+@router.post("/annotators/{annotator_id}/revoke", response_model=schemas.AnnotatorPublic,
+             responses=error_responses(401, 403, 404, 409, 422, 503))
 def revoke_annotator(annotator_id: Id, caller: AdminDep, session: WriteSession, request: Request):
     annotator = repo.revoke_annotator(session, annotator_id, caller)
     session.commit()

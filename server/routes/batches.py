@@ -8,6 +8,7 @@ from .. import repository as repo
 from .. import schemas, views
 from ..deps import Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..models import utcnow
+from ..schemas import error_responses
 
 router = APIRouter(prefix="/api/v1/batches", tags=["batches"])
 
@@ -21,12 +22,13 @@ def _batch_view(session, caller, batch_id: int, media, settings) -> schemas.Batc
     return views.batch_public(batch, counts, queries)
 
 
-@router.get("/{batch_id}", response_model=schemas.BatchPublic)
+@router.get("/{batch_id}", response_model=schemas.BatchPublic, responses=error_responses(401, 403, 404, 422, 503))
 def get_batch(batch_id: Id, caller: TrainerDep, session: ReadSession, media: MediaDep, settings: SettingsDep):
     return _batch_view(session, caller, batch_id, media, settings)
 
 
-@router.post("/{batch_id}/close", response_model=schemas.BatchPublic)
+@router.post("/{batch_id}/close", response_model=schemas.BatchPublic,
+             responses=error_responses(401, 403, 404, 422, 503))
 def close_batch(batch_id: Id, caller: TrainerDep, session: WriteSession, media: MediaDep, settings: SettingsDep):
     """Stop waiting: every query of the batch without a final label becomes `expired`."""
     batch = repo.get_batch(session, caller, batch_id)

@@ -14,6 +14,7 @@ from ..auth import Principal
 from ..deps import Id, LabelerDep, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..media import MediaError, check_video
 from ..models import utcnow
+from ..schemas import error_responses
 
 router = APIRouter(prefix="/api/v1/queries", tags=["queries"])
 
@@ -21,7 +22,7 @@ router = APIRouter(prefix="/api/v1/queries", tags=["queries"])
 @router.get(
     "/next",
     response_model=schemas.AssignedQuery,
-    responses={204: {"description": "No query is ready for this annotator."}},
+    responses={204: {"description": "No query is ready for this annotator."}, **error_responses(401, 403, 404, 422, 503)},
 )
 def next_query(
     caller: LabelerDep,
@@ -44,17 +45,20 @@ def next_query(
     return answer
 
 
-@router.get("/waiting", response_model=schemas.Waiting)
+@router.get("/waiting", response_model=schemas.Waiting, responses=error_responses(401, 403, 422, 503))
 def waiting(
     caller: LabelerDep,
     session: ReadSession,
     run_id: Annotated[int | None, Query(ge=1, le=schemas.DB_INT_MAX, description="Only queries of this run.")] = None,
 ):
     """How many queries the caller could be given now (for the labelling page's progress)."""
-    return schemas.Waiting(ready=repo.waiting_count(session, caller, run_id))
+    total, runs = repo.waiting_count(session, caller, run_id)
+    return schemas.Waiting(ready=total, runs=[
+        schemas.RunWaiting(run_id=run.id, name=run.name, env=run.env, ready=ready) for run, ready in runs])
 
 
-@router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic)
+@router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic,
+             responses=error_responses(401, 403, 404, 409, 422, 503))
 def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, session: WriteSession):
     """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
     label = repo.submit_label(session, caller, query_id, data)
@@ -65,6 +69,7 @@ def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, session:
 @router.put(
     "/{query_id}/videos/{side}",
     response_model=schemas.QueryPublic,
+    responses=error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507),
     openapi_extra={
         "requestBody": {
             "required": True,

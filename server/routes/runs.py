@@ -12,29 +12,33 @@ from .. import repository as repo
 from .. import schemas, views
 from ..deps import AdminDep, Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
 from ..models import utcnow
+from ..schemas import error_responses
 
 router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
 
+# the error answers of a route that reads one of the caller's runs by id
+RUN_ERRORS = error_responses(401, 403, 404, 422, 503)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunPublic)
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunPublic,
+             responses=error_responses(401, 403, 422, 503))
 def create_run(data: schemas.RunCreate, caller: TrainerDep, session: WriteSession, settings: SettingsDep):
     run = repo.create_run(session, caller, data, settings.max_skips_per_query)
     session.commit()
     return repo.run_public(session, [run])[0]
 
 
-@router.get("", response_model=list[schemas.RunPublic])
+@router.get("", response_model=list[schemas.RunPublic], responses=error_responses(401, 403, 503))
 def list_runs(caller: TrainerDep, session: ReadSession):
     return repo.run_public(session, repo.list_runs(session, caller))
 
 
-@router.get("/{run_id}", response_model=schemas.RunPublic)
+@router.get("/{run_id}", response_model=schemas.RunPublic, responses=RUN_ERRORS)
 def get_run(run_id: Id, caller: TrainerDep, session: ReadSession):
     return repo.run_public(session, [repo.get_run(session, caller, run_id)])[0]
 
 
-@router.patch("/{run_id}", response_model=schemas.RunPublic)
+@router.patch("/{run_id}", response_model=schemas.RunPublic, responses=RUN_ERRORS)
 def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session: WriteSession):
     run = repo.get_run(session, caller, run_id)
     run.status = data.status
@@ -42,7 +46,8 @@ def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session:
     return repo.run_public(session, [run])[0]
 
 
-@router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted)
+@router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted,
+             responses=RUN_ERRORS)
 def post_metrics(run_id: Id, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
     run = repo.get_run(session, caller, run_id)
     stored = repo.add_metrics(session, run, data)
@@ -50,7 +55,7 @@ def post_metrics(run_id: Id, data: schemas.MetricsIn, caller: TrainerDep, sessio
     return schemas.MetricsAccepted(stored=stored)
 
 
-@router.get("/{run_id}/metrics", response_model=list[schemas.MetricPoint])
+@router.get("/{run_id}/metrics", response_model=list[schemas.MetricPoint], responses=RUN_ERRORS)
 def get_metrics(
     run_id: Id,
     caller: TrainerDep,
@@ -65,7 +70,10 @@ def get_metrics(
     "/{run_id}/batches",
     status_code=status.HTTP_201_CREATED,
     response_model=schemas.BatchPublic,
-    responses={200: {"description": "A retry with the same Idempotency-Key: the batch made the first time."}},
+    responses={
+        200: {"description": "A retry with the same Idempotency-Key: the batch made the first time."},
+        **error_responses(401, 403, 404, 409, 422, 503),
+    },
 )
 def create_batch(
     run_id: Id,
@@ -89,7 +97,7 @@ def create_batch(
     return views.batch_public(batch, (len(queries), sum(q.status == "labeled" for q in queries)), queries)
 
 
-@router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic])
+@router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic], responses=RUN_ERRORS)
 def list_batches(run_id: Id, caller: TrainerDep, session: ReadSession):
     run = repo.get_run(session, caller, run_id)
     batches = repo.list_batches(session, run)
@@ -97,7 +105,7 @@ def list_batches(run_id: Id, caller: TrainerDep, session: ReadSession):
     return [views.batch_public(b, counts[b.id]) for b in batches]
 
 
-@router.get("/{run_id}/labels", response_model=schemas.LabelFeed)
+@router.get("/{run_id}/labels", response_model=schemas.LabelFeed, responses=RUN_ERRORS)
 def label_feed(
     run_id: Id,
     caller: TrainerDep,
@@ -110,13 +118,17 @@ def label_feed(
     return schemas.LabelFeed(labels=[views.label_public(x) for x in labels], next_after=labels[-1].id if labels else after)
 
 
-@router.get("/{run_id}/stats", response_model=schemas.RunStats)
+@router.get("/{run_id}/stats", response_model=schemas.RunStats, responses=RUN_ERRORS)
 def run_stats(run_id: Id, caller: TrainerDep, session: ReadSession):
     """Label distribution and per-annotator figures (for the dashboard)."""
     return repo.run_stats(session, repo.get_run(session, caller, run_id))
 
 
-@router.get("/{run_id}/export", response_class=StreamingResponse, responses={200: {"content": {"application/x-ndjson": {}}}})
+@router.get(
+    "/{run_id}/export",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/x-ndjson": {}}}, **RUN_ERRORS},
+)
 def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Request):
     """Every query of the run, one JSON object a line, with its segments, selection and labels."""
     run = repo.get_run(session, caller, run_id)

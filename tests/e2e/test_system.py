@@ -219,3 +219,21 @@ def test_a_trainer_killed_mid_batch_resumes_and_uses_each_label_once(system, tmp
     assert run["n_queries"] >= posted and len(system.get("/api/v1/runs")) == 1  # the same run, no batch twice
     assert summary["labels"] == summary["queries"] == run["n_queries"] == len(labels) == run["n_labeled"]
     assert len({label["query_id"] for label in labels}) == len(labels)
+
+
+def test_two_trainer_runs_share_one_service_and_one_teacher(system, tmp_path):
+    second_token = token(system.database_url, "trainer", "trainer-2")
+    first = system.trainer(tmp_path / "walker")
+    second = system.spawn(["train", *TINY, "--env", "cheetah_run", "--scheme", "entropy", "--server", system.service.url,
+                           "--token", second_token, "--out", str(tmp_path / "cheetah")], "trainer-2.log")
+    system.teacher()  # takes whatever is next, from either run
+    wait_for(first, 420, system)
+    wait_for(second, 420, system)
+    runs = {r["env"]: r for r in system.get("/api/v1/runs")}
+    assert set(runs) == {"walker_walk", "cheetah_run"}
+    for env, folder in (("walker_walk", "walker"), ("cheetah_run", "cheetah")):
+        summary = json.loads((tmp_path / folder / "summary.json").read_text())
+        run = runs[env]
+        labels = system.get(f"/api/v1/runs/{run['id']}/labels", after=0)["labels"]
+        assert summary["labels"] == summary["queries"] == run["n_queries"] == len(labels) > 0
+        assert {label["run_id"] for label in labels} == {run["id"]}  # each trainer got its own run's labels only

@@ -42,11 +42,17 @@ def test_a_tampered_session_cookie_is_refused(api):
 def test_waiting_counts_what_the_caller_could_be_given(api):
     run = api.create_run()
     api.ready_batch(run["id"], 3)
-    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.labeler)).json() == {"ready": 3}
-    first = api.next(api.labeler).json()
-    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.labeler)).json() == {"ready": 2}
+    other = api.create_run(name="other")
+    api.ready_batch(other["id"], 1)
+    waiting = lambda token, **params: api.client.get("/api/v1/queries/waiting", params=params,  # noqa: E731
+                                                     headers=auth(token)).json()
+    assert waiting(api.labeler)["ready"] == 4 and waiting(api.labeler, run_id=run["id"])["ready"] == 3
+    assert [(r["run_id"], r["ready"]) for r in waiting(api.labeler)["runs"]] == [(run["id"], 3), (other["id"], 1)]
+    first = api.next(api.labeler, run_id=run["id"]).json()
+    assert waiting(api.labeler, run_id=run["id"])["ready"] == 2
     assert api.label(api.labeler, first["id"], "left").status_code == 201
-    assert api.client.get("/api/v1/queries/waiting", headers=auth(api.teacher)).json() == {"ready": 2}
+    assert waiting(api.teacher, run_id=run["id"])["ready"] == 2
+    assert waiting(api.teacher)["runs"][1] == {"run_id": other["id"], "name": "other", "env": "walker_walk", "ready": 1}
 
 
 def test_exclude_leaves_a_held_query_for_later(api):

@@ -286,3 +286,25 @@ def test_dashboard_export_link_downloads_the_run(world, page):
     lines = [line for line in response.text().splitlines() if line]
     assert response.status == 200 and len(lines) == 1 + QUERIES
     assert '"type": "run"' in lines[0] and '"selection"' in lines[1]
+
+
+def test_a_labeler_can_pick_a_run_or_take_whatever_is_next(world, page, clips):
+    with world.http(world.trainer) as http:
+        other = http.post("/api/v1/runs", json={"env": "cheetah_run", "method": "entropy", "name": "second-run"}).json()
+        segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
+        batch = http.post(f"/api/v1/runs/{other['id']}/batches", json={"queries": [{"segments": segments}]}).json()
+        other_query = batch["queries"][0]["id"]
+        for side, data in (("left", clips[2]), ("right", clips[3])):
+            http.put(f"/api/v1/queries/{other_query}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+    log_in(page, f"{world.service.url}/", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    first, _ = shown(page)
+    assert first in world.first_start  # any run: the oldest pair, from the first run
+    page.wait_for_function("() => document.getElementById('run').options.length === 3")
+    assert "second-run · cheetah_run (1 waiting)" in page.inner_text("#run")
+    page.select_option("#run", str(other["id"]))
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{other_query}'")
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_selector("#empty:has-text('No pairs are waiting')", timeout=10000)  # that run has no more
+    page.select_option("#run", "")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{first}'")

@@ -10,7 +10,8 @@ import { $, api, session, show } from "./common.js";
 
 const params = new URLSearchParams(location.search);
 const UNDO_MS = Number(params.get("undo_ms") ?? 2500);
-const RUN_ID = params.get("run");
+const RUN_KEY = "rlhf.run";
+let RUN_ID = params.get("run") ?? localStorage.getItem(RUN_KEY) ?? "";
 const OUTBOX_KEY = "rlhf.outbox";
 const SPEED_KEY = "rlhf.speed";
 
@@ -35,11 +36,24 @@ function banner(text, kind = "error") {
   show(element, Boolean(text));
 }
 
+function fillRuns(runs, total) {
+  const select = $("run");
+  const options = [`<option value="">any run (${total} waiting)</option>`].concat(runs.map((r) =>
+    `<option value="${r.run_id}">${r.name.replace(/[<&>"]/g, "")} · ${r.env} (${r.ready} waiting)</option>`));
+  if (RUN_ID && !runs.some((r) => String(r.run_id) === RUN_ID)) options.push(`<option value="${RUN_ID}">run ${RUN_ID}</option>`);
+  select.innerHTML = options.join("");
+  select.value = RUN_ID;
+}
+
 async function refreshStatus() {
   let waiting = "";
   try {
-    const w = await api("GET", "/api/v1/queries/waiting" + (RUN_ID ? `?run_id=${RUN_ID}` : ""));
+    const [w, all] = await Promise.all([
+      api("GET", "/api/v1/queries/waiting" + (RUN_ID ? `?run_id=${RUN_ID}` : "")),
+      RUN_ID ? api("GET", "/api/v1/queries/waiting") : null,
+    ]);
     waiting = ` · ${w.ready} waiting in the queue`;
+    if (document.activeElement !== $("run")) fillRuns(w.runs, (all ?? w).ready);
   } catch { /* the banner reports connection problems */ }
   const pending = outbox().length;
   $("status").textContent = `You labelled ${labelled} in this sitting${waiting}` +
@@ -225,6 +239,13 @@ function wire() {
   $("play").addEventListener("click", () => setPlaying(!playing()));
   $("restart").addEventListener("click", restart);
   $("speed").addEventListener("change", (e) => setSpeed(Number(e.target.value)));
+  $("run").addEventListener("change", (e) => {  // the pair on screen is let go (its lease runs out)
+    RUN_ID = e.target.value;
+    localStorage.setItem(RUN_KEY, RUN_ID);
+    e.target.blur();
+    current = null;
+    loadNext();
+  });
   document.addEventListener("keydown", (event) => {
     if (event.target.closest?.("input, select, textarea") || event.metaKey || event.ctrlKey || event.altKey) return;
     const actions = {
