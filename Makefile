@@ -14,7 +14,7 @@ serve: setup
 	.venv/bin/rlhf serve --host 127.0.0.1 --port 8000 --admin-token
 
 bench-service: setup
-	.venv/bin/python benchmarks/bench_service.py
+	.venv/bin/python benchmarks/bench_service.py $(ARGS)
 
 clean:
 	rm -rf .venv data .pytest_cache
