@@ -18,7 +18,7 @@ from trainer.render import SegmentRenderer, VideoSpec, encode_mp4
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = ROOT / "test-artifacts"
-SIZE, LENGTH, QUERIES = 128, 30, 8
+SIZE, LENGTH, QUERIES = 128, 30, 16
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
 
 
@@ -149,7 +149,8 @@ def test_labelling_page(world, page):
 
     # keyboard and click answers, stored with the canonical outcome whichever side was shown where
     seen_swapped, seen_straight, done = False, False, set()
-    for attempt, how in enumerate(["ArrowLeft", "click-right", "ArrowRight", "click-left", "ArrowLeft", "ArrowRight"]):
+    ways = ["ArrowLeft", "click-right", "ArrowRight", "click-left"] * 3  # each lease's side order is a coin flip:
+    for attempt, how in enumerate(ways):  # seeing both orders within 12 answers fails once in 2,000 runs
         query_id, left_start = shown(page)
         page.wait_for_function(BOTH_PLAY, timeout=15000)
         choice = "left" if how.endswith("Left") or how == "click-left" else "right"
@@ -230,7 +231,7 @@ def test_dashboard(world, page):
     page.fill("#token", world.admin)
     page.click("#login-form button[type=submit]")
     page.wait_for_selector("text=browser-run")
-    assert "8 / 40" in page.inner_text("#view")  # queries asked of the budget
+    assert f"{QUERIES} / 40" in page.inner_text("#view")  # queries asked of the budget
     page.click("text=browser-run")
     page.wait_for_selector(".batch-progress")
     assert page.inner_text(".batch-progress") == f"1 / {QUERIES}"
