@@ -175,18 +175,25 @@ def plot(runs: list[Run]) -> None:
             continue
         if figure == "ablations":
             series += [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
-        fig, ax = plt.subplots(figsize=(7.5, 4.5))
+        fig, (ax, by_queries) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
         for label, members in series:
             curves = [read_curve(r.result) for r in members]
             steps = [p["step"] for p in curves[0]]
             returns = np.array([[p["eval_return"] for p in c][: len(steps)] for c in curves])
+            queries = np.array([[p["queries"] for p in c][: len(steps)] for c in curves]).mean(0)
             mean, std = returns.mean(0), returns.std(0)
-            ax.plot(steps, mean, label=f"{label} ({len(members)} seeds)")
+            seeds = f"{len(members)} seed{'s' if len(members) > 1 else ''}"
+            line, = ax.plot(steps, mean, label=f"{label} ({seeds})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+            if members[0].scheme != "sac":  # SAC asks nothing
+                by_queries.plot(queries, mean, color=line.get_color(), marker=".")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("true episode return (deterministic evaluation)")
         ax.set_title(f"{env}: {figure}, cpu profile, budget {BUDGET}")
-        ax.grid(alpha=0.3)
+        by_queries.set_xlabel("queries asked so far")
+        by_queries.set_title("the same runs against queries asked")
+        for a in (ax, by_queries):
+            a.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(RESULTS / f"{figure}-{env}.png", dpi=120)
