@@ -171,7 +171,9 @@ function nothingWaiting() {
 async function loadNext() {
   const query = new URLSearchParams();
   if (RUN_ID) query.set("run_id", RUN_ID);
-  if (held) query.append("exclude", held.query.id);
+  // neither the answer in its undo window nor those still being sent may come back
+  const exclude = [...new Set([held?.query.id, ...outbox().map((a) => a.query_id)])].filter(Boolean).slice(0, 20);
+  for (const id of exclude) query.append("exclude", id);
   try {
     const next = await api("GET", "/api/v1/queries/next?" + query);
     if (next === null) {
