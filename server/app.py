@@ -10,20 +10,22 @@ from typing import Annotated
 
 from fastapi import FastAPI, HTTPException, Query, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .auth import TokenCache
 from .db import Database
 from .media import MediaError, MediaStore
 from .models import Video
 from .repository import ServiceError
-from .schemas import error_responses
 from .routes import admin, batches, queries, runs
+from .schemas import error_responses
 from .settings import Settings
 
 log = logging.getLogger("rlhf.server")
@@ -68,6 +70,17 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     async def media_error(_request: Request, exc: MediaError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        # FastAPI answers a JSON body it cannot decode to text (not UTF-8) with a bare 400; it is as
+        # malformed as broken JSON, which is a 422, so answer it the same way.
+        if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError | RecursionError):
+            issue = {"type": "json_invalid", "loc": ["body"], "msg": "JSON decode error", "input": {},
+                     "ctx": {"error": "the body is not UTF-8 JSON" if isinstance(exc.__cause__, UnicodeDecodeError)
+                             else "the body is nested too deeply"}}
+            return JSONResponse({"detail": [issue]}, status_code=422)
+        return await http_exception_handler(request, exc)
+
     @app.exception_handler(RequestValidationError)
     async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
@@ -101,6 +114,7 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
             200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
             206: {"description": "The part of the video a Range header asked for.",
                   "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
+            400: {"description": "A malformed Range header (an end before its start, a unit other than bytes)."},
             416: {"description": "The Range header asks for bytes the video does not have."},
             **error_responses(403, 404, 410, 422, 503),
         },

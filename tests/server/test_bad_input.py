@@ -548,6 +548,10 @@ BODY_CASES = [
          lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk", "method": "duo", "config": {"lr": NaN}}')),
     case("run-config-too-large", 422, "body.config: Value error, too large", post_run({**RUN, "config": {"x": "y" * 70_000}})),
     case("run-broken-json", 422, "JSON decode error", lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk",')),
+    # found by test_fuzz: FastAPI answered these two with a bare 400, which the contract has not
+    case("run-body-not-utf8", 422, "body: JSON decode error",
+         lambda w: w.req("POST", "/api/v1/runs", content=b'{"env": "walker_\xff", "method": "duo"}', headers=JSON_TYPE)),
+    case("run-body-nested-too-deeply", 422, "body: JSON decode error", lambda w: w.raw("POST", "/api/v1/runs", "[" * 100_000)),
     case("run-empty-body", 422, "body: " + REQUIRED, lambda w: w.req("POST", "/api/v1/runs")),
     case("patch-run-unknown-status", 422, "body.status: Input should be 'running', 'finished', 'failed' or 'stopped'",
          lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json={"status": "done"})),
