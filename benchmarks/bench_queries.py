@@ -222,11 +222,24 @@ def plot_teachers(plt, series: list[tuple[str, list[Run]]]) -> None:
 
 
 def markdown(summary: list[dict]) -> str:
-    lines = ["| part | env | run | seeds | final return | queries asked |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = ["| part | env | run | seeds | return at 60k steps (mean ± std) | queries asked |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for s in summary:
         lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | "
                      f"{s['final_mean']:.0f} ± {s['final_std']:.0f} | {s['queries_asked']:.0f} |")
     return "\n".join(lines)
+
+
+README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.py --readme` -->"
+README_END = "<!-- end of bench-queries table -->"
+
+
+def write_readme(table: str) -> None:
+    path = ROOT / "README.md"
+    text = path.read_text()
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    path.write_text(f"{head}{README_START}\n{table}\n{README_END}{tail}")
 
 
 def main() -> None:
@@ -238,6 +251,7 @@ def main() -> None:
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-queries")
     parser.add_argument("--aggregate-only", action="store_true")
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
+    parser.add_argument("--readme", action="store_true", help="also write the table into README.md")
     args = parser.parse_args()
     runs = plan(args.parts.split(","), [int(s) for s in args.seeds.split(",")])
     todo = [r for r in runs if not r.result.exists()]
@@ -254,6 +268,8 @@ def main() -> None:
             list(pool.map(lambda run: execute(run, args.runs_dir), todo))
     summary = aggregate(runs)
     print(markdown(summary))
+    if args.readme:
+        write_readme(markdown(summary))
     print(f"results: {RESULTS}")
 
 
