@@ -26,25 +26,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from trainer.envs import make_env  # noqa: E402
+from trainer.envs import make_env, random_rollout_states  # noqa: E402
 from trainer.labels import PendingQuery, SessionContext  # noqa: E402
 from trainer.render import SegmentRenderer, VideoSpec, encode_mp4, video_fps  # noqa: E402
 
 
-def rollout(name: str, steps: int, seed: int = 0) -> np.ndarray:
-    env = make_env(name, seed)
-    env.reset()
-    rng = np.random.default_rng(seed)
-    states = []
-    for _ in range(steps):
-        states.append(env.sim_state())
-        if env.step(rng.uniform(-1, 1, env.action_dim)).truncated:
-            env.reset()
-    return np.array(states)
-
-
 def pair_costs(name: str, pairs: int, spec: VideoSpec) -> tuple[float, float]:
-    states = rollout(name, 50 * (2 * pairs + 1))
+    states = random_rollout_states(name, 50 * (2 * pairs + 1))
     render_s, encode_s = [], []
     with SegmentRenderer(name, spec) as renderer:
         renderer.frames(states[:1])  # the GL context and first frame
@@ -82,7 +70,7 @@ def batch_to_ready(name: str, batch: int, spec: VideoSpec) -> tuple[float, float
         source = ServiceLabelSource(client, run["id"], max_skips=3, renderer=worker, wait=False,
                                     video={"width": spec.width, "height": spec.height, "fps": fps})
         # warm the worker (its imports and GL context) with one pair before timing
-        states = rollout(name, 50 * (2 * batch + 2))
+        states = random_rollout_states(name, 50 * (2 * batch + 2))
         queries = [_query(i, states) for i in range(batch + 1)]
         source.submit(queries[:1], SessionContext(0.0, 50))
         worker.wait(120)

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from server import migrate, repository  # noqa: E402
 from server.db import Database, make_engine  # noqa: E402
 from tests.conftest import ServiceProcess, free_port  # noqa: E402
-from trainer.envs import make_env  # noqa: E402
+from trainer.envs import random_rollout_states  # noqa: E402
 from trainer.render import SegmentRenderer, VideoSpec, encode_mp4  # noqa: E402
 
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -45,15 +45,7 @@ def make_tokens(url: str) -> dict[str, str]:
 
 
 def seed(service: ServiceProcess, token: str, queries: int, length: int = 50) -> None:
-    env = make_env("walker_walk", 0)
-    env.reset()
-    rng = np.random.default_rng(0)
-    states = []
-    for _ in range(2 * queries * length):
-        states.append(env.sim_state())
-        env.step(rng.uniform(-1, 1, env.action_dim))
-        if len(states) % 1000 == 0:
-            env.reset()
+    states = random_rollout_states("walker_walk", 2 * queries * length)
     with SegmentRenderer("walker_walk", VideoSpec()) as renderer:
         clips = [encode_mp4(renderer.frames(np.array(states[i : i + length])), renderer.fps)
                  for i in range(0, len(states), length)]

@@ -60,45 +60,32 @@ def bearer_token(request: Request) -> str | None:
 
 async def current_principal(request: Request) -> Principal:
     token = bearer_token(request)
-    if token is None:
-        cookie = request.cookies.get(sessions.COOKIE)
-        if cookie is not None:
-            return await _session_principal(request, cookie)
+    if token is not None:
+        return await _cached_principal(request, hash_token(token), lookup, token)
+    cookie = request.cookies.get(sessions.COOKIE)
+    if cookie is None:
         raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'", {"WWW-Authenticate": "Bearer"})
-    token_hash = hash_token(token)
-    cache = request.app.state.token_cache
-    principal = cache.get(token_hash)
-    if principal is None:
-        principal = await run_in_threadpool(_lookup, request, token)
-        if principal is None:
-            raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
-        cache.put(token_hash, principal)
-    return principal
-
-
-def _lookup(request: Request, token: str) -> Principal | None:
-    with request.app.state.db.session(write=False) as session:
-        return lookup(session, token)
-
-
-async def _session_principal(request: Request, cookie: str) -> Principal:
     annotator_id = sessions.annotator_of(request.app.state.media.secret, cookie)
     if annotator_id is None:
         raise HTTPException(401, "the session has expired or is invalid: log in again", {"WWW-Authenticate": "Bearer"})
+    return await _cached_principal(request, f"session:{cookie}", lookup_id, annotator_id)
+
+
+async def _cached_principal(request: Request, key: str, find, value) -> Principal:
+    """The caller from the token cache, or from the database (`find(session, value)`) on a miss."""
     cache = request.app.state.token_cache
-    key = f"session:{cookie}"
     principal = cache.get(key)
     if principal is None:
-        principal = await run_in_threadpool(_lookup_id, request, annotator_id)
+        principal = await run_in_threadpool(_find, request, find, value)
         if principal is None:
             raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
         cache.put(key, principal)
     return principal
 
 
-def _lookup_id(request: Request, annotator_id: int) -> Principal | None:
+def _find(request: Request, find, value) -> Principal | None:
     with request.app.state.db.session(write=False) as session:
-        return lookup_id(session, annotator_id)
+        return find(session, value)
 
 
 def require(*roles: str):

@@ -170,3 +170,18 @@ def make_env(name: str, seed: int) -> Env:
     if "-" in name:
         return MetaWorldEnv(name, seed)
     return DMControlEnv(name, seed)
+
+
+def random_rollout_states(name: str, steps: int, seed: int = 0) -> np.ndarray:
+    """The simulator states of `steps` uniformly random actions (new episodes as needed):
+    material for rendering checks and benchmarks."""
+    env = make_env(name, seed)
+    env.reset()
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(steps):
+        states.append(env.sim_state())
+        result = env.step(rng.uniform(-1, 1, env.action_dim))
+        if result.terminated or result.truncated:
+            env.reset()
+    return np.array(states)

@@ -5,19 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trainer.envs import make_env
+from trainer.envs import make_env, random_rollout_states
 from trainer.render import SegmentRenderer, VideoSpec, decode_frames, encode_mp4, video_fps
-
-
-def rollout_states(name: str, steps: int, seed: int = 0) -> np.ndarray:
-    env = make_env(name, seed)
-    env.reset()
-    rng = np.random.default_rng(seed)
-    states = []
-    for _ in range(steps):
-        states.append(env.sim_state())
-        env.step(rng.uniform(-1, 1, env.action_dim))
-    return np.array(states)
 
 
 def body_pixels(frame: np.ndarray, family: str) -> int:
@@ -30,7 +19,7 @@ def body_pixels(frame: np.ndarray, family: str) -> int:
 
 @pytest.mark.parametrize("name, family", [("walker_walk", "dmc"), ("drawer-open", "metaworld")])
 def test_frames_show_the_body_and_follow_the_states(name, family):
-    states = rollout_states(name, 30)
+    states = random_rollout_states(name, 30)
     with SegmentRenderer(name, VideoSpec(96, 96)) as renderer:
         frames = renderer.frames(states)
         again = renderer.frames(states[:1])
@@ -44,7 +33,7 @@ def test_frames_show_the_body_and_follow_the_states(name, family):
 
 def test_metaworld_frames_are_upright():
     """Meta-World's corner camera is upside down; turned, the floor is below the arm."""
-    states = rollout_states("drawer-open", 1)
+    states = random_rollout_states("drawer-open", 1)
     with SegmentRenderer("drawer-open", VideoSpec(96, 96)) as renderer:
         frame = renderer.frames(states)[0]
     arm_rows = np.nonzero((frame[..., 0] > 120) & (frame[..., 1] < 60) & (frame[..., 2] < 60))[0]
@@ -52,7 +41,7 @@ def test_metaworld_frames_are_upright():
 
 
 def test_video_plays_in_a_browser_format_and_keeps_every_frame():
-    states = rollout_states("walker_walk", 50)
+    states = random_rollout_states("walker_walk", 50)
     with SegmentRenderer("walker_walk", VideoSpec(96, 96)) as renderer:
         frames = renderer.frames(states)
         fps = renderer.fps

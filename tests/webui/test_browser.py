@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import ROOT, ServiceProcess, free_port, fresh_database_url
 from tests.e2e.test_system import token
-from trainer.envs import make_env
+from trainer.envs import random_rollout_states
 from trainer.render import SegmentRenderer, VideoSpec, encode_mp4
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -25,13 +25,7 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's ch
 @pytest.fixture(scope="module")
 def clips() -> list[bytes]:
     """Real videos of walker_walk segments, two per query."""
-    env = make_env("walker_walk", 0)
-    env.reset()
-    rng = np.random.default_rng(0)
-    states = []
-    for _ in range(LENGTH * 2 * QUERIES):
-        states.append(env.sim_state())
-        env.step(rng.uniform(-1, 1, env.action_dim))
+    states = random_rollout_states("walker_walk", LENGTH * 2 * QUERIES)
     with SegmentRenderer("walker_walk", VideoSpec(SIZE, SIZE)) as renderer:
         return [encode_mp4(renderer.frames(np.array(states[i : i + LENGTH])), renderer.fps)
                 for i in range(0, len(states), LENGTH)]
