@@ -23,6 +23,7 @@ from server import repository
 from server.db import Database, make_engine
 from server.models import Run
 from tests.conftest import ROOT, ServiceProcess, fresh_database_url, free_port
+from tests.server.conftest import make_token
 from trainer.render import decode_frames
 
 TINY = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "duo", "--steps", "1600", "--no-progress",
@@ -32,12 +33,9 @@ TINY = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "duo", "--steps"
 def token(database_url: str, role: str, name: str) -> str:
     database = Database(make_engine(database_url, pool_size=1))
     try:
-        with database.session(write=True) as session:
-            _, plain = repository.create_annotator(session, name, role)
-            session.commit()
+        return make_token(database, role, name)
     finally:
         database.dispose()
-    return plain
 
 
 class System:
