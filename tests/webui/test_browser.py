@@ -138,7 +138,7 @@ def test_labelling_page(world, page):
     t0 = page.evaluate("document.getElementById('left').currentTime")
     page.wait_for_timeout(400)
     assert page.evaluate("document.getElementById('left').currentTime") != t0  # time moves
-    assert "waiting in the queue" in page.inner_text("#status")
+    page.wait_for_selector("#status:has-text('waiting in the queue')")  # filled in by its own request
     page.screenshot(path=str(ARTIFACTS / "label-page.png"))
 
     # keyboard and click answers, stored with the canonical outcome whichever side was shown where
@@ -260,7 +260,7 @@ def test_with_nothing_waiting_the_page_says_so_and_picks_up_new_pairs(world, pag
             http.post(f"/api/v1/queries/{query.json()['id']}/labels", json={"choice": "equal"})
     log_in(page, f"{world.service.url}/", world.labeler)
     page.wait_for_selector("#empty:has-text('No pairs are waiting')")
-    assert "0 waiting in the queue" in page.inner_text("#status")
+    page.wait_for_selector("#status:has-text('0 waiting in the queue')")
     with world.http(world.trainer) as http:  # the trainer sends a new batch: it appears by itself
         segments = [{"start_step": 90_000, "length": LENGTH}, {"start_step": 90_500, "length": LENGTH}]
         batch = http.post(f"/api/v1/runs/{world.run['id']}/batches", json={"queries": [{"segments": segments}]}).json()
