@@ -46,10 +46,12 @@ def lookup(session: Session, token: str) -> Principal | None:
     return None if row is None else Principal(row.id, row.name, row.role)
 
 
-def lookup_id(session: Session, annotator_id: int) -> Principal | None:
+def lookup_session(session: Session, cookie: tuple[int, int]) -> Principal | None:
+    """The caller of a session cookie `(annotator id, epoch)`: not revoked, and not logged out since."""
+    annotator_id, epoch = cookie
     row = session.execute(
         select(Annotator.id, Annotator.name, Annotator.role).where(
-            Annotator.id == annotator_id, Annotator.revoked_at.is_(None)
+            Annotator.id == annotator_id, Annotator.session_epoch == epoch, Annotator.revoked_at.is_(None)
         )
     ).first()
     return None if row is None else Principal(row.id, row.name, row.role)

@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from . import sessions
-from .auth import Principal, hash_token, lookup, lookup_id
+from .auth import Principal, hash_token, lookup, lookup_session
 from .media import MediaStore
 from .schemas import DB_INT_MAX
 from .settings import Settings
@@ -71,20 +71,22 @@ async def current_principal(request: Request) -> Principal:
     fetch_site = request.headers.get("sec-fetch-site")
     if fetch_site is not None and fetch_site not in ("same-origin", "none"):
         raise HTTPException(403, f"a session cookie is accepted only from this service's own pages, not {fetch_site!r}")
-    annotator_id = sessions.annotator_of(request.app.state.media.secret, cookie)
-    if annotator_id is None:
+    signed = sessions.read_cookie(request.app.state.media.secret, cookie)
+    if signed is None:
         raise HTTPException(401, "the session has expired or is invalid: log in again", {"WWW-Authenticate": "Bearer"})
-    return await _cached_principal(request, f"session:{cookie}", lookup_id, annotator_id)
+    return await _cached_principal(request, f"session:{cookie}", lookup_session, signed,
+                                   "the session has ended (logged out or revoked): log in again")
 
 
-async def _cached_principal(request: Request, key: str, find, value) -> Principal:
+async def _cached_principal(request: Request, key: str, find, value,
+                            refused: str = "unknown or revoked token") -> Principal:
     """The caller from the token cache, or from the database (`find(session, value)`) on a miss."""
     cache = request.app.state.token_cache
     principal = cache.get(key)
     if principal is None:
         principal = await run_in_threadpool(_find, request, find, value)
         if principal is None:
-            raise HTTPException(401, "unknown or revoked token", {"WWW-Authenticate": "Bearer"})
+            raise HTTPException(401, refused, {"WWW-Authenticate": "Bearer"})
         cache.put(key, principal)
     return principal
 

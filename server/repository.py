@@ -84,6 +84,16 @@ def revoke_annotator(session: Session, annotator_id: int, caller: Principal) -> 
     return annotator
 
 
+def end_sessions(session: Session, annotator_id: int, epoch: int) -> bool:
+    """Log out: move the annotator past `epoch`, ending every cookie made at it. False when a
+    later log-out already did (the cookie was stale), so that two log-outs move it once."""
+    result = session.execute(
+        update(Annotator).where(Annotator.id == annotator_id, Annotator.session_epoch == epoch)
+        .values(session_epoch=Annotator.session_epoch + 1)
+    )
+    return result.rowcount == 1
+
+
 # runs and metrics
 
 

@@ -29,15 +29,24 @@ def log_in(data: schemas.SessionCreate, request: Request, response: Response, se
     if principal is None:
         raise HTTPException(401, "that token is not valid, or it was revoked", {"WWW-Authenticate": "Bearer"})
     settings = request.app.state.settings
-    cookie = sessions.make_cookie(request.app.state.media.secret, principal.id, settings.session_s)
+    annotator = session.get(Annotator, principal.id)
+    cookie = sessions.make_cookie(request.app.state.media.secret, principal.id, annotator.session_epoch,
+                                  settings.session_s)
     response.set_cookie(sessions.COOKIE, cookie, max_age=settings.session_s, httponly=True, samesite="strict", path="/",
                         secure=request.url.scheme == "https")
-    return schemas.Whoami.model_validate(session.get(Annotator, principal.id))
+    return schemas.Whoami.model_validate(annotator)
 
 
-@router.delete("/session", status_code=status.HTTP_204_NO_CONTENT)
-def log_out() -> Response:
-    """Forget the session cookie."""
+@router.delete("/session", status_code=status.HTTP_204_NO_CONTENT, responses=error_responses(503))
+def log_out(request: Request, session: WriteSession) -> Response:
+    """End the session: the cookie is deleted, and it and every other cookie of the same annotator
+    (another browser's, or a copy) stop working. Bearer tokens are not affected."""
+    value = request.cookies.get(sessions.COOKIE)
+    signed = None if value is None else sessions.read_cookie(request.app.state.media.secret, value)
+    if signed is not None:
+        if repo.end_sessions(session, *signed):
+            session.commit()
+            request.app.state.token_cache.forget_annotator(signed[0])
     response = Response(status_code=status.HTTP_204_NO_CONTENT)
     response.delete_cookie(sessions.COOKIE, path="/")
     return response

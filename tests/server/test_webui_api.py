@@ -32,11 +32,51 @@ def test_a_revoked_annotators_session_stops_working(api):
 
 def test_a_tampered_session_cookie_is_refused(api):
     api.client.post("/api/v1/session", json={"token": api.labeler})
-    annotator_id, expires, signature = api.client.cookies.get("rlhf_session").split(".")
+    annotator_id, epoch, expires, signature = api.client.cookies.get("rlhf_session").split(".")
     api.client.cookies.clear()
-    api.client.cookies.set("rlhf_session", f"{int(annotator_id) - 2}.{expires}.{signature}")  # someone else's id
-    response = api.client.get("/api/v1/me")
-    assert response.status_code == 401 and "log in again" in response.json()["detail"]
+    for forged in (f"{int(annotator_id) - 2}.{epoch}.{expires}.{signature}",  # someone else's id
+                   f"{annotator_id}.{int(epoch) + 1}.{expires}.{signature}",  # an epoch it was not made at
+                   f"{annotator_id}.{expires}.{signature}"):  # the format before epochs
+        api.client.cookies.set("rlhf_session", forged)
+        response = api.client.get("/api/v1/me")
+        assert response.status_code == 401 and "log in again" in response.json()["detail"]
+
+
+def test_logging_out_ends_every_copy_of_the_session_but_not_the_token(api):
+    first = api.client.post("/api/v1/session", json={"token": api.labeler}).cookies["rlhf_session"]
+    second = api.client.post("/api/v1/session", json={"token": api.labeler}).cookies["rlhf_session"]  # another browser
+    api.client.cookies.clear()
+    api.client.cookies.set("rlhf_session", first)
+    assert api.client.delete("/api/v1/session").status_code == 204
+    for copy in (first, second):
+        api.client.cookies.clear()
+        api.client.cookies.set("rlhf_session", copy)
+        response = api.client.get("/api/v1/me")
+        assert response.status_code == 401 and "logged out" in response.json()["detail"]
+    api.client.cookies.clear()
+    assert api.client.get("/api/v1/me", headers=auth(api.labeler)).json()["name"] == "alice"  # the token still works
+    again = api.client.post("/api/v1/session", json={"token": api.labeler})  # and logs in anew
+    assert again.status_code == 200 and api.client.get("/api/v1/me").json()["name"] == "alice"
+
+
+def test_logging_out_with_a_stale_cookie_leaves_the_new_session(api, database):
+    from server.models import Annotator
+
+    stale = api.client.post("/api/v1/session", json={"token": api.labeler}).cookies["rlhf_session"]
+    assert api.client.delete("/api/v1/session").status_code == 204
+    api.client.post("/api/v1/session", json={"token": api.labeler})
+    current = api.client.cookies.get("rlhf_session")
+    api.client.cookies.clear()
+    api.client.cookies.set("rlhf_session", stale)
+    assert api.client.delete("/api/v1/session").status_code == 204  # nothing to end: it was over
+    api.client.cookies.clear()
+    api.client.cookies.set("rlhf_session", current)
+    me = api.client.get("/api/v1/me")
+    assert me.status_code == 200
+    with database.session(write=False) as session:
+        assert session.get(Annotator, me.json()["id"]).session_epoch == 1  # one log-out, one step
+    api.client.cookies.clear()
+    assert api.client.delete("/api/v1/session").status_code == 204  # no cookie at all: still 204
 
 
 def test_waiting_counts_what_the_caller_could_be_given(api):
