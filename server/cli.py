@@ -71,6 +71,10 @@ def serve(
     workers: Annotated[int, typer.Option(min=1, help="Worker processes (use several with PostgreSQL).")] = 1,
     admin_token: Annotated[bool, typer.Option("--admin-token", help="Make an admin token and print it first.")] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
+    forwarded_allow_ips: Annotated[Optional[str], typer.Option(
+        help="Proxies (comma-separated addresses, or '*') whose X-Forwarded-Proto/-For are believed, so that "
+             "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1)."
+    )] = None,
 ) -> None:
     """Run the labeling service. Applies the database migrations first."""
     import uvicorn
@@ -92,6 +96,8 @@ def serve(
         workers=workers,
         log_level=log_level,
         access_log=False,
+        proxy_headers=True,
+        forwarded_allow_ips=forwarded_allow_ips,  # None: uvicorn reads FORWARDED_ALLOW_IPS, else 127.0.0.1
     )
 
 

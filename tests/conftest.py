@@ -114,6 +114,7 @@ class ServiceProcess:
     log_path: Path
     proc: subprocess.Popen | None = None
     workers: int = 1
+    extra_args: tuple[str, ...] = ()
 
     @property
     def url(self) -> str:
@@ -125,6 +126,7 @@ class ServiceProcess:
             sys.executable, "-m", "server", "serve",
             "--port", str(self.port), "--database-url", self.database_url,
             "--media-dir", str(self.media_dir), "--workers", str(self.workers), "--log-level", "warning",
+            *self.extra_args,
         ]
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)

@@ -136,3 +136,23 @@ def test_media_prune_deletes_only_videos_no_open_query_needs(database_url, api, 
     last = rlhf("media", "prune", "--older-than-days", "0", env=env)
     assert "deleted 4 video file(s)" in last.stdout, last.stdout
     assert not list(settings.media_dir.rglob("*.mp4"))
+
+
+@pytest.mark.parametrize(("trusted", "secure"), [(None, True), ("10.9.8.7", False)])
+def test_serve_marks_the_cookie_secure_behind_a_trusted_tls_proxy(tmp_path, trusted, secure):
+    """A TLS proxy on 127.0.0.1 (trusted by default) says https: the cookie gets `Secure`; a
+    proxy the service was not told to trust cannot."""
+    url = f"sqlite:///{tmp_path / 'db.sqlite3'}"
+    extra = () if trusted is None else ("--forwarded-allow-ips", trusted)
+    service = ServiceProcess(url, tmp_path / "media", free_port(), tmp_path / "service.log", extra_args=extra).start()
+    try:
+        token = rlhf("token", "create", "--role", "labeler", "--name", "alice", "--database-url", url)
+        token = token.stdout.strip().splitlines()[-1]
+        for proto in ("http", "https"):
+            response = httpx.post(f"{service.url}/api/v1/session", json={"token": token},
+                                  headers={"X-Forwarded-Proto": proto})
+            assert response.status_code == 200, response.text
+            flags = [f.strip().lower() for f in response.headers["set-cookie"].split(";")]
+            assert ("secure" in flags) == (secure and proto == "https"), flags
+    finally:
+        service.stop()
