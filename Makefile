@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render bench-webui clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render bench-webui bench-stats clean
 
 setup:
 	@scripts/setup.sh
@@ -36,3 +36,6 @@ bench-render: setup
 
 bench-webui: setup
 	.venv/bin/python benchmarks/bench_webui.py
+
+bench-stats: setup
+	.venv/bin/python benchmarks/bench_stats.py $(ARGS)

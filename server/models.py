@@ -189,6 +189,7 @@ class Segment(Base):
     length: Mapped[int] = mapped_column(Integer)
     episode: Mapped[int | None] = mapped_column(Integer)
     true_rewards: Mapped[list[float] | None] = mapped_column(JSON)
+    true_return: Mapped[float | None] = mapped_column(Float)  # sum(true_rewards), for the run's statistics in SQL
 
 
 class Assignment(Base):

@@ -18,10 +18,10 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import Select, and_, exists, func, or_, select, update
+from sqlalchemy import Select, and_, case, exists, func, or_, select, update
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
-from sqlalchemy.orm import Session, selectinload
+from sqlalchemy.orm import Session, aliased, selectinload
 
 from . import schemas
 from .auth import Principal, hash_token, new_token
@@ -202,6 +202,7 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
                     length=seg.length,
                     episode=seg.episode,
                     true_rewards=seg.true_rewards,
+                    true_return=None if seg.true_rewards is None else float(sum(seg.true_rewards)),
                 )
                 for position, seg in enumerate(query_in.segments)
             ],
@@ -506,47 +507,48 @@ def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label
 
 def run_stats(session: Session, run: Run) -> dict:
     """Label counts of a run and, per annotator: labels, median response time, how often they
-    chose the left side of a strict answer, and agreement with the true returns where known."""
+    chose the left side of a strict answer, and agreement with the true returns where known.
+
+    Counted in SQL (the dashboard asks every 5 s): a label is judged when it is strict and both
+    segments have true returns that differ; it agrees when it picked the larger one."""
+    first, second = aliased(Segment), aliased(Segment)
+    strict = Label.choice.in_(("left", "right"))
+    judged = and_(strict, first.true_return.is_not(None), second.true_return.is_not(None),
+                  first.true_return != second.true_return)
+    agrees = and_(judged, or_(and_(second.true_return > first.true_return, Label.outcome == "second"),
+                              and_(first.true_return > second.true_return, Label.outcome == "first")))
+
+    def count(condition):
+        return func.coalesce(func.sum(case((condition, 1), else_=0)), 0)
+
     rows = session.execute(
-        select(Label.annotator_id, Annotator.name, Label.source, Label.choice, Label.outcome, Label.response_ms,
-               Label.query_id)
+        select(Label.annotator_id, Annotator.name, func.min(Label.source).label("source"), func.count().label("labels"),
+               count(strict).label("strict"), count(Label.choice == "left").label("left"),
+               count(judged).label("judged"), count(agrees).label("agree"))
         .join(Annotator, Annotator.id == Label.annotator_id)
+        .outerjoin(first, and_(first.query_id == Label.query_id, first.position == 0))
+        .outerjoin(second, and_(second.query_id == Label.query_id, second.position == 1))
         .where(Label.run_id == run.id)
-        .order_by(Label.id)
+        .group_by(Label.annotator_id, Annotator.name)
+        .order_by(func.min(Label.id))  # in the order they first answered
     ).all()
-    returns: dict[int, list[float | None]] = {}
-    strictly_answered = select(Label.query_id).where(Label.run_id == run.id, Label.choice.in_(["left", "right"]))
-    for query_id, position, rewards in session.execute(  # the true returns of the queries agreement needs, only
-        select(Segment.query_id, Segment.position, Segment.true_rewards).where(Segment.query_id.in_(strictly_answered))
+    times: dict[int, list[int]] = {}
+    for annotator_id, ms in session.execute(
+        select(Label.annotator_id, Label.response_ms).where(Label.run_id == run.id, Label.response_ms.is_not(None))
     ):
-        returns.setdefault(query_id, [None, None])[position] = None if rewards is None else float(sum(rewards))
+        times.setdefault(annotator_id, []).append(ms)
     choices = {c: 0 for c in ("left", "right", "equal", "skip")}
-    people: dict[int, dict] = {}
-    for row in rows:
-        choices[row.choice] += 1
-        person = people.setdefault(row.annotator_id, {"annotator_id": row.annotator_id, "name": row.name,
-                                                       "source": row.source, "labels": 0, "times": [], "left": 0,
-                                                       "strict": 0, "agree": 0, "judged": 0})
-        person["labels"] += 1
-        if row.response_ms is not None:
-            person["times"].append(row.response_ms)
-        if row.choice in ("left", "right"):
-            person["strict"] += 1
-            person["left"] += row.choice == "left"
-            first, second = returns.get(row.query_id, [None, None])
-            if first is not None and second is not None and first != second:
-                person["judged"] += 1
-                person["agree"] += row.outcome == ("second" if second > first else "first")
-    annotators = []
-    for p in people.values():
-        annotators.append({
-            "annotator_id": p["annotator_id"], "name": p["name"], "source": p["source"], "labels": p["labels"],
-            "median_response_ms": round(statistics.median(p["times"])) if p["times"] else None,
-            "left_share": p["left"] / p["strict"] if p["strict"] else None,
-            "agreement": p["agree"] / p["judged"] if p["judged"] else None,
-            "judged": p["judged"],
-        })
-    return {"run_id": run.id, "labels": len(rows), "choices": choices, "annotators": annotators}
+    choices.update(session.execute(
+        select(Label.choice, func.count()).where(Label.run_id == run.id).group_by(Label.choice)
+    ).all())
+    annotators = [{
+        "annotator_id": r.annotator_id, "name": r.name, "source": r.source, "labels": r.labels,
+        "median_response_ms": round(statistics.median(times[r.annotator_id])) if r.annotator_id in times else None,
+        "left_share": r.left / r.strict if r.strict else None,
+        "agreement": r.agree / r.judged if r.judged else None,
+        "judged": r.judged,
+    } for r in rows]
+    return {"run_id": run.id, "labels": sum(r.labels for r in rows), "choices": choices, "annotators": annotators}
 
 
 def labels_of_queries(session: Session, query_ids: list[int]) -> dict[int, list[Label]]:

@@ -68,3 +68,30 @@ def test_downgrade_to_base_and_back(empty_database_url):
     assert _tables(url) <= {"alembic_version"}
     migrate.upgrade(url)
     migrate.check(url)
+
+
+def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_database_url):
+    url = empty_database_url
+    migrate.upgrade(url, "0004")
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at, session_epoch) "
+                          "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP, 0)"))
+        conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
+                          "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
+                          "CURRENT_TIMESTAMP)"))
+        conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
+                          "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
+                          "CURRENT_TIMESTAMP), (2, 1, 1, 'pending', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP)"))
+        conn.execute(text("INSERT INTO segments (id, query_id, position, start_step, length, true_rewards) VALUES "
+                          "(1, 1, 0, 0, 3, '[0.5, 1.5, 2.0]'), (2, 1, 1, 10, 3, '[-1, 0, 0.25]'), "
+                          "(3, 2, 0, 20, 2, 'null'), (4, 2, 1, 30, 2, NULL)"))
+    engine.dispose()
+    migrate.upgrade(url)
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        returns = dict(conn.execute(text("SELECT id, true_return FROM segments ORDER BY id")).all())
+    engine.dispose()
+    assert returns == {1: 4.0, 2: -0.75, 3: None, 4: None}

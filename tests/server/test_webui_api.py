@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tests.server.conftest import auth
+from tests.server.conftest import auth, fake_mp4, segments
 
 
 def test_log_in_sets_a_session_cookie_that_acts_for_the_token(api):
@@ -116,9 +116,11 @@ def test_run_stats_count_choices_position_bias_and_agreement(api, database):
         query = api.next(api.labeler).json()
         left_is_first = query["segments"][0]["start_step"] % 100 == 0
         api.label(api.labeler, query["id"], "left" if left_is_first else "right", response_ms=1000)  # always right
+    bob_right = 0  # bob's strict answers that picked the larger return
     for choice, ms in (("left", 3000), ("left", 2000), ("equal", 5000), ("skip", 1000)):
         query = api.next(bob).json()
         api.label(bob, query["id"], choice, response_ms=ms)
+        bob_right += choice == "left" and query["segments"][0]["start_step"] % 100 == 0
     stats = api.client.get(f"/api/v1/runs/{run['id']}/stats", headers=auth(api.admin)).json()
     assert stats["labels"] == 8 and sum(stats["choices"].values()) == 8
     assert stats["choices"]["equal"] == 1 and stats["choices"]["skip"] == 1
@@ -127,4 +129,25 @@ def test_run_stats_count_choices_position_bias_and_agreement(api, database):
     assert alice["agreement"] == 1.0 and alice["judged"] == 4 and alice["median_response_ms"] == 1000
     assert bob_row["left_share"] == 1.0 and bob_row["labels"] == 4 and bob_row["judged"] == 2
     assert bob_row["median_response_ms"] == 2500  # the middle of an even count is the mean of the two
+    assert bob_row["agreement"] == bob_right / 2
+    assert [a["name"] for a in stats["annotators"]] == ["alice", "bob"]  # in the order they first answered
     assert api.client.get(f"/api/v1/runs/{run['id']}/stats", headers=auth(api.labeler)).status_code == 403
+
+
+def test_run_stats_judge_only_pairs_with_known_different_returns(api):
+    run = api.create_run()
+    pairs = [([2.0, 2.0], [0.0, 1.0]), ([1.0, 1.0], [0.5, 1.5]), (None, None), ([3.0, 0.0], None)]
+    queries = [{"segments": [segments(10 * i, 2, a), segments(10 * i + 5, 2, b)]} for i, (a, b) in enumerate(pairs)]
+    batch = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": queries}, headers=auth(api.trainer))
+    assert batch.status_code == 201, batch.text
+    for query in batch.json()["queries"]:
+        for side in ("left", "right"):
+            assert api.upload(query["id"], side, fake_mp4(f"{query['id']}-{side}")).status_code == 200
+    for _ in pairs:  # always the posted second segment: wrong on the first pair, the rest unjudgeable
+        query = api.next(api.labeler).json()
+        second_on_left = query["segments"][0]["start_step"] % 10 == 5
+        api.label(api.labeler, query["id"], "left" if second_on_left else "right")
+    stats = api.client.get(f"/api/v1/runs/{run['id']}/stats", headers=auth(api.admin)).json()
+    (alice,) = stats["annotators"]
+    assert (alice["labels"], alice["judged"], alice["agreement"]) == (4, 1, 0.0)
+    assert alice["median_response_ms"] is None and stats["choices"]["equal"] == 0
