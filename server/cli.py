@@ -148,17 +148,10 @@ def media_prune(
     _migrate(settings)
     database = Database.from_settings(settings)
     store = MediaStore(settings.media_dir, settings.secret_key)
-    removed = freed = 0
     try:
         with database.session(write=True) as session:
-            now = utcnow()
-            for video in repository.prunable_videos(session, now - timedelta(days=older_than_days)):
-                path = store.path_for(video.sha256, video.content_type)
-                if not dry_run:
-                    path.unlink(missing_ok=True)
-                    video.pruned_at = now
-                removed += 1
-                freed += video.size_bytes
+            before = utcnow() - timedelta(days=older_than_days)
+            removed, freed = repository.prune_videos(session, store, before, dry_run=dry_run)
             if not dry_run:
                 session.commit()
     finally:

@@ -589,13 +589,40 @@ def table_counts(session: Session) -> dict[str, int]:
     return {name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()}
 
 
-def prunable_videos(session: Session, before: datetime) -> list[Video]:
+def prunable_videos(session: Session, before: datetime, *, lock: bool = False,
+                    among: list[str] | None = None) -> list[Video]:
     """Stored videos no open query needs: every query showing them is labelled or expired
-    (finished before `before`), or none refers to them and they are older than `before`."""
+    (finished before `before`), or none refers to them and they are older than `before`.
+    `lock` takes their rows (PostgreSQL: FOR UPDATE); `among` looks only at these hashes."""
     open_use = exists().where(
         or_(Query.video_first == Video.sha256, Query.video_second == Video.sha256),
         or_(Query.status.notin_(("labeled", "expired")), Query.finished_at.is_(None), Query.finished_at >= before),
     )
-    return list(session.scalars(
-        select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use).order_by(Video.created_at)
-    ))
+    stmt = select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use).order_by(Video.created_at)
+    if among is not None:
+        stmt = stmt.where(Video.sha256.in_(among))
+    return list(session.scalars(stmt.with_for_update() if lock else stmt))
+
+
+def prune_videos(session: Session, store, before: datetime, *, dry_run: bool = False) -> tuple[int, int]:
+    """Delete the files of `prunable_videos` and mark their rows pruned; (files, bytes). The
+    caller commits.
+
+    An upload of the same bytes for a new query may run alongside. Its transaction upserts the
+    video's row before it commits the query's reference, and writes the file again if it is
+    missing by then. So the rows are locked first (an upload that got there first has then
+    committed, and one that comes later waits for this commit, then writes the file anew), and
+    checked again by a second statement, which on PostgreSQL sees what committed meanwhile. On
+    SQLite the write transaction excludes the upload's from the start."""
+    candidates = prunable_videos(session, before, lock=not dry_run)
+    if not dry_run and candidates:
+        hashes = [video.sha256 for video in candidates]
+        still = {video.sha256 for i in range(0, len(hashes), 500)
+                 for video in prunable_videos(session, before, among=hashes[i:i + 500])}
+        candidates = [video for video in candidates if video.sha256 in still]
+    now = utcnow()
+    for video in candidates:
+        if not dry_run:
+            store.path_for(video.sha256, video.content_type).unlink(missing_ok=True)
+            video.pruned_at = now
+    return len(candidates), sum(video.size_bytes for video in candidates)

@@ -115,6 +115,9 @@ def _store_video(
     with db.session(write=True) as session:
         query = repo.get_query(session, caller, query_id, lock=True)
         repo.attach_video(session, query, side, sha256, content_type, len(data))
+        # The video's row is now held until commit (see repository.prune_videos); a prune that
+        # committed since the file was written deleted it: write it again (else this is one stat).
+        media.save(data, content_type)
         answer = views.query_public(query, caller, media, settings.media_url_ttl_s, utcnow())
         session.commit()
         return answer
