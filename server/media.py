@@ -21,10 +21,15 @@ class MediaError(Exception):
         self.detail = detail
 
 
+# ISO-BMFF brands of still images (HEIF/HEIC, AVIF, Canon raw): an `ftyp` box, but not a video.
+IMAGE_BRANDS = {b"heic", b"heix", b"heim", b"heis", b"hevc", b"hevx", b"mif1", b"msf1", b"avif", b"avis", b"crx "}
+
+
 def sniff_content_type(head: bytes) -> str | None:
-    """What the first bytes say the file is: ISO-BMFF (`ftyp` box) or Matroska/WebM (EBML)."""
-    if len(head) >= 8 and head[4:8] == b"ftyp":
-        return "video/mp4"
+    """What the first bytes say the file is: ISO-BMFF video (`ftyp` box, not an image brand) or
+    Matroska/WebM (EBML)."""
+    if len(head) >= 12 and head[4:8] == b"ftyp":
+        return None if head[8:12] in IMAGE_BRANDS else "video/mp4"
     if head[:4] == b"\x1a\x45\xdf\xa3":
         return "video/webm"
     return None
