@@ -73,7 +73,7 @@ def serve(
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
     forwarded_allow_ips: Annotated[Optional[str], typer.Option(
         help="Proxies (comma-separated addresses, or '*') whose X-Forwarded-Proto/-For are believed, so that "
-             "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1)."
+             "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1,::1)."
     )] = None,
 ) -> None:
     """Run the labeling service. Applies the database migrations first."""
@@ -97,7 +97,7 @@ def serve(
         log_level=log_level,
         access_log=False,
         proxy_headers=True,
-        forwarded_allow_ips=forwarded_allow_ips,  # None: uvicorn reads FORWARDED_ALLOW_IPS, else 127.0.0.1
+        forwarded_allow_ips=forwarded_allow_ips,  # None: uvicorn reads FORWARDED_ALLOW_IPS, else 127.0.0.1,::1
     )
 
 

@@ -19,7 +19,7 @@ from sqlalchemy import (
     TypeDecorator,
     UniqueConstraint,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -190,6 +190,11 @@ class Segment(Base):
     episode: Mapped[int | None] = mapped_column(Integer)
     true_rewards: Mapped[list[float] | None] = mapped_column(JSON)
     true_return: Mapped[float | None] = mapped_column(Float)  # sum(true_rewards), for the run's statistics in SQL
+
+    @validates("true_rewards")
+    def _keep_true_return(self, _key: str, rewards: list[float] | None) -> list[float] | None:
+        self.true_return = None if rewards is None else float(sum(rewards))
+        return rewards
 
 
 class Assignment(Base):

@@ -201,8 +201,7 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
                     start_step=seg.start_step,
                     length=seg.length,
                     episode=seg.episode,
-                    true_rewards=seg.true_rewards,
-                    true_return=None if seg.true_rewards is None else float(sum(seg.true_rewards)),
+                    true_rewards=seg.true_rewards,  # and true_return with them (Segment._keep_true_return)
                 )
                 for position, seg in enumerate(query_in.segments)
             ],
@@ -524,6 +523,7 @@ def run_stats(session: Session, run: Run) -> dict:
     rows = session.execute(
         select(Label.annotator_id, Annotator.name, func.min(Label.source).label("source"), func.count().label("labels"),
                count(strict).label("strict"), count(Label.choice == "left").label("left"),
+               count(Label.choice == "right").label("right"), count(Label.choice == "equal").label("equal"),
                count(judged).label("judged"), count(agrees).label("agree"))
         .join(Annotator, Annotator.id == Label.annotator_id)
         .outerjoin(first, and_(first.query_id == Label.query_id, first.position == 0))
@@ -532,15 +532,13 @@ def run_stats(session: Session, run: Run) -> dict:
         .group_by(Label.annotator_id, Annotator.name)
         .order_by(func.min(Label.id))  # in the order they first answered
     ).all()
-    times: dict[int, list[int]] = {}
+    times: dict[int, list[int]] = {}  # read after the counts: on PostgreSQL a later snapshot, which has their labels
     for annotator_id, ms in session.execute(
         select(Label.annotator_id, Label.response_ms).where(Label.run_id == run.id, Label.response_ms.is_not(None))
     ):
         times.setdefault(annotator_id, []).append(ms)
-    choices = {c: 0 for c in ("left", "right", "equal", "skip")}
-    choices.update(session.execute(
-        select(Label.choice, func.count()).where(Label.run_id == run.id).group_by(Label.choice)
-    ).all())
+    choices = {c: sum(getattr(r, c) for r in rows) for c in ("left", "right", "equal")}
+    choices["skip"] = sum(r.labels for r in rows) - sum(choices.values())
     annotators = [{
         "annotator_id": r.annotator_id, "name": r.name, "source": r.source, "labels": r.labels,
         "median_response_ms": round(statistics.median(times[r.annotator_id])) if r.annotator_id in times else None,

@@ -34,7 +34,8 @@ def read_cookie(secret: bytes, value: str) -> tuple[int, int] | None:
     Whether the epoch is still the annotator's is for the database to say (`auth.lookup_session`).
     """
     parts = value.split(".")
-    if len(parts) != 4 or not all(p.isascii() and p.isdigit() for p in parts[:3]):  # '²'.isdigit() is True
+    # '²'.isdigit() is True; int() of more than 4,300 digits raises
+    if len(parts) != 4 or not all(p.isascii() and p.isdigit() and len(p) <= 20 for p in parts[:3]):
         return None
     annotator_id, epoch, expires = (int(p) for p in parts[:3])
     signature = _signature(secret, annotator_id, epoch, expires)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 from .. import repository as repo
 from .. import schemas, sessions
@@ -43,11 +46,16 @@ def log_out(request: Request, session: WriteSession) -> Response:
     (another browser's, or a copy) stop working. Bearer tokens are not affected."""
     value = request.cookies.get(sessions.COOKIE)
     signed = None if value is None else sessions.read_cookie(request.app.state.media.secret, value)
-    if signed is not None:
-        if repo.end_sessions(session, *signed):
-            session.commit()
-            request.app.state.token_cache.forget_annotator(signed[0])
     response = Response(status_code=status.HTTP_204_NO_CONTENT)
+    if signed is not None:
+        try:
+            if repo.end_sessions(session, *signed):
+                session.commit()
+                request.app.state.token_cache.forget_annotator(signed[0])
+        except (OperationalError, PoolTimeoutError):  # this browser is logged out all the same
+            response = JSONResponse({"detail": "logged out in this browser, but the database is unavailable, so "
+                                     "copies of the session cookie still work; log out again later"},
+                                    status_code=503, headers={"Retry-After": "1"})
     response.delete_cookie(sessions.COOKIE, path="/")
     return response
 

@@ -333,15 +333,16 @@ def test_a_wrong_session_cookie_is_401(world):
     requests = list(every_endpoint(world))
     before = snapshot(api)
     for request in requests:
-        api.client.cookies.set("rlhf_session", "1.99999999999.forged")
+        api.client.cookies.set("rlhf_session", "1.0.99999999999.forged")
         try:
             send_rejected(api, request, 401, "session has expired or is invalid", before)
         finally:
             api.client.cookies.clear()
 
 
-@pytest.mark.parametrize("value", [b"1.9999999999.\xc3\xa9", "\u00b2.9999999999.abc".encode(), b"1.\xb2\xb2.abc"])
-def test_a_session_cookie_beyond_ascii_is_401_not_500(world, value):
+@pytest.mark.parametrize("value", [b"1.0.9999999999.\xc3\xa9", "\u00b2.0.9999999999.abc".encode(), b"1.0.\xb2\xb2.abc",
+                                   b"9" * 5000 + b".0.9999999999.abc", b"1." + b"9" * 5000 + b".9999999999.abc"])
+def test_a_session_cookie_beyond_ascii_or_too_long_is_401_not_500(world, value):
     response = world.api.client.get("/api/v1/me", headers={"cookie": b"rlhf_session=" + value})
     assert response.status_code == 401 and "session has expired or is invalid" in response.text
 

@@ -102,6 +102,9 @@ def test_database_outage_is_503_changes_nothing_and_recovers(database_url, datab
                 http.put(f"/api/v1/queries/{query_id}/videos/{side}", content=fake_mp4(side),
                          headers={**auth(trainer), "Content-Type": "video/mp4"})
             assert http.get("/api/v1/queries/next", headers=auth(labeler)).status_code == 200
+            cookie = http.post("/api/v1/session", json={"token": labeler}).cookies["rlhf_session"]
+            http.cookies.clear()
+            as_browser = {"cookie": f"rlhf_session={cookie}"}
 
             proxy.cut()  # the database is gone
             time.sleep(0.5)
@@ -111,6 +114,10 @@ def test_database_outage_is_503_changes_nothing_and_recovers(database_url, datab
             assert label.status_code == 503 and "try again" in label.json()["detail"]
             assert label.headers.get("retry-after") == "1"
             assert http.get(f"/api/v1/runs/{run['id']}", headers=auth(trainer)).status_code == 503
+            logout = http.delete("/api/v1/session", headers=as_browser)  # the browser still forgets its cookie
+            assert logout.status_code == 503 and "logged out in this browser" in logout.json()["detail"]
+            assert 'rlhf_session=""' in logout.headers["set-cookie"] and "max-age=0" in logout.headers["set-cookie"].lower()
+            http.cookies.clear()
 
             proxy.start()  # it comes back: the service recovers by itself
             deadline = time.monotonic() + 30
@@ -121,6 +128,10 @@ def test_database_outage_is_503_changes_nothing_and_recovers(database_url, datab
                 assert session.scalar(select(func.count()).select_from(Label)) == 0  # the 503 stored nothing
             retried = http.post(f"/api/v1/queries/{query_id}/labels", json={"choice": "left"}, headers=auth(labeler))
             assert retried.status_code == 201
+            assert http.get("/api/v1/me", headers=as_browser).status_code == 200  # the copy: it was not ended
+            assert http.delete("/api/v1/session", headers=as_browser).status_code == 204  # now it is
+            http.cookies.clear()
+            assert http.get("/api/v1/me", headers=as_browser).status_code == 401
         with database.session(write=False) as session:
             assert session.scalar(select(func.count()).select_from(Label)) == 1
     finally:

@@ -95,3 +95,36 @@ def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_databa
         returns = dict(conn.execute(text("SELECT id, true_return FROM segments ORDER BY id")).all())
     engine.dispose()
     assert returns == {1: 4.0, 2: -0.75, 3: None, 4: None}
+
+
+def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
+    """SQLite rebuilds a table to drop a column; with foreign keys enforced that drop would fail
+    (annotators, queries) or cascade (segments, labels of a rebuilt queries table)."""
+    from alembic import command
+
+    url = f"sqlite:///{tmp_path / 'used.sqlite3'}"
+    migrate.upgrade(url)
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at) "
+                          "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP)"))
+        conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
+                          "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
+                          "CURRENT_TIMESTAMP)"))
+        conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
+                          "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
+                          "CURRENT_TIMESTAMP)"))
+        conn.execute(text("INSERT INTO segments (id, query_id, position, start_step, length) VALUES "
+                          "(1, 1, 0, 0, 3), (2, 1, 1, 10, 3)"))
+    engine.dispose()
+    command.downgrade(migrate.alembic_config(url), "0001")
+    migrate.upgrade(url)
+    migrate.check(url)
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        counts = {t: conn.execute(text(f"SELECT count(*) FROM {t}")).scalar()
+                  for t in ("annotators", "runs", "batches", "queries", "segments")}
+    engine.dispose()
+    assert counts == {"annotators": 1, "runs": 1, "batches": 1, "queries": 1, "segments": 2}
