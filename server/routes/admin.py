@@ -54,7 +54,7 @@ def log_out(request: Request, session: WriteSession) -> Response:
                 request.app.state.token_cache.forget_annotator(signed[0])
         except (OperationalError, PoolTimeoutError):  # this browser is logged out all the same
             response = JSONResponse({"detail": "logged out in this browser, but the database is unavailable, so "
-                                     "copies of the session cookie still work; log out again later"},
+                                     "the session still works in other browsers: log in and out again later to end it there"},
                                     status_code=503, headers={"Retry-After": "1"})
     response.delete_cookie(sessions.COOKIE, path="/")
     return response

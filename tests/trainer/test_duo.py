@@ -140,6 +140,7 @@ def test_duo_asks_at_most_the_batch_with_a_full_record(world, scheme):
         assert len(chosen.first) == 8 and record["k"] is None
     else:
         assert record["k"] == len(chosen.first) and sum(r["cluster_size"] for r in chosen.records) == record["kept_by_uncertainty"]
+        assert sorted(r["cluster"] for r in chosen.records) == list(range(record["k"]))  # k-means labels, one each
     if scheme == "duo-no-o":
         assert all(r["onpolicy_first"] == 0.0 for r in chosen.records)
 

@@ -386,3 +386,74 @@ def test_dashboard_says_why_a_pruned_video_is_missing(world, page):
     note = page.locator(".video-unavailable").first
     assert note.inner_text().startswith("410: the video was pruned")
     assert note.get_attribute("aria-label") == f"query {world.batch['queries'][0]['id']}, first segment"
+
+
+def labels_stored(world) -> int:
+    with world.http(world.admin) as http:
+        return sum(len(q["labels"]) for q in http.get(f"/api/v1/batches/{world.batch['id']}").json()["queries"])
+
+
+def test_a_held_key_or_a_double_click_answers_only_the_pair_on_screen(world, page):
+    log_in(page, f"{world.service.url}/?undo_ms=200", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    first, _ = shown(page)
+    for _ in range(6):  # a held key: one keydown, then repeats while the next pairs arrive
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_timeout(80)
+    page.keyboard.up("ArrowLeft")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{first}'")
+    second, _ = shown(page)
+    page.wait_for_selector("#answer-right:not([disabled])")
+    page.dblclick("#answer-right")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{second}'")
+    page.wait_for_timeout(1500)
+    assert world.label_of(first)["choice"] == "left" and world.label_of(second)["choice"] == "right"
+    assert labels_stored(world) == 2
+
+
+def test_logging_out_first_sends_the_answer_in_its_undo_window(world, page):
+    log_in(page, f"{world.service.url}/?undo_ms=10000", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    query_id, left_start = shown(page)
+    page.keyboard.press("ArrowRight")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{query_id}'")
+    page.click("#logout")
+    page.wait_for_selector("#login:not([hidden])")
+    label = world.label_of(query_id, timeout_s=0)  # stored before the session ended
+    assert label is not None and label["outcome"] == expected_outcome(world, query_id, left_start, "right")
+
+
+def test_an_answer_the_service_refuses_for_good_is_dropped_and_the_next_goes(world, page):
+    key = outbox_of(world, world.labeler)
+    log_in(page, f"{world.service.url}/?undo_ms=100", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    refused, _ = shown(page)
+    page.route(f"**/api/v1/queries/{refused}/labels", lambda route: route.fulfill(
+        status=403, content_type="application/json", body='{"detail": "a proxy says no"}'))
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_selector("#banner:has-text('was not stored: a proxy says no')", timeout=10000)
+    page.wait_for_function(f"() => JSON.parse(localStorage.getItem('{key}') || '[]').length === 0")
+    accepted, _ = shown(page)
+    page.wait_for_selector("#answer-left:not([disabled])")
+    page.keyboard.press("ArrowLeft")
+    assert world.label_of(accepted) is not None and world.label_of(refused, timeout_s=0) is None
+
+
+def test_a_slow_service_gets_one_next_request_at_a_time(world, page):
+    with world.http(world.trainer) as http:  # a run with nothing waiting: the page polls
+        empty = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "empty"}).json()
+    page.add_init_script("""(() => {
+      const fetch0 = window.fetch;
+      window.nextStats = { inFlight: 0, most: 0, calls: 0 };
+      window.fetch = (url, options) => {
+        if (!String(url).includes('/queries/next')) return fetch0(url, options);
+        const s = window.nextStats; s.calls += 1; s.inFlight += 1; s.most = Math.max(s.most, s.inFlight);
+        return new Promise((r) => setTimeout(r, 3000)).then(() => fetch0(url, options))
+          .finally(() => { s.inFlight -= 1; });
+      };
+    })()""")
+    log_in(page, f"{world.service.url}/?run={empty['id']}", world.labeler)
+    page.wait_for_selector("#empty:has-text('No pairs are waiting')", timeout=15000)
+    page.wait_for_timeout(7000)
+    stats = page.evaluate("window.nextStats")
+    assert stats["calls"] >= 2 and stats["most"] == 1, stats

@@ -160,7 +160,9 @@ def select_duo(
         differences = (step_second - step_first).mean(axis=0)[candidates]  # [n, H], ensemble mean
         clusters = diversity.representatives(differences, num_queries, seed=int(rng.integers(2**31)))
         chosen = candidates[clusters.chosen]
-        cluster_of = {int(c): (i, int(clusters.sizes[i])) for i, c in enumerate(chosen)}
+        # the k-means label of each representative's cluster (empty clusters have none)
+        cluster_of = {int(c): (int(clusters.labels[j]), int(clusters.sizes[i]))
+                      for i, (c, j) in enumerate(zip(chosen, clusters.chosen))}
         k = clusters.k
     else:
         chosen = candidates[:num_queries]

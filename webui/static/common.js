@@ -32,16 +32,28 @@ export const $ = (id) => document.getElementById(id);
 
 export function show(element, visible) { element.hidden = !visible; }
 
+const NOTICE_KEY = "rlhf.logout-notice";
+
 // Resolves with the caller (`/api/v1/me`) once logged in; shows the login form until then.
-export async function session({ roles, onLogout }) {
+// `beforeLogout` runs (awaited) before the session is ended.
+export async function session({ roles, onLogout, beforeLogout }) {
   const loginSection = $("login");
   const error = $("login-error");
   const logout = $("logout");
   logout.onclick = async () => {
-    try { await api("DELETE", "/api/v1/session"); } catch { /* the cookie goes either way */ }
+    logout.disabled = true;
+    try { await beforeLogout?.(); } catch { /* logging out goes on */ }
+    try {
+      await api("DELETE", "/api/v1/session");
+    } catch (e) {  // the service deletes the cookie even when it cannot end the session's copies (503)
+      sessionStorage.setItem(NOTICE_KEY, e.status === 0 ?
+        "The service could not be reached, so you are still logged in: log out again when it is back." : e.message);
+    }
     onLogout?.();
     location.reload();
   };
+  const notice = sessionStorage.getItem(NOTICE_KEY);
+  if (notice) { sessionStorage.removeItem(NOTICE_KEY); error.textContent = notice; }
   const accept = (me) => {
     if (!roles.includes(me.role)) {
       error.textContent = `This token is a ${me.role} token; this page needs a ${roles.join(" or ")} token.`;

@@ -26,6 +26,8 @@ let held = null;         // {query, choice, response_ms, timer} within its undo 
 let labelled = 0;        // in this sitting
 let polling = null;
 let flushing = false;
+let asking = 0;          // the latest `next` request: an earlier one answering late is not shown
+let loading = 0;         // `next` requests in flight: the empty-queue poll waits for them
 let generation = 0;      // bumped when the pair on screen is chosen by hand (undo, run picker):
                          // a `next` answer that was on its way by then is not shown
 // page timings (ms since navigation), read by `make bench-webui`
@@ -97,8 +99,8 @@ async function flush({ keepalive = false } = {}) {
       } catch (e) {
         if (e.status === 409 && /already labeled/.test(e.message)) {
           drop(answer);  // it was stored before the connection dropped (or by another tab)
-        } else if (e.status === 409 || e.status === 404 || e.status === 422) {
-          drop(answer);
+        } else if (e.status >= 400 && e.status < 500 && ![401, 408, 429].includes(e.status)) {
+          drop(answer);  // the service will never take it (409 lease gone, 404, 422, 403, 413, ...)
           banner(`Your answer to pair ${answer.query_id} was not stored: ${e.message}.`, "info");
         } else if (e.status === 401) {
           banner("Your session has ended: log in again; your answers are kept until then.");
@@ -174,7 +176,11 @@ function nothingWaiting() {
   $("pair").dataset.queryId = "";
   show($("work"), false);
   show($("empty"), true);
-  if (!polling) polling = setInterval(loadNext, 2000);
+  startPolling();
+}
+
+function startPolling() {
+  if (!polling) polling = setInterval(() => { if (!loading) loadNext(); }, 2000);
 }
 
 async function loadNext() {
@@ -184,9 +190,13 @@ async function loadNext() {
   const exclude = [...new Set([held?.query.id, ...outbox().map((a) => a.query_id)])].filter(Boolean).slice(0, 20);
   for (const id of exclude) query.append("exclude", id);
   const asked = generation;
+  const ticket = ++asking;
+  loading += 1;
   try {
     const next = await api("GET", "/api/v1/queries/next?" + query);
-    if (asked !== generation) return;  // the pair on screen was chosen meanwhile; this one comes back later
+    // the pair on screen was chosen meanwhile (undo, run picker), or a later request was sent:
+    // this answer is stale (a pair it holds comes back later)
+    if (asked !== generation || ticket !== asking) return;
     if (next === null) {
       if (current === null || held?.query.id === current.id) nothingWaiting();
     } else {
@@ -195,9 +205,13 @@ async function loadNext() {
     }
     if (!outbox().length) banner(null);
   } catch (e) {
-    banner(e.status === 0 || e.status >= 500 ? `Can't reach the labeling service (${e.message}); retrying.` :
-      `Could not get the next pair: ${e.message}`);
-    if (!polling) polling = setInterval(loadNext, 2000);
+    if (ticket === asking) {
+      banner(e.status === 0 || e.status >= 500 ? `Can't reach the labeling service (${e.message}); retrying.` :
+        `Could not get the next pair: ${e.message}`);
+      startPolling();
+    }
+  } finally {
+    loading -= 1;
   }
   refreshStatus();
 }
@@ -220,7 +234,7 @@ function answer(choice) {
   if (!current || (held && held.query.id === current.id)) return;
   commitHeld();  // an earlier answer still in its window goes now
   timings.answered.push(performance.now());
-  const response_ms = Math.round(performance.now() - shownAt);
+  const response_ms = Math.min(Math.round(performance.now() - shownAt), 86_400_000);  // the API's limit: a day
   held = { query: current, choice, response_ms, timer: setTimeout(commitHeld, UNDO_MS) };
   $("undo").disabled = false;
   $("toast").textContent = `“${WORDS[choice]}” for pair ${current.id}: sent in ${(UNDO_MS / 1000).toFixed(1)} s. Press U to undo.`;
@@ -247,12 +261,13 @@ function undo() {
 
 function wire() {
   for (const button of document.querySelectorAll("[data-choice]")) {
-    button.addEventListener("click", () => answer(button.dataset.choice));
+    // the second click of a double click would answer the next pair, unseen
+    button.addEventListener("click", (event) => { if (event.detail <= 1) answer(button.dataset.choice); });
   }
   $("undo").addEventListener("click", undo);
   $("play").addEventListener("click", () => setPlaying(!playing()));
   $("restart").addEventListener("click", restart);
-  $("speed").addEventListener("change", (e) => setSpeed(Number(e.target.value)));
+  $("speed").addEventListener("change", (e) => { setSpeed(Number(e.target.value)); e.target.blur(); });
   $("run").addEventListener("change", (e) => {  // the pair on screen is let go (its lease runs out)
     RUN_ID = runId(e.target.value);
     localStorage.setItem(RUN_KEY, RUN_ID);
@@ -269,29 +284,57 @@ function wire() {
       " ": () => setPlaying(!playing()),
     };
     const action = actions[event.key];
-    if (action) { event.preventDefault(); action(); }
+    if (!action) return;
+    event.preventDefault();
+    if (!event.repeat) action();  // a held key would answer every pair that comes, unseen
   });
-  // leaving the page sends an answer still in its undo window (and it stays in the outbox)
-  addEventListener("pagehide", () => {
-    if (held) {
-      clearTimeout(held.timer);
-      enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
-      held = null;
-    }
-    if (outbox().length) flush({ keepalive: true });
-  });
+  // leaving the page, or the page going out of sight (a phone may then freeze or discard it
+  // without a pagehide), sends an answer still in its undo window; it stays in the outbox
+  addEventListener("pagehide", sendBeforeLeaving);
+  document.addEventListener("visibilitychange", () => { if (document.visibilityState === "hidden") sendBeforeLeaving(); });
   addEventListener("online", () => flush());
   setInterval(refreshStatus, 5000);
   setInterval(() => { if (outbox().length) flush(); }, 10000);
 }
 
+function sendBeforeLeaving() {
+  if (held) {
+    clearTimeout(held.timer);
+    enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+    held = null;
+    $("undo").disabled = true;
+    $("toast").textContent = "";
+  }
+  if (!flushing) { if (outbox().length) flush({ keepalive: true }); return; }
+  // a POST is in flight, and the page may be gone before it ends: send every answer now with
+  // keepalive; one stored twice over is refused as "already labeled"
+  for (const a of outbox()) {
+    api("POST", `/api/v1/queries/${a.query_id}/labels`, { choice: a.choice, response_ms: a.response_ms },
+      { keepalive: true }).then(() => drop(a), () => {});
+  }
+}
+
+// before logging out (which ends the session, so the outbox could not be sent): send what is
+// waiting, for up to 5 s; what the service cannot take now stays in this browser's outbox
+async function sendBeforeLogout() {
+  commitHeld();
+  const sent = (async () => {
+    while (outbox().length) {
+      if (flushing) { await new Promise((r) => setTimeout(r, 100)); continue; }
+      await flush();
+      if (outbox().length) return;  // refused for now (401)
+    }
+  })();
+  await Promise.race([sent, new Promise((r) => setTimeout(r, 5000))]);
+}
+
 async function main() {
-  const me = await session({ roles: ["labeler", "teacher", "admin"] });
+  const me = await session({ roles: ["labeler", "teacher", "admin"], beforeLogout: sendBeforeLogout });
   OUTBOX_KEY = `rlhf.outbox.${me.id}`;
   show($("labeler"), true);
   $("speed").value = localStorage.getItem(SPEED_KEY) ?? "1";
   wire();
-  await flush();
+  flush();  // in the background: an answer the service keeps refusing must not hold up the first pair
   await loadNext();
   document.body.dataset.ready = "true";
   timings.ready = performance.now();
