@@ -309,10 +309,13 @@ def test_the_dashboard_shows_a_trainers_strings_as_text(world, page):
         batch = http.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [
             {"segments": segments, "selection": {"member_probabilities": attack, "scheme": attack}},
             {"segments": segments, "selection": {"member_probabilities": [attack, 0.5]}}]}).json()
+        for name in ("constructor", "__proto__", "toString"):  # metric names are the trainer's too
+            assert http.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": 0, "values": {name: 1.0}}).status_code == 201
     log_in(page, f"{world.service.url}/admin", world.admin)
     page.wait_for_selector("text=odd-run")
     page.goto(f"{world.service.url}/admin#run/{run['id']}")
     page.wait_for_selector("#run-title:has-text('odd-run')")
+    page.wait_for_timeout(5500)  # a refresh too (the page fixture fails on any error in the page)
     page.goto(f"{world.service.url}/admin#batch/{batch['id']}")
     page.wait_for_selector(".query")
     assert page.locator(".query").count() == 2 and attack in page.inner_text(".queries")  # shown as text
@@ -457,3 +460,26 @@ def test_a_slow_service_gets_one_next_request_at_a_time(world, page):
     page.wait_for_timeout(7000)
     stats = page.evaluate("window.nextStats")
     assert stats["calls"] >= 2 and stats["most"] == 1, stats
+
+
+def test_when_the_session_ends_both_pages_ask_to_log_in_again_and_keep_the_answer(world, page):
+    key = outbox_of(world, world.labeler)
+    log_in(page, f"{world.service.url}/?undo_ms=100", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    query_id, _ = shown(page)
+    page.context.clear_cookies()  # as when the session expires or is ended elsewhere
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_selector("#login:not([hidden])", timeout=10000)
+    assert json_outbox(page, key) == [query_id]  # kept for the same person
+    log_in(page, f"{world.service.url}/", world.labeler)
+    assert world.label_of(query_id, timeout_s=15)["choice"] == "left"
+    page.goto(f"{world.service.url}/admin")
+    page.fill("#token", world.admin)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("text=browser-run")
+    page.context.clear_cookies()
+    page.wait_for_selector("#login:not([hidden])", timeout=15000)  # at the next refresh
+
+
+def json_outbox(page, key: str) -> list[int]:
+    return page.evaluate(f"JSON.parse(localStorage.getItem('{key}') || '[]').map(a => a.query_id)")

@@ -67,7 +67,7 @@ async function runView(runId, first, live = () => true) {
     api("GET", `/api/v1/runs/${runId}/metrics`), api("GET", `/api/v1/runs/${runId}/stats`),
   ]);
   if (!live()) return;
-  const series = {};
+  const series = Object.create(null);  // metric names are the trainer's: `constructor` is one too
   for (const m of metrics) (series[m.name] ??= []).push({ x: m.step, y: m.value });
   const success = (series.eval_success ?? []).some((p) => Number.isFinite(p.y));
   const batchRows = batches.map((b) => `<tr class="clickable" tabindex="0" data-href="#batch/${b.id}">
@@ -123,6 +123,10 @@ async function runView(runId, first, live = () => true) {
   sessions.data.labels = batches.map((b) => b.index);
   sessions.data.datasets[0].data = batches.map((b) => b.n_queries);
   returns.data.datasets[0].data = series[success ? "eval_success" : "eval_return"] ?? [];
+  const returnTitle = success ? "success rate" : "true return";  // a success rate can appear after the first draw
+  returns.data.datasets[0].label = returnTitle;
+  returns.options.plugins.title.text = returnTitle;
+  returns.options.scales.y.title.text = returnTitle;
   accuracy.data.datasets[0].data = series.reward_accuracy ?? [];
   choices.data.datasets[0].data = ["left", "right", "equal", "skip"].map((c) => stats.choices[c]);
   for (const chart of charts) chart.update();
@@ -213,7 +217,7 @@ async function tokensView(_id, first, live = () => true) {
         const made = await api("POST", "/api/v1/annotators", { name: $("new-name").value.trim(), role: $("new-role").value });
         $("new-token-out").innerHTML = `Token for ${esc(made.name)} (${made.role}), shown once: <span class="token" id="made-token">${esc(made.token)}</span>`;
         $("new-name").value = "";
-        tokensView(null, false);
+        tokensView(null, false, live);
       } catch (e) {
         $("new-token-out").textContent = `Not made: ${e.message}`;
       }
@@ -226,7 +230,7 @@ async function tokensView(_id, first, live = () => true) {
     button.onclick = async () => {
       if (!confirm(`${button.getAttribute("aria-label")}? Their token and sessions stop working; this cannot be undone.`)) return;
       try { await api("POST", `/api/v1/annotators/${button.dataset.revoke}/revoke`); } catch (e) { banner(`Not revoked: ${e.message}`); }
-      tokensView(null, false);
+      tokensView(null, false, live);
     };
   }
 }
@@ -253,6 +257,7 @@ async function route() {
       banner(null);
     } catch (e) {
       if (!live()) return;
+      if (e.status === 401) { clearInterval(refreshTimer); location.reload(); return; }  // the session ended: log in again
       banner(e.status === 0 ? "The service cannot be reached; retrying." : `Could not load this view: ${e.message}`);
     }
     document.body.dataset.ready = "true";

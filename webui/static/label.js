@@ -104,6 +104,7 @@ async function flush({ keepalive = false } = {}) {
           banner(`Your answer to pair ${answer.query_id} was not stored: ${e.message}.`, "info");
         } else if (e.status === 401) {
           banner("Your session has ended: log in again; your answers are kept until then.");
+          logInAgain();
           return;
         } else {  // unreachable or 5xx: keep it and try again
           banner(`Can't reach the labeling service (${e.message}). Your answer is kept and will be sent when it is back.`);
@@ -116,6 +117,13 @@ async function flush({ keepalive = false } = {}) {
     flushing = false;
     refreshStatus();
   }
+}
+
+// the session ended (expired, logged out elsewhere, revoked): the page starts again at the login
+// form; the outbox stays in localStorage and goes once the same person is back
+function logInAgain() {
+  if (polling) { clearInterval(polling); polling = null; }
+  setTimeout(() => location.reload(), 1500);  // long enough to read the banner
 }
 
 // --- the pair ----------------------------------------------------------------------------
@@ -205,6 +213,7 @@ async function loadNext() {
     }
     if (!outbox().length) banner(null);
   } catch (e) {
+    if (e.status === 401) { logInAgain(); return; }
     if (ticket === asking) {
       banner(e.status === 0 || e.status >= 500 ? `Can't reach the labeling service (${e.message}); retrying.` :
         `Could not get the next pair: ${e.message}`);
