@@ -483,3 +483,23 @@ def test_when_the_session_ends_both_pages_ask_to_log_in_again_and_keep_the_answe
 
 def json_outbox(page, key: str) -> list[int]:
     return page.evaluate(f"JSON.parse(localStorage.getItem('{key}') || '[]').map(a => a.query_id)")
+
+
+def test_the_last_pair_can_still_be_undone_when_nothing_else_is_waiting(world, page):
+    bob = token(world.service.database_url, "labeler", "bob")
+    with world.http(bob) as http:  # everything but one pair is labelled by someone else
+        for _ in range(QUERIES - 1):
+            query = http.get("/api/v1/queries/next").json()
+            http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "equal"})
+    log_in(page, f"{world.service.url}/?undo_ms=4000", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    last, _ = shown(page)
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_selector("#empty:not([hidden])")
+    assert page.locator("#undo").is_visible() and page.locator("#undo").is_enabled()
+    page.click("#undo")
+    page.wait_for_selector("#empty", state="hidden")
+    page.wait_for_selector("#answer-right:not([disabled])")
+    page.click("#answer-right")
+    assert world.label_of(last, timeout_s=15)["choice"] == "right"
+    page.wait_for_selector("#work", state="hidden", timeout=10000)  # sent: nothing left on screen

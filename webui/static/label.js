@@ -180,11 +180,16 @@ function setAnswering(enabled) {
 
 function nothingWaiting() {
   current = null;
+  show($("empty"), true);
+  // the pair just answered stays in view, with its Undo button, until its answer is sent
+  if (held) setAnswering(false); else hidePair();
+  startPolling();
+}
+
+function hidePair() {
   for (const v of videos) { v.removeAttribute("src"); v.load(); }
   $("pair").dataset.queryId = "";
   show($("work"), false);
-  show($("empty"), true);
-  startPolling();
 }
 
 function startPolling() {
@@ -234,6 +239,7 @@ function commitHeld() {
   held = null;
   $("undo").disabled = true;
   $("toast").textContent = "";
+  if (current === null) hidePair();  // nothing came after it
   flush();
 }
 
