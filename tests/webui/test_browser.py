@@ -503,3 +503,19 @@ def test_the_last_pair_can_still_be_undone_when_nothing_else_is_waiting(world, p
     page.click("#answer-right")
     assert world.label_of(last, timeout_s=15)["choice"] == "right"
     page.wait_for_selector("#work", state="hidden", timeout=10000)  # sent: nothing left on screen
+
+
+def test_a_log_in_as_someone_else_in_another_tab_restarts_this_one(world, page):
+    bob = token(world.service.database_url, "labeler", "bob")
+    log_in(page, f"{world.service.url}/", world.labeler)
+    page.wait_for_selector("#who:has-text('alice')")
+    other = page.context.new_page()  # the same browser: the same cookie jar, so alice too
+    other.goto(f"{world.service.url}/")
+    other.wait_for_selector("#who:has-text('alice')")
+    other.click("#logout")
+    page.wait_for_selector("#login:not([hidden])", timeout=10000)  # this tab is logged out as well
+    other.wait_for_selector("#login:not([hidden])")
+    log_in(other, f"{world.service.url}/", bob)
+    other.wait_for_selector("#who:has-text('bob')")
+    page.wait_for_selector("#who:has-text('bob')", timeout=10000)  # and now is bob's, not alice's answering as bob
+    other.close()

@@ -33,6 +33,9 @@ export const $ = (id) => document.getElementById(id);
 export function show(element, visible) { element.hidden = !visible; }
 
 const NOTICE_KEY = "rlhf.logout-notice";
+// Tabs of one browser share the session cookie: when one logs in as someone else or logs out,
+// the others start again (else they would go on showing one person and answer as another).
+const sessionChannel = "BroadcastChannel" in window ? new BroadcastChannel("rlhf.session") : null;
 
 // Resolves with the caller (`/api/v1/me`) once logged in; shows the login form until then.
 // `beforeLogout` runs (awaited) before the session is ended.
@@ -50,8 +53,11 @@ export async function session({ roles, onLogout, beforeLogout }) {
         "The service could not be reached, so you are still logged in: log out again when it is back." : e.message);
     }
     onLogout?.();
+    sessionChannel?.postMessage({ id: null });
     location.reload();
   };
+  // at the login form: a log-in in another tab logs this one in too
+  if (sessionChannel) sessionChannel.onmessage = (event) => { if (event.data?.id) location.reload(); };
   const notice = sessionStorage.getItem(NOTICE_KEY);
   if (notice) { sessionStorage.removeItem(NOTICE_KEY); error.textContent = notice; }
   const accept = (me) => {
@@ -62,6 +68,7 @@ export async function session({ roles, onLogout, beforeLogout }) {
     $("who").textContent = `${me.name} (${me.role})`;
     show(logout, true);
     show(loginSection, false);
+    if (sessionChannel) sessionChannel.onmessage = (event) => { if (event.data?.id !== me.id) location.reload(); };
     return true;
   };
   try {
@@ -78,6 +85,7 @@ export async function session({ roles, onLogout, beforeLogout }) {
       error.textContent = "";
       try {
         const me = await api("POST", "/api/v1/session", { token: $("token").value.trim() });
+        sessionChannel?.postMessage({ id: me.id });  // the cookie changed for every tab
         if (accept(me)) resolve(me);
       } catch (e) {
         error.textContent = e.status === 401 ? "That token is not valid, or it was revoked." :
