@@ -519,3 +519,16 @@ def test_a_log_in_as_someone_else_in_another_tab_restarts_this_one(world, page):
     other.wait_for_selector("#who:has-text('bob')")
     page.wait_for_selector("#who:has-text('bob')", timeout=10000)  # and now is bob's, not alice's answering as bob
     other.close()
+
+
+def test_a_logged_in_page_that_finds_the_service_down_goes_on_when_it_is_back(world, page):
+    log_in(page, f"{world.service.url}/", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    page.route("**/api/v1/me", lambda route: route.fulfill(status=503, content_type="application/json",
+                                                           body='{"detail": "the database is unavailable"}'))
+    page.goto(f"{world.service.url}/")  # a reload while the database is down
+    page.wait_for_selector("#login-error:has-text('retrying')")
+    page.unroute("**/api/v1/me")
+    page.wait_for_selector("#who:has-text('alice')", timeout=10000)  # the cookie was good all along
+    page.wait_for_selector("body[data-ready=true]")
+    assert page.locator("#login").is_hidden()

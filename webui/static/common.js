@@ -71,15 +71,29 @@ export async function session({ roles, onLogout, beforeLogout }) {
     if (sessionChannel) sessionChannel.onmessage = (event) => { if (event.data?.id !== me.id) location.reload(); };
     return true;
   };
+  let unreachable = false;  // the service is down or its database is: the cookie may well be good
   try {
     const me = await api("GET", "/api/v1/me");
     if (accept(me)) return me;
   } catch (e) {
-    if (e.status !== 401) error.textContent = `The service answered: ${e.message}`;
+    unreachable = e.status === 0 || e.status >= 500;
+    if (e.status !== 401) error.textContent = `The service answered: ${e.message}` + (unreachable ? "; retrying." : "");
   }
   show(loginSection, true);
   $("token").focus();
   return new Promise((resolve) => {
+    if (unreachable) {  // ask again until it answers: a valid session then goes on without a token
+      const retry = setInterval(async () => {
+        try {
+          const me = await api("GET", "/api/v1/me");
+          clearInterval(retry);
+          error.textContent = "";
+          if (accept(me)) resolve(me);
+        } catch (e) {
+          if (e.status === 401) { clearInterval(retry); error.textContent = ""; }  // no session: log in
+        }
+      }, 3000);
+    }
     $("login-form").onsubmit = async (event) => {
       event.preventDefault();
       error.textContent = "";
