@@ -434,12 +434,15 @@ def test_an_answer_the_service_refuses_for_good_is_dropped_and_the_next_goes(wor
     page.route(f"**/api/v1/queries/{refused}/labels", lambda route: route.fulfill(
         status=403, content_type="application/json", body='{"detail": "a proxy says no"}'))
     page.keyboard.press("ArrowLeft")
-    page.wait_for_selector("#banner:has-text('was not stored: a proxy says no')", timeout=10000)
+    page.wait_for_selector("#notice:has-text('was not stored: a proxy says no')", timeout=10000)
     page.wait_for_function(f"() => JSON.parse(localStorage.getItem('{key}') || '[]').length === 0")
     accepted, _ = shown(page)
     page.wait_for_selector("#answer-left:not([disabled])")
     page.keyboard.press("ArrowLeft")
     assert world.label_of(accepted) is not None and world.label_of(refused, timeout_s=0) is None
+    assert page.locator("#notice").is_visible()  # the next answer going through does not hide it
+    page.click("#notice-close")
+    assert page.locator("#notice").is_hidden()
 
 
 def test_a_slow_service_gets_one_next_request_at_a_time(world, page):

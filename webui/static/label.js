@@ -42,6 +42,13 @@ function banner(text, kind = "error") {
   show(element, Boolean(text));
 }
 
+// an answer that was not stored: this stays until dismissed (the banner above is cleared as
+// soon as the service answers again)
+function notice(text) {
+  $("notice-text").textContent = text;
+  show($("notice"), true);
+}
+
 function fillRuns(runs, total) {
   const select = $("run");
   const option = (value, text) => Object.assign(document.createElement("option"), { value, textContent: text });
@@ -101,7 +108,7 @@ async function flush({ keepalive = false } = {}) {
           drop(answer);  // it was stored before the connection dropped (or by another tab)
         } else if (e.status >= 400 && e.status < 500 && ![401, 408, 429].includes(e.status)) {
           drop(answer);  // the service will never take it (409 lease gone, 404, 422, 403, 413, ...)
-          banner(`Your answer to pair ${answer.query_id} was not stored: ${e.message}.`, "info");
+          notice(`Your answer to pair ${answer.query_id} was not stored: ${e.message}.`);
         } else if (e.status === 401) {
           banner("Your session has ended: log in again; your answers are kept until then.");
           logInAgain();
@@ -280,6 +287,7 @@ function wire() {
     button.addEventListener("click", (event) => { if (event.detail <= 1) answer(button.dataset.choice); });
   }
   $("undo").addEventListener("click", undo);
+  $("notice-close").addEventListener("click", () => show($("notice"), false));
   $("play").addEventListener("click", () => setPlaying(!playing()));
   $("restart").addEventListener("click", restart);
   $("speed").addEventListener("change", (e) => { setSpeed(Number(e.target.value)); e.target.blur(); });
