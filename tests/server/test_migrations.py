@@ -70,18 +70,22 @@ def test_downgrade_to_base_and_back(empty_database_url):
     migrate.check(url)
 
 
+def run_and_batch(conn) -> None:
+    """An annotator, its run and an empty batch (ids 1), as raw rows valid from revision 0001 on."""
+    conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at) "
+                      "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP)"))
+    conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
+                      "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
+                      "CURRENT_TIMESTAMP)"))
+    conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
+                      "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+
 def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_database_url):
     url = empty_database_url
     migrate.upgrade(url, "0004")
     engine = create_engine(url)
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at, session_epoch) "
-                          "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP, 0)"))
-        conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
-                          "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
-                          "CURRENT_TIMESTAMP)"))
-        conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
-                          "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+        run_and_batch(conn)
         conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
                           "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
                           "CURRENT_TIMESTAMP), (2, 1, 1, 'pending', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP)"))
@@ -106,13 +110,7 @@ def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
     migrate.upgrade(url)
     engine = create_engine(url)
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at) "
-                          "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP)"))
-        conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
-                          "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
-                          "CURRENT_TIMESTAMP)"))
-        conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
-                          "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+        run_and_batch(conn)
         conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
                           "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
                           "CURRENT_TIMESTAMP)"))
