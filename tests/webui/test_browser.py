@@ -535,3 +535,32 @@ def test_a_logged_in_page_that_finds_the_service_down_goes_on_when_it_is_back(wo
     page.wait_for_selector("#who:has-text('alice')", timeout=10000)  # the cookie was good all along
     page.wait_for_selector("body[data-ready=true]")
     assert page.locator("#login").is_hidden()
+
+
+def test_the_batch_view_shows_new_videos_and_states_without_a_reload(world, page, clips):
+    with world.http(world.trainer) as http:
+        run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "fresh-run"}).json()
+        segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
+        batch = http.post(f"/api/v1/runs/{run['id']}/batches",
+                          json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
+        first, second = (q["id"] for q in batch["queries"])
+        log_in(page, f"{world.service.url}/admin#batch/{batch['id']}", world.admin)
+        page.wait_for_function("() => document.querySelectorAll('.query .no-video').length === 4")
+        assert page.inner_text(f".query[data-query='{first}'] .query-status") == "pending"
+        page.evaluate("document.querySelector('#view h2').dataset.kept = '1'")  # the frame is not rebuilt
+        for side, data in (("left", clips[0]), ("right", clips[1])):
+            http.put(f"/api/v1/queries/{first}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+    page.wait_for_function(f"() => document.querySelectorAll(\".query[data-query='{first}'] video\").length === 2",
+                           timeout=12000)
+    assert page.inner_text(f".query[data-query='{first}'] .query-status") == "ready"
+    page.wait_for_function(f"() => [...document.querySelectorAll(\".query[data-query='{first}'] video\")]"
+                           ".every(v => v.readyState >= 2)")
+    page.evaluate(f"document.querySelector(\".query[data-query='{first}'] video\").dataset.kept = '1'")
+    with world.http(world.labeler) as http:
+        assert http.get("/api/v1/queries/next", params={"run_id": run["id"]}).json()["id"] == first
+        assert http.post(f"/api/v1/queries/{first}/labels", json={"choice": "left"}).status_code == 201
+    page.wait_for_selector(f".query[data-query='{first}'] .query-status:has-text('labeled')", timeout=12000)
+    assert "alice: " in page.inner_text(f".query[data-query='{first}'] dl")
+    assert page.locator(f".query[data-query='{second}'] .no-video").count() == 2  # nothing uploaded there yet
+    assert page.evaluate(f"document.querySelector(\".query[data-query='{first}'] video\").dataset.kept") == "1"
+    assert page.evaluate("document.querySelector('#view h2').dataset.kept") == "1"

@@ -153,12 +153,12 @@ async function batchView(batchId, first, live = () => true) {
     const probabilities = q.selection?.member_probabilities;
     const members = Array.isArray(probabilities) ? `<dt>members' P[right]</dt><dd>${probabilities.map((p) => esc(fmt(p, 2))).join(", ")}</dd>` : "";
     const labels = q.labels.map((l) => `${esc(l.annotator)}: ${esc(l.outcome)}`).join("; ") || "none yet";
-    return `<article class="card query" aria-label="query ${q.id}">
-      <strong>Query ${q.id}</strong> <span class="muted">${esc(q.status)}</span>
-      <div class="videos">
-        ${q.videos.left ? `<video src="${q.videos.left}" muted loop autoplay playsinline aria-label="query ${q.id}, first segment"></video>` : `<span class="muted">no video yet</span>`}
-        ${q.videos.right ? `<video src="${q.videos.right}" muted loop autoplay playsinline aria-label="query ${q.id}, second segment"></video>` : `<span class="muted">no video yet</span>`}
-      </div>
+    const player = (src, side) => src
+      ? `<video src="${esc(src)}" muted loop autoplay playsinline aria-label="query ${q.id}, ${side} segment"></video>`
+      : `<span class="muted no-video" aria-label="query ${q.id}, ${side} segment">no video yet</span>`;
+    return `<article class="card query" aria-label="query ${q.id}" data-query="${q.id}">
+      <strong>Query ${q.id}</strong> <span class="muted query-status">${esc(q.status)}</span>
+      <div class="videos">${player(q.videos.left, "first")}${player(q.videos.right, "second")}</div>
       <dl>${record}${members}<dt>steps</dt><dd>${q.segments.map((s) => s.start_step).join(" vs ")}</dd><dt>labels</dt><dd>${labels}</dd></dl>
     </article>`;
   }).join("");
@@ -166,9 +166,18 @@ async function batchView(batchId, first, live = () => true) {
     view.innerHTML = `<p><a href="#run/${batch.run_id}">← Run ${batch.run_id}</a></p>
       <div class="card"><h2>Batch ${batch.index} of run ${batch.run_id}</h2>
       <p id="batch-summary"></p></div><div class="queries">${cards}</div>`;
-  } else {  // keep the playing videos; refresh the text
-    const fresh = new DOMParser().parseFromString(cards, "text/html").querySelectorAll(".query dl");
-    view.querySelectorAll(".query dl").forEach((dl, i) => { dl.outerHTML = fresh[i].outerHTML; });
+  } else {  // keep the playing videos; refresh the text, the status and videos uploaded since
+    const fresh = new DOMParser().parseFromString(cards, "text/html");
+    for (const card of view.querySelectorAll(".query")) {
+      const update = fresh.querySelector(`.query[data-query="${card.dataset.query}"]`);
+      if (!update) continue;
+      card.querySelector("dl").replaceWith(update.querySelector("dl"));
+      card.querySelector(".query-status").textContent = update.querySelector(".query-status").textContent;
+      const players = update.querySelectorAll(".videos > *");
+      card.querySelectorAll(".videos > *").forEach((old, i) => {  // a placeholder gives way to its video
+        if (old.classList.contains("no-video") && players[i]?.tagName === "VIDEO") old.replaceWith(players[i]);
+      });
+    }
   }
   for (const video of view.querySelectorAll(".query video:not([data-watched])")) {
     video.dataset.watched = "1";
