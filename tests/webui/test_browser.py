@@ -564,3 +564,27 @@ def test_the_batch_view_shows_new_videos_and_states_without_a_reload(world, page
     assert page.locator(f".query[data-query='{second}'] .no-video").count() == 2  # nothing uploaded there yet
     assert page.evaluate(f"document.querySelector(\".query[data-query='{first}'] video\").dataset.kept") == "1"
     assert page.evaluate("document.querySelector('#view h2').dataset.kept") == "1"
+
+
+def test_a_keyboard_user_keeps_the_focus_on_the_answer_buttons(world, page):
+    log_in(page, f"{world.service.url}/?undo_ms=3000", world.labeler)
+    page.wait_for_selector("body[data-ready=true]")
+    first, _ = shown(page)
+    page.focus("#answer-left")
+    page.keyboard.press("Enter")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{first}'")
+    page.wait_for_function("() => document.activeElement?.id === 'answer-left'")  # not back on the page
+    page.focus("#undo")
+    page.keyboard.press("Enter")  # taken back: the same pair, focus on the answer that was undone
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{first}'")
+    page.wait_for_function("() => document.activeElement?.id === 'answer-left'")
+    page.focus("#answer-right")
+    for _ in range(6):  # Enter held on the focused button: one answer, not one per pair that comes
+        page.keyboard.down("Enter")
+        page.wait_for_timeout(80)
+    page.keyboard.up("Enter")
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{first}'")
+    page.wait_for_function("() => document.activeElement?.id === 'answer-right'")
+    assert world.label_of(first, timeout_s=10)["choice"] == "right"
+    page.wait_for_timeout(1000)
+    assert labels_stored(world) == 1

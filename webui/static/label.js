@@ -181,8 +181,21 @@ function display(query) {
   setAnswering(true);
 }
 
+// A keyboard user who answered with a focused button keeps that focus for the next pair: the
+// button is disabled while nothing is on screen, which would send focus back to the page.
+let refocus = null;
+
 function setAnswering(enabled) {
   for (const id of ["answer-left", "answer-right", "answer-equal", "answer-skip"]) $(id).disabled = !enabled;
+  if (!enabled || !refocus) return;
+  const active = document.activeElement;
+  if (!active || active === document.body || active.disabled) $(refocus).focus();
+  refocus = null;
+}
+
+function focusedAnswerButton() {
+  const active = document.activeElement;
+  return active?.closest?.(".answers button") ? active : null;
 }
 
 function nothingWaiting() {
@@ -258,6 +271,7 @@ function answer(choice) {
   timings.answered.push(performance.now());
   const response_ms = Math.min(Math.round(performance.now() - shownAt), 86_400_000);  // the API's limit: a day
   held = { query: current, choice, response_ms, timer: setTimeout(commitHeld, UNDO_MS) };
+  refocus = focusedAnswerButton()?.id ?? null;
   $("undo").disabled = false;
   $("toast").textContent = `“${WORDS[choice]}” for pair ${current.id}: sent in ${(UNDO_MS / 1000).toFixed(1)} s. Press U to undo.`;
   setAnswering(false);
@@ -271,6 +285,7 @@ function undo() {
   }
   clearTimeout(held.timer);
   const query = held.query;
+  if (focusedAnswerButton()) refocus = `answer-${held.choice}`;  // back to the answer taken back
   held = null;
   generation += 1;
   $("undo").disabled = true;
@@ -301,6 +316,8 @@ function wire() {
   });
   document.addEventListener("keydown", (event) => {
     if (event.target.closest?.("input, select, textarea") || event.metaKey || event.ctrlKey || event.altKey) return;
+    // Enter held on a focused answer button would click it again for every pair that comes
+    if (event.key === "Enter" && event.repeat) { event.preventDefault(); return; }
     const actions = {
       ArrowLeft: () => answer("left"), ArrowRight: () => answer("right"), ArrowDown: () => answer("equal"),
       "=": () => answer("equal"), s: () => answer("skip"), S: () => answer("skip"), u: undo, U: undo,
