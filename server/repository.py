@@ -127,6 +127,17 @@ def _lock_run(session: Session, run_id: int) -> None:
         session.execute(select(Run.id).where(Run.id == run_id).with_for_update(key_share=True))
 
 
+# a query made final by `max_skips` skips before it had the labels it wanted: it counts as
+# labelled (its batch can close) but taught the reward model nothing
+SKIPPED_OUT = and_(Query.status == "labeled", Query.n_labels < Query.labels_wanted)
+
+
+def loaded_batch_counts(batch: Batch) -> tuple[int, int, int]:
+    """batch_counts of one batch whose queries are loaded."""
+    labeled = [q for q in batch.queries if q.status == "labeled"]
+    return len(batch.queries), len(labeled), sum(q.n_labels < q.labels_wanted for q in labeled)
+
+
 def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
     ids = [run.id for run in runs]
     counts: dict[int, dict[str, int]] = {run_id: {} for run_id in ids}
@@ -135,13 +146,13 @@ def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
             select(Batch.run_id, func.count()).where(Batch.run_id.in_(ids)).group_by(Batch.run_id)
         ):
             counts[run_id]["n_batches"] = n
-        for run_id, n, n_labeled in session.execute(
-            select(Query.run_id, func.count(), func.count().filter(Query.status == "labeled"))
+        for run_id, n, n_labeled, n_skipped_out in session.execute(
+            select(Query.run_id, func.count(), func.count().filter(Query.status == "labeled"),
+                   func.count().filter(SKIPPED_OUT))
             .where(Query.run_id.in_(ids))
             .group_by(Query.run_id)
         ):
-            counts[run_id]["n_queries"] = n
-            counts[run_id]["n_labeled"] = n_labeled
+            counts[run_id].update(n_queries=n, n_labeled=n_labeled, n_skipped_out=n_skipped_out)
         for run_id, n in session.execute(
             select(Label.run_id, func.count()).where(Label.run_id.in_(ids)).group_by(Label.run_id)
         ):
@@ -259,14 +270,16 @@ def _finish_batch_if_done(session: Session, batch_id: int, now: datetime) -> Non
     )
 
 
-def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int]]:
-    counts = {batch_id: (0, 0) for batch_id in batch_ids}
-    for batch_id, n, n_labeled in session.execute(
-        select(Query.batch_id, func.count(), func.count().filter(Query.status == "labeled"))
+def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int, int]]:
+    """(queries, labelled, skipped out) of each batch."""
+    counts = {batch_id: (0, 0, 0) for batch_id in batch_ids}
+    for batch_id, n, n_labeled, n_skipped_out in session.execute(
+        select(Query.batch_id, func.count(), func.count().filter(Query.status == "labeled"),
+               func.count().filter(SKIPPED_OUT))
         .where(Query.batch_id.in_(batch_ids))
         .group_by(Query.batch_id)
     ):
-        counts[batch_id] = (n, n_labeled)
+        counts[batch_id] = (n, n_labeled, n_skipped_out)
     return counts
 
 

@@ -91,7 +91,7 @@ def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: i
 
 
 def batch_public(
-    batch: Batch, counts: tuple[int, int], queries: list[schemas.QueryPublic] | None = None
+    batch: Batch, counts: tuple[int, int, int], queries: list[schemas.QueryPublic] | None = None
 ) -> schemas.BatchPublic:
     return schemas.BatchPublic(
         id=batch.id,
@@ -102,5 +102,6 @@ def batch_public(
         closed_at=batch.closed_at,
         n_queries=counts[0],
         n_labeled=counts[1],
+        n_skipped_out=counts[2],
         queries=queries or [],
     )

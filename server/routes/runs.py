@@ -94,7 +94,7 @@ def create_batch(
         response.status_code = status.HTTP_200_OK
     now = utcnow()
     queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now) for q in batch.queries]
-    return views.batch_public(batch, (len(queries), sum(q.status == "labeled" for q in queries)), queries)
+    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries)
 
 
 @router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic], responses=RUN_ERRORS)

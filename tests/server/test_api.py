@@ -224,6 +224,28 @@ def test_skip_goes_back_to_pool_until_the_limit(api, database):
     assert batch.json()["queries"][0]["status"] == "labeled" and batch.json()["queries"][0]["n_skips"] == 2
 
 
+def test_queries_skipped_by_everyone_are_counted_apart(api, database):
+    from tests.server.conftest import make_token
+
+    run = api.create_run(max_skips=2)
+    batch = api.ready_batch(run["id"], 2)
+    skipped, answered = (q["id"] for q in batch["queries"])
+    a, b = (make_token(database, "labeler", n) for n in ("a", "b"))
+    for who in (a, b):
+        assert api.next(who).json()["id"] == skipped
+        api.label(who, skipped, "skip")
+    assert api.next(a).json()["id"] == answered
+    api.label(a, answered, "left")
+    got = api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()
+    assert (got["status"], got["n_labeled"], got["n_skipped_out"]) == ("complete", 2, 1)
+    listed = api.client.get(f"/api/v1/runs/{run['id']}/batches", headers=auth(api.trainer)).json()
+    assert [(b["n_labeled"], b["n_skipped_out"]) for b in listed] == [(2, 1)]
+    for path in (f"/api/v1/runs/{run['id']}", "/api/v1/runs"):
+        body = api.client.get(path, headers=auth(api.admin)).json()
+        row = body if isinstance(body, dict) else next(r for r in body if r["id"] == run["id"])
+        assert (row["n_queries"], row["n_labeled"], row["n_skipped_out"], row["n_labels"]) == (2, 2, 1, 3)
+
+
 def test_several_labels_per_query(api, database):
     from tests.server.conftest import make_token
 

@@ -10,6 +10,8 @@ let refreshTimer = null;
 
 // the service's times are UTC; some carry their offset already
 const when = (iso) => new Date(/[zZ]|[+-]\d\d:\d\d$/.test(iso) ? iso : iso + "Z");
+// a query skipped by everyone it went to (up to the run's max_skips) is final but has no answer
+const skippedOut = (n) => n ? ` <span class="muted skipped-out">(${n} skipped by all)</span>` : "";
 const esc = (value) => String(value ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
 
 function banner(text) {
@@ -46,7 +48,7 @@ async function runsView(_id, _first, live = () => true) {
       <td>${r.id}</td><td><a href="#run/${r.id}">${esc(r.name)}</a></td><td>${esc(r.env)}</td><td>${esc(r.method)}</td>
       <td>${esc(r.status)}</td><td>${r.n_queries}${budget ? ` / ${budget}` : ""}
         ${budget ? `<progress max="${budget}" value="${r.n_queries}" aria-label="budget used"></progress>` : ""}</td>
-      <td>${r.n_labeled} / ${r.n_queries}</td><td>${r.n_labels}</td></tr>`;
+      <td>${r.n_labeled} / ${r.n_queries}${skippedOut(r.n_skipped_out)}</td><td>${r.n_labels}</td></tr>`;
   }).join("");
   view.innerHTML = `<div class="card"><h2>Runs</h2>
     <table aria-label="Runs"><thead><tr><th>id</th><th>name</th><th>env</th><th>scheme</th><th>status</th>
@@ -73,7 +75,7 @@ async function runView(runId, first, live = () => true) {
   const batchRows = batches.map((b) => `<tr class="clickable" tabindex="0" data-href="#batch/${b.id}">
       <td><a href="#batch/${b.id}">${b.index}</a></td><td>${esc(b.status)}</td>
       <td><progress max="${b.n_queries}" value="${b.n_labeled}" aria-label="batch ${b.index} labelled"></progress>
-        <span class="batch-progress">${b.n_labeled} / ${b.n_queries}</span></td>
+        <span class="batch-progress">${b.n_labeled} / ${b.n_queries}</span>${skippedOut(b.n_skipped_out)}</td>
       <td>${when(b.created_at).toLocaleString()}</td></tr>`).join("");
   const people = stats.annotators.map((a) => `<tr><td>${esc(a.name)}</td><td>${esc(a.source)}</td><td>${a.labels}</td>
       <td>${a.median_response_ms === null ? "–" : (a.median_response_ms / 1000).toFixed(1) + " s"}</td>
@@ -183,7 +185,7 @@ async function batchView(batchId, first, live = () => true) {
     video.dataset.watched = "1";
     video.addEventListener("error", () => explainBrokenVideo(video), { once: true });
   }
-  $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled`;
+  $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled${skippedOut(batch.n_skipped_out)}`;
 }
 
 // A video that does not load (pruned by `rlhf media prune`: 410; an expired link: 403) is
