@@ -127,15 +127,15 @@ def _lock_run(session: Session, run_id: int) -> None:
         session.execute(select(Run.id).where(Run.id == run_id).with_for_update(key_share=True))
 
 
-# a query made final by `max_skips` skips before it had the labels it wanted: it counts as
-# labelled (its batch can close) but taught the reward model nothing
-SKIPPED_OUT = and_(Query.status == "labeled", Query.n_labels < Query.labels_wanted)
+# a query made final by `max_skips` skips with no other answer: it counts as labelled (its
+# batch can close) but taught the reward model nothing
+SKIPPED_OUT = and_(Query.status == "labeled", Query.n_labels == 0)
 
 
 def loaded_batch_counts(batch: Batch) -> tuple[int, int, int]:
     """batch_counts of one batch whose queries are loaded."""
     labeled = [q for q in batch.queries if q.status == "labeled"]
-    return len(batch.queries), len(labeled), sum(q.n_labels < q.labels_wanted for q in labeled)
+    return len(batch.queries), len(labeled), sum(q.n_labels == 0 for q in labeled)
 
 
 def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:

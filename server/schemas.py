@@ -118,7 +118,7 @@ class RunPublic(Output):
     n_batches: int = 0
     n_queries: int = 0
     n_labeled: int = 0
-    n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips before they had the labels wanted.")
+    n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips, with no other answer.")
     n_labels: int = 0
 
 
@@ -241,7 +241,7 @@ class BatchPublic(BaseModel):
     closed_at: datetime | None = None
     n_queries: int
     n_labeled: int
-    n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips before they had the labels wanted.")
+    n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips, with no other answer.")
     queries: list[QueryPublic] = Field(default_factory=list)
 
 

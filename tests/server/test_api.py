@@ -244,6 +244,18 @@ def test_queries_skipped_by_everyone_are_counted_apart(api, database):
         body = api.client.get(path, headers=auth(api.admin)).json()
         row = body if isinstance(body, dict) else next(r for r in body if r["id"] == run["id"])
         assert (row["n_queries"], row["n_labeled"], row["n_skipped_out"], row["n_labels"]) == (2, 2, 1, 3)
+    # with two answers wanted, one real answer and then skips: final, but not skipped by all
+    pairs = api.create_run(labels_per_query=2, max_skips=1)
+    batch = api.ready_batch(pairs["id"], 1)
+    query_id = batch["queries"][0]["id"]
+    assert api.next(a, run_id=pairs["id"]).json()["id"] == query_id
+    api.label(a, query_id, "right")
+    assert api.next(b, run_id=pairs["id"]).json()["id"] == query_id
+    api.label(b, query_id, "skip")
+    got = api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()
+    assert (got["status"], got["n_labeled"], got["n_skipped_out"]) == ("complete", 1, 0)
+    row = api.client.get(f"/api/v1/runs/{pairs['id']}", headers=auth(api.admin)).json()
+    assert (row["n_labeled"], row["n_skipped_out"]) == (1, 0)
 
 
 def test_several_labels_per_query(api, database):

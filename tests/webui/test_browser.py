@@ -579,12 +579,23 @@ def test_a_keyboard_user_keeps_the_focus_on_the_answer_buttons(world, page):
     page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{first}'")
     page.wait_for_function("() => document.activeElement?.id === 'answer-left'")
     page.focus("#answer-right")
-    for _ in range(6):  # Enter held on the focused button: one answer, not one per pair that comes
-        page.keyboard.down("Enter")
-        page.wait_for_timeout(80)
-    page.keyboard.up("Enter")
+    page.keyboard.down("Enter")  # Enter held on the focused button: one answer, not one per pair that comes
     page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{first}'")
     page.wait_for_function("() => document.activeElement?.id === 'answer-right'")
+    second, _ = shown(page)
+    for _ in range(3):  # the key's repeats, with the next pair on screen and its button focused
+        page.keyboard.down("Enter")
+        page.wait_for_timeout(50)
+    page.keyboard.up("Enter")
+    page.wait_for_timeout(300)
+    assert shown(page)[0] == second
     assert world.label_of(first, timeout_s=10)["choice"] == "right"
-    page.wait_for_timeout(1000)
+    page.wait_for_timeout(500)
     assert labels_stored(world) == 1
+    page.focus("#answer-left")
+    page.keyboard.press("Enter")  # the second pair's answer, in its undo window
+    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId !== '{second}'")
+    page.focus("#undo")  # on Undo when its answer is sent: back on the answer buttons, not the page
+    assert page.evaluate("document.activeElement?.id") == "undo"
+    page.wait_for_function("() => document.getElementById('undo').disabled", timeout=10000)
+    assert page.evaluate("document.activeElement?.id") == "answer-left"

@@ -157,7 +157,7 @@ async function batchView(batchId, first, live = () => true) {
     const labels = q.labels.map((l) => `${esc(l.annotator)}: ${esc(l.outcome)}`).join("; ") || "none yet";
     const player = (src, side) => src
       ? `<video src="${esc(src)}" muted loop autoplay playsinline aria-label="query ${q.id}, ${side} segment"></video>`
-      : `<span class="muted no-video" aria-label="query ${q.id}, ${side} segment">no video yet</span>`;
+      : `<span class="muted no-video" role="note" aria-label="query ${q.id}, ${side} segment">no video yet</span>`;
     return `<article class="card query" aria-label="query ${q.id}" data-query="${q.id}">
       <strong>Query ${q.id}</strong> <span class="muted query-status">${esc(q.status)}</span>
       <div class="videos">${player(q.videos.left, "first")}${player(q.videos.right, "second")}</div>

@@ -252,12 +252,21 @@ async function loadNext() {
 
 // --- answers and undo ----------------------------------------------------------------------
 
+// Undo is disabled once its answer is sent: a keyboard user on it goes back to the answers
+function disableUndo() {
+  if (document.activeElement === $("undo") && held) {
+    refocus = `answer-${held.choice}`;
+    if (!$(refocus).disabled) { $(refocus).focus(); refocus = null; }  // else when the next pair shows
+  }
+  $("undo").disabled = true;
+}
+
 function commitHeld() {
   if (!held) return;
   clearTimeout(held.timer);
   enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+  disableUndo();
   held = null;
-  $("undo").disabled = true;
   $("toast").textContent = "";
   if (current === null) hidePair();  // nothing came after it
   flush();
@@ -341,8 +350,8 @@ function sendBeforeLeaving() {
   if (held) {
     clearTimeout(held.timer);
     enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+    disableUndo();
     held = null;
-    $("undo").disabled = true;
     $("toast").textContent = "";
   }
   if (!flushing) { if (outbox().length) flush({ keepalive: true }); return; }
