@@ -8,7 +8,7 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy import text
 
-from server.db import make_engine
+from server.db import WRITE_OPTION, make_engine
 from server.models import Base
 from server.settings import DEFAULT_DATABASE_URL
 
@@ -16,8 +16,13 @@ config = context.config
 if config.config_file_name is not None and not config.attributes.get("skip_logging"):
     fileConfig(config.config_file_name, disable_existing_loggers=False)
 
-# Several service processes may start at once against one PostgreSQL: one migrates, the rest wait.
+# Several processes may migrate one database at once (a service starting while `rlhf token
+# create` runs): one migrates, the rest wait and then find nothing to do. PostgreSQL: an
+# advisory lock. SQLite: the migration's transaction takes the write lock at its start (`BEGIN
+# IMMEDIATE`); with a deferred `BEGIN` two of them would both read, then both try to write,
+# and SQLite refuses one at once ("database is locked") instead of letting it wait.
 MIGRATION_LOCK_KEY = 7_410_001
+SQLITE_MIGRATION_WAIT_MS = 600_000  # a long backfill in another process is waited for
 
 
 def run_migrations_online() -> None:
@@ -28,7 +33,7 @@ def run_migrations_online() -> None:
     url = config.attributes.get("database_url") or os.environ.get("RLHF_DATABASE_URL") or DEFAULT_DATABASE_URL
     engine = make_engine(url, pool_size=1)
     try:
-        with engine.connect() as connection:
+        with engine.connect().execution_options(**{WRITE_OPTION: True}) as connection:
             _run(connection)
     finally:
         engine.dispose()
@@ -36,6 +41,7 @@ def run_migrations_online() -> None:
 
 def _run(connection) -> None:
     sqlite = connection.dialect.name == "sqlite"
+    driver = connection.connection.driver_connection if sqlite else None
     context.configure(
         connection=connection,
         target_metadata=Base.metadata,
@@ -48,7 +54,9 @@ def _run(connection) -> None:
         # database with data fails, or cascades). They are off while migrating (this pragma
         # does nothing inside a transaction, so it goes to the driver's connection first), and
         # checked before the commit.
-        connection.connection.driver_connection.execute("PRAGMA foreign_keys=OFF")
+        driver.execute("PRAGMA foreign_keys=OFF")
+        wait_ms = driver.execute("PRAGMA busy_timeout").fetchone()[0]
+        driver.execute(f"PRAGMA busy_timeout={SQLITE_MIGRATION_WAIT_MS}")
     try:
         with context.begin_transaction():
             if connection.dialect.name == "postgresql":
@@ -60,7 +68,8 @@ def _run(connection) -> None:
                     raise RuntimeError(f"the migration left rows whose foreign keys point nowhere: {broken[:5]}")
     finally:
         if sqlite:
-            connection.connection.driver_connection.execute("PRAGMA foreign_keys=ON")
+            driver.execute("PRAGMA foreign_keys=ON")
+            driver.execute(f"PRAGMA busy_timeout={wait_ms}")
 
 
 if context.is_offline_mode():

@@ -126,3 +126,42 @@ def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
                   for t in ("annotators", "runs", "batches", "queries", "segments")}
     engine.dispose()
     assert counts == {"annotators": 1, "runs": 1, "batches": 1, "queries": 1, "segments": 2}
+
+
+RACE = """
+import sys, time
+from pathlib import Path
+from server import migrate
+go = Path(sys.argv[2])
+while not go.exists():  # start together, once every process has imported
+    time.sleep(0.005)
+migrate.upgrade(sys.argv[1])
+"""
+
+
+def test_processes_migrating_one_fresh_database_at_once_all_succeed(empty_database_url, tmp_path):
+    """A service starting while `rlhf token create` runs: both migrate the same new database."""
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import ROOT
+
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", RACE, empty_database_url, str(go)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(6)]
+    time.sleep(4)  # the imports
+    go.touch()
+    outputs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0] * 6, "\n".join(o for o in outputs if o)
+    engine = create_engine(empty_database_url)
+    try:
+        with engine.connect() as conn:
+            versions = conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all()
+    finally:
+        engine.dispose()
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(migrate.alembic_config(empty_database_url)).get_current_head()
+    assert versions == [head]
+    assert {"runs", "batches", "queries", "labels", "annotators"} <= _tables(empty_database_url)
