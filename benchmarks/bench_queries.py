@@ -138,9 +138,27 @@ def execute(run: Run, runs_dir: Path) -> bool:
               flush=True)
         return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
+    if run.scheme != "sac":
+        record_answers(out, run)
     shutil.copyfile(out / "eval.csv", run.result)
     print(f"[bench-queries] done {run.env} {run.name} in {minutes:.1f} min", flush=True)
     return True
+
+
+def answers_path(run: Run) -> Path:
+    return run.result.with_suffix(".answers.json")
+
+
+def record_answers(out: Path, run: Run) -> None:
+    """How the teacher answered over the run (from the final checkpoint): an irrational teacher's
+    skips and equal answers, which its curve alone does not show."""
+    import torch
+
+    state = torch.load(out / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
+    answers = np.asarray(state["labels"]["answers"], dtype=np.float64)
+    counts = {"answers": int(answers.size), "skip": int(np.isnan(answers).sum()), "equal": int((answers == 0.5).sum()),
+              "first": int((answers == 0.0).sum()), "second": int((answers == 1.0).sum())}
+    answers_path(run).write_text(json.dumps(counts) + "\n")
 
 
 def progress(train_csv: Path) -> str:
@@ -177,6 +195,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
     for (part, env, label), members in groups(runs).items():
         curves = [read_curve(r.result) for r in members]
         finals = [c[-1]["eval_return"] for c in curves]
+        answers = [json.loads(answers_path(r).read_text()) for r in members if answers_path(r).exists()]
         overall = [np.mean([p["eval_return"] for p in c]) for c in curves]  # the area under the curve, per step
         summary.append({
             "part": part, "env": env, "label": label, "scheme": members[0].scheme, "teacher": members[0].teacher,
@@ -185,6 +204,11 @@ def aggregate(runs: list[Run]) -> list[dict]:
             "final_std": round(float(np.std(finals)), 1),
             "curve_mean": round(float(np.mean(overall)), 1), "curve_std": round(float(np.std(overall)), 1),
             "queries_asked": round(float(np.mean([c[-1]["queries"] for c in curves])), 1),
+            # means over the seeds whose answers are recorded; blank where none is (their
+            # checkpoints were gone when this was added)
+            "answers_recorded": len(answers),
+            "skipped": round(float(np.mean([a["skip"] for a in answers])), 1) if answers else "",
+            "equal": round(float(np.mean([a["equal"] for a in answers])), 1) if answers else "",
         })
     with open(RESULTS / "summary.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(summary[0]) if summary else ["part"])
@@ -305,7 +329,13 @@ def main() -> None:
         with ThreadPoolExecutor(args.jobs) as pool:
             list(pool.map(lambda run: execute(run, args.runs_dir), todo))
     # the summary, plots and table cover every part, whichever this call ran
-    summary = aggregate(plan(list(PARTS), sorted({0, 1, 2} | {r.seed for r in runs})))
+    everything = plan(list(PARTS), sorted({0, 1, 2} | {r.seed for r in runs}))
+    for run in everything:  # answers of finished runs whose checkpoints are still here
+        checkpoint = args.runs_dir / run.env / run.name
+        if run.scheme != "sac" and run.result.exists() and not answers_path(run).exists() \
+                and (checkpoint / "summary.json").exists():
+            record_answers(checkpoint, run)
+    summary = aggregate(everything)
     print(markdown(summary))
     if args.readme:
         write_readme(markdown(summary))
