@@ -231,8 +231,9 @@ def plot(runs: list[Run]) -> None:
         figure = "walker" if part == "entropy-2b" else part  # the 2B curve belongs beside the main ones
         figures.setdefault((figure, env), []).append((label, members))
     for (figure, env), series in figures.items():
-        if figure == "teachers":
-            plot_teachers(plt, series)
+        if figure == "teachers":  # beside the oracle's runs of the walker part
+            oracle = [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
+            plot_teachers(plt, oracle + series)
             continue
         if figure in ("ablations", "duo-batch"):
             series += [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
@@ -262,21 +263,30 @@ def plot(runs: list[Run]) -> None:
 
 
 def plot_teachers(plt, series: list[tuple[str, list[Run]]]) -> None:
+    """Final return of duo and entropy for each teacher (the oracle first), with the seeds and
+    the queries asked written on each bar."""
     finals = {}
     for _, members in series:
-        values = [read_curve(r.result)[-1]["eval_return"] for r in members]
-        finals[(members[0].teacher, members[0].scheme)] = (np.mean(values), np.std(values), len(values))
-    teachers = [t for t in IRRATIONAL if any((t, s) in finals for s in ("duo", "entropy"))]
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+        curves = [read_curve(r.result) for r in members]
+        values = [c[-1]["eval_return"] for c in curves]
+        queries = np.mean([c[-1]["queries"] for c in curves])
+        finals[(members[0].teacher, members[0].scheme)] = (np.mean(values), np.std(values), len(values), queries)
+    teachers = [t for t in ("oracle", *IRRATIONAL) if any((t, s) in finals for s in ("duo", "entropy"))]
+    fig, ax = plt.subplots(figsize=(8.5, 4.8))
     for offset, scheme in ((-0.2, "duo"), (0.2, "entropy")):
         xs = [i + offset for i, t in enumerate(teachers) if (t, scheme) in finals]
         values = [finals[(t, scheme)] for t in teachers if (t, scheme) in finals]
         ax.bar(xs, [v[0] for v in values], 0.4, yerr=[v[1] for v in values], label=scheme, capsize=3)
+        for x, (mean, std, seeds, queries) in zip(xs, values):
+            ax.annotate(f"n={seeds}\n{queries:.0f} q", (x, mean + std), textcoords="offset points", xytext=(0, 3),
+                        ha="center", fontsize=7)
     ax.set_xticks(range(len(teachers)), teachers)
     ax.set_ylabel("final true return (mean ± std over seeds)")
-    ax.set_title(f"walker_walk, irrational teachers, budget {BUDGET}")
+    ax.set_title(f"walker_walk, B-Pref teachers, budget {BUDGET} (on each bar: seeds n, queries asked q)")
     ax.grid(alpha=0.3, axis="y")
-    ax.legend()
+    top = max(mean + std for mean, std, _, _ in finals.values())
+    ax.set_ylim(0, top * 1.3)  # room for the notes and the legend
+    ax.legend(loc="upper center", ncol=2)
     fig.tight_layout()
     fig.savefig(RESULTS / "teachers-walker_walk.png", dpi=120)
     plt.close(fig)
