@@ -154,8 +154,12 @@ def record_answers(out: Path, run: Run) -> None:
     skips and equal answers, which its curve alone does not show."""
     import torch
 
-    state = torch.load(out / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
-    answers = np.asarray(state["labels"]["answers"], dtype=np.float64)
+    try:
+        state = torch.load(out / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
+        answers = np.asarray(state["labels"]["answers"], dtype=np.float64)
+    except (OSError, KeyError, RuntimeError) as error:  # the curve is kept all the same
+        print(f"[bench-queries] {run.env} {run.name}: answers not recorded ({error})", flush=True)
+        return
     counts = {"answers": int(answers.size), "skip": int(np.isnan(answers).sum()), "equal": int((answers == 0.5).sum()),
               "first": int((answers == 0.0).sum()), "second": int((answers == 1.0).sum())}
     answers_path(run).write_text(json.dumps(counts) + "\n")
