@@ -103,7 +103,14 @@ class DMControlEnv:
 
 
 class MetaWorldEnv:
-    """A Meta-World v3 task with the goal in the observation (as BPref uses them), e.g. `drawer-open`."""
+    """A Meta-World v3 task, e.g. `drawer-open`, with the goal in the observation.
+
+    Every reset draws a new layout (object and goal positions, Meta-World's `rand_vec`) from
+    the env's own seeded generator, as BPref trains them; Meta-World's goal-observable
+    constructor freezes the first layout, which would train on one layout and evaluate on
+    others. The layout is not in qpos (it moves bodies of the model), so the simulator state
+    carries it: a renderer given a state from another episode moves the bodies back first.
+    """
 
     has_success = True
 
@@ -117,6 +124,8 @@ class MetaWorldEnv:
             raise ValueError(f"unknown Meta-World task {name!r}: a Meta-World v3 task, e.g. {examples}")
         self.name = task
         self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key](seed=seed)
+        self._env._freeze_rand_vec = False  # a new layout at every reset ...
+        self._env.seeded_rand_vec = True  # ... drawn from env.np_random (seeded, checkpointed)
         self._seed = seed
         self._first_reset = True
         self.action_dim = int(self._env.action_space.shape[0])
@@ -147,18 +156,29 @@ class MetaWorldEnv:
         )
 
     def sim_state(self) -> np.ndarray:
+        """qpos, qvel, the mocap poses and the episode's layout (`rand_vec`), end to end."""
         data = self._env.data
-        return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()]).astype(np.float64)
+        return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel(),
+                               self._env._last_rand_vec]).astype(np.float64)
 
     def set_sim_state(self, state: np.ndarray) -> None:
+        """Puts the simulator in `state` (for rendering): the layout first, when it differs."""
         import mujoco
 
-        model, data = self._env.model, self._env.data
+        env = self._env
+        model, data = env.model, env.data
         nq, nv, nm = model.nq, model.nv, model.nmocap
+        layout = state[nq + nv + 7 * nm :]
+        if not np.array_equal(layout, env._last_rand_vec):
+            env._last_rand_vec, env._freeze_rand_vec = layout.copy(), True
+            try:  # the task's reset moves the bodies to this layout; the state then overrides the rest
+                env.reset()
+            finally:
+                env._freeze_rand_vec = False
         data.qpos[:] = state[:nq]
         data.qvel[:] = state[nq : nq + nv]
         data.mocap_pos[:] = state[nq + nv : nq + nv + 3 * nm].reshape(nm, 3)
-        data.mocap_quat[:] = state[nq + nv + 3 * nm :].reshape(nm, 4)
+        data.mocap_quat[:] = state[nq + nv + 3 * nm : nq + nv + 7 * nm].reshape(nm, 4)
         mujoco.mj_forward(model, data)
 
     def rng_state(self) -> object:

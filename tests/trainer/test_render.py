@@ -40,6 +40,51 @@ def test_metaworld_frames_are_upright():
     assert arm_rows.mean() < 45  # the arm stands up from the table: upside down, its mean row is about 62
 
 
+def live_frame(env, spec: VideoSpec) -> np.ndarray:
+    """What the training env itself shows now, drawn the way SegmentRenderer draws."""
+    import mujoco
+
+    from trainer.render import METAWORLD_CAMERA
+
+    env.model.vis.quality.offsamples = 0  # as SegmentRenderer draws: no anti-aliasing
+    with mujoco.Renderer(env.model, spec.height, spec.width) as renderer:
+        renderer.update_scene(env.data, camera=METAWORLD_CAMERA)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return renderer.render()[::-1, ::-1]
+
+
+def test_metaworld_layouts_change_at_every_reset_and_follow_the_seed():
+    def first_observations(seed):
+        env = make_env("drawer-open", seed)
+        return np.array([env.reset() for _ in range(3)])
+
+    observations = first_observations(7)
+    drawer = observations[:, 4:7]  # the handle's position
+    assert np.abs(np.diff(drawer, axis=0)).max(axis=1).min() > 1e-3  # each episode its own layout
+    assert np.array_equal(observations, first_observations(7))  # the same ones again for the seed
+    assert not np.array_equal(observations, first_observations(8))
+
+
+def test_a_metaworld_state_is_drawn_in_its_own_episodes_layout():
+    """The renderer's env has another layout than the episode the state comes from."""
+    spec = VideoSpec(96, 96)
+    env = make_env("drawer-open", 3)
+    rng = np.random.default_rng(0)
+    states, live = [], []
+    for _ in range(2):  # two episodes, two layouts
+        env.reset()
+        for _ in range(5):
+            env.step(rng.uniform(-1, 1, env.action_dim))
+        states.append(env.sim_state())
+        live.append(live_frame(env, spec))
+    assert np.abs(live[0].astype(int) - live[1]).mean() > 1.0  # the layouts look different
+    with SegmentRenderer("drawer-open", spec, simplify=False) as renderer:
+        drawn = renderer.frames(np.array(states + states[:1]))
+    for got, want in zip(drawn, live + live[:1]):
+        assert np.abs(got.astype(int) - want).mean() < 0.5
+
+
 def test_video_plays_in_a_browser_format_and_keeps_every_frame():
     states = random_rollout_states("walker_walk", 50)
     with SegmentRenderer("walker_walk", VideoSpec(96, 96)) as renderer:
