@@ -36,6 +36,7 @@ def train(
     video_size: Annotated[int, typer.Option(min=16, max=1024, help="Width and height of the videos, a multiple of 16.")] = 224,
     run_name: Annotated[Optional[str], typer.Option(help="The run's name in the service.")] = None,
     labels_per_query: Annotated[int, typer.Option(min=1, max=20, help="With --server: how many annotators label each query; the trainer trains on the mean of their answers.")] = 1,
+    max_skips: Annotated[Optional[int], typer.Option(min=1, max=100, help="With --server: skips after which a query is final (default: the service's, 3). A skipped query goes to someone else, so with one annotator use 1, or a waiting session waits for --label-timeout.")] = None,
 ) -> None:
     """Train PEBBLE with a query scheme and scripted or human labels (or SAC on the true reward)."""
     from . import config as config_module
@@ -47,8 +48,8 @@ def train(
     if resume and not (out / "checkpoint" / "state.pt").exists():
         raise typer.BadParameter(f"nothing to resume: {out} has no checkpoint (leave out --resume to start)",
                                  param_hint="--resume")
-    if server is None and (labels_per_query != 1 or video_size != 224):
-        typer.echo("note: --labels-per-query and --video-size apply only with --server; ignored", err=True)
+    if server is None and (labels_per_query != 1 or video_size != 224 or max_skips is not None):
+        typer.echo("note: --labels-per-query, --max-skips and --video-size apply only with --server; ignored", err=True)
     check_task(env, seed)
     try:
         base = config_module.preset(preset, env)
@@ -65,7 +66,8 @@ def train(
         if not token:
             raise typer.BadParameter("--server needs a trainer token (--token or RLHF_TOKEN)", param_hint="--token")
         source = _service_source(config, out, server, token, resume=resume, wait=wait, timeout_s=label_timeout,
-                                 video_size=video_size, run_name=run_name, labels_per_query=labels_per_query)
+                                 video_size=video_size, run_name=run_name, labels_per_query=labels_per_query,
+                                 max_skips=max_skips)
     counters = run_training(config, out, resume=resume, progress=progress, label_source=source)
     typer.echo(f"done: {counters.step} steps, {counters.episode} episodes, {counters.queries} queries, "
                f"{counters.labels} labels; results in {out}")
@@ -82,7 +84,7 @@ def check_task(env: str, seed: int = 0) -> None:
 
 
 def _service_source(config, out: Path, server: str, token: str, *, resume: bool, wait: bool, timeout_s: float,
-                    video_size: int, run_name: str | None, labels_per_query: int = 1):
+                    video_size: int, run_name: str | None, labels_per_query: int = 1, max_skips: int | None = None):
     """The service-backed label source; the service run is made once and kept in out/service-run.json."""
     import json
     from dataclasses import asdict
@@ -105,7 +107,8 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
         if resume and marker.exists():
             run = client.get_run(json.loads(marker.read_text())["run_id"])
         else:
-            run = client.create_run(config.env, config.scheme, run_name, asdict(config), labels_per_query=labels_per_query)
+            run = client.create_run(config.env, config.scheme, run_name, asdict(config), labels_per_query=labels_per_query,
+                                    max_skips=max_skips)
             Path(out).mkdir(parents=True, exist_ok=True)
             marker.write_text(json.dumps({"run_id": run["id"], "server": server}))
     except ServiceError as exc:

@@ -5,7 +5,8 @@ there, and, with `--teacher PRESET`, a scripted teacher labelling over REST, so 
 runs with nobody at the keyboard. Each runs as its own process; the demo prints the addresses
 and tokens, shows the run's progress, and stops them all on Ctrl-C. With people labelling, the
 trainer keeps training and folds labels in as they come (`--no-wait`); with a scripted teacher
-it waits for each batch, as PEBBLE does.
+it waits for each batch, as PEBBLE does, and the teacher's skips are final (`--max-skips 1`:
+there is nobody else to hand a skipped pair to).
 """
 
 from __future__ import annotations
@@ -97,6 +98,8 @@ def demo(
         train_args = ["train", "--preset", preset, "--env", env, "--scheme", scheme, "--server", url,
                       "--token", tokens["trainer"], "--out", str(out), "--no-progress",
                       "--wait" if teacher else "--no-wait"]
+        if teacher:  # the only annotator: its skip is final, as the in-process teacher's is
+            train_args += ["--max-skips", "1"]
         train_args += [x for opt, v in (("--steps", steps), ("--budget", budget)) if v is not None for x in (opt, str(v))]
         trainer = _spawn(train_args, logs / "trainer.log")
         procs.append(trainer)

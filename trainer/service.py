@@ -91,9 +91,12 @@ class ServiceClient:
     def me(self) -> dict:
         return self.request("GET", "/api/v1/me").json()
 
-    def create_run(self, env: str, method: str, name: str | None, config: dict, *, labels_per_query: int = 1) -> dict:
+    def create_run(self, env: str, method: str, name: str | None, config: dict, *, labels_per_query: int = 1,
+                   max_skips: int | None = None) -> dict:
+        """A new service run; `max_skips` None takes the service's default."""
         body = {"env": env, "method": method, "config": config, "labels_per_query": labels_per_query}
         body |= {"name": name} if name else {}
+        body |= {"max_skips": max_skips} if max_skips is not None else {}
         return self.request("POST", "/api/v1/runs", json=body).json()
 
     def get_run(self, run_id: int) -> dict:

@@ -187,6 +187,7 @@ def test_demo_runs_the_loop_with_nobody_at_the_keyboard(tmp_path):
     finally:
         database.dispose()
     assert run.n_queries > 0 and run.n_labels == run.n_queries and run.status == "finished"
+    assert run.max_skips == 1  # the teacher is the only annotator: a skip it gives is final
     assert counts["videos"] == 2 * run.n_queries  # every pair rendered and stored
 
 

@@ -77,6 +77,23 @@ def test_skips_wait_for_another_answer_until_the_limit(link, database):
     assert answered[0] == 1 and math.isnan(answered[1])  # skipped for good: final, never trained on
 
 
+def test_a_run_made_with_max_skips_1_takes_one_skip_as_final(app, api):
+    """One annotator (`rlhf train --max-skips 1`, the demo's teacher): nobody else would get the pair."""
+    with TestClient(app) as http:
+        client = ServiceClient("http://testserver", api.trainer, http=http)
+        run = client.create_run("walker_walk", "duo", None, {}, max_skips=1)
+        assert run["max_skips"] == 1
+        source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], wait=False)
+        first, second = source.submit([pending(1, 0), pending(2, 1000)], SessionContext(0.0, 5))
+        upload_all(api, [first, second])
+        answer(api, api.labeler, None, "skip")
+        (answered,) = source.collect()
+        assert answered[0] == 1 and math.isnan(answered[1])
+        assert api.next(api.labeler).json()["id"] == second  # the skipped one is not handed out again
+        batch = client.batches(run["id"])[0]
+        assert batch["n_labeled"] == 1 and batch["n_skipped_out"] == 1
+
+
 def test_a_resumed_source_reads_on_from_its_cursor_and_reposts_nothing(link, app):
     api, source, run = link
     context = SessionContext(0.0, 5)

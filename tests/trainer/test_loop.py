@@ -80,6 +80,8 @@ def test_resume_without_a_checkpoint_and_a_demo_with_a_bad_task_fail_before_star
 
     resumed = rlhf("train", "--resume", "--out", str(tmp_path / "empty"))
     assert resumed.returncode == 2 and "nothing to resume" in resumed.stderr and "Traceback" not in resumed.stderr
+    no_skips = rlhf("train", "--max-skips", "0", "--out", str(tmp_path / "skips"))
+    assert no_skips.returncode == 2 and "--max-skips" in no_skips.stderr and not (tmp_path / "skips").exists()
     demo = rlhf("demo", "--env", "walker_fly", "--data-dir", str(tmp_path / "demo"))
     assert demo.returncode == 2 and "unknown dm_control task 'walker_fly'" in demo.stderr
     assert not (tmp_path / "demo").exists()  # no service, no tokens, no folder
