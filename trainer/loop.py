@@ -108,13 +108,20 @@ class Trainer:
         bar = _progress(config.steps, c.step, progress)
         obs, episode_return, episode_success, started = None, 0.0, 0.0, time.monotonic()
         steps_at_start = c.step
+        # Answers that come whenever people give them (--no-wait) make a replay from a checkpoint
+        # differ from the first pass, so a session asked after the last checkpoint could not be
+        # asked again the same way on resume. Such sessions wait for the episode's end and a
+        # checkpoint follows each: a resumed run never re-asks one.
+        between_episodes = config.uses_feedback and getattr(self.label_source, "asynchronous", False)
         while c.step < config.steps:
-            if obs is None:  # between episodes: evaluate, checkpoint, reset
+            if obs is None:  # between episodes: evaluate, (a session), checkpoint, reset
                 if c.step >= c.next_eval_step:
                     self.evaluate()
                     c.next_eval_step += config.eval_every_steps
-                if c.step >= c.next_checkpoint_step:
-                    c.next_checkpoint_step += config.checkpoint_every_steps  # saved with it: a resume does not save again
+                asked = between_episodes and self._session_if_due()
+                if c.step >= c.next_checkpoint_step or asked:
+                    if c.step >= c.next_checkpoint_step:  # saved with it: a resume does not save again
+                        c.next_checkpoint_step += config.checkpoint_every_steps
                     self.save_checkpoint()
                 obs, episode_return, episode_success = self.env.reset(), 0.0, 0.0
 
@@ -124,18 +131,8 @@ class Trainer:
                 action = self.agent.act(obs)
 
             if config.uses_feedback:
-                if c.sessions == 0 and c.step >= config.feedback_starts_at:
-                    # pre-training ends with the first session (postponed until an episode has ended)
-                    if self.feedback_session(scheme="uniform"):
-                        self.agent.reset_critic()
-                        for _ in range(config.reset_update_steps):
-                            self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
-                elif (
-                    c.sessions > 0
-                    and c.steps_since_session >= config.session_every_steps
-                    and c.queries < config.budget
-                ):
-                    self.feedback_session(scheme=config.scheme)
+                if not between_episodes:
+                    self._session_if_due()
                 if c.sessions > 0:
                     c.steps_since_session += 1
 
@@ -178,6 +175,21 @@ class Trainer:
         return c
 
     # feedback
+
+    def _session_if_due(self) -> bool:
+        """The first session once pre-training is over (it ends pre-training), then one every
+        `session_every_steps` while the budget lasts; returns whether one took place."""
+        config, c = self.config, self.counters
+        if c.sessions == 0:
+            if c.step < config.feedback_starts_at or not self.feedback_session(scheme="uniform"):
+                return False  # (postponed until an episode has ended)
+            self.agent.reset_critic()
+            for _ in range(config.reset_update_steps):
+                self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
+            return True
+        if c.steps_since_session >= config.session_every_steps and c.queries < config.budget:
+            return self.feedback_session(scheme=config.scheme)
+        return False
 
     def feedback_session(self, scheme: str) -> bool:
         """Select pairs, ask for labels, fit the ensemble on every label, relabel the buffer.

@@ -157,6 +157,42 @@ def test_a_first_session_without_answers_hides_the_true_reward_from_sac(tmp_path
     assert not np.allclose(buffer.rewards[: buffer.size], buffer.true_rewards[: buffer.size], atol=1e-3)
 
 
+class Trickle(Unanswered):
+    """Answers one earlier query at each collect, whenever the loop asks (people, `--no-wait`)."""
+
+    def __init__(self, trainer_steps) -> None:
+        super().__init__()
+        self.keys: list[int] = []
+        self.asked_at: list[int] = []
+        self.trainer_steps = trainer_steps
+
+    def submit(self, queries, context) -> None:
+        super().submit(queries, context)
+        self.keys += [q.key for q in queries]
+        self.asked_at.append(self.trainer_steps())
+
+    def collect(self, wait: bool = False) -> list:
+        return [(self.keys.pop(0), 0.0)] if self.keys else []
+
+
+def test_with_answers_as_they_come_each_session_is_asked_between_episodes_and_checkpointed(tmp_path):
+    """A resume replays from the last checkpoint, and answers that came at other moments make the
+    replay differ: a session after that checkpoint would be asked again differently (the service
+    refuses a different batch under the same key). So each session is followed by a checkpoint."""
+    config = replace(preset("tiny", "walker_walk"), steps=3000, session_every_steps=300, checkpoint_every_steps=5000)
+    trainer = Trainer(config, tmp_path, label_source=None)
+    source = Trickle(lambda: trainer.counters.step)
+    trainer.label_source = source
+    saved = []
+    save = trainer.save_checkpoint
+    trainer.save_checkpoint = lambda: (saved.append((trainer.counters.step, trainer.counters.sessions)), save())[1]
+    counters = trainer.run(progress=False)
+    # due at 1000 (pre-training ends), 1300, 1600: asked at the ends of the 1000-step episodes
+    assert source.asked_at == [1000, 2000] and counters.sessions == 2 and counters.labels > 0
+    for session, step in enumerate(source.asked_at, start=1):
+        assert (step, session) in saved  # on disk before another step is taken or another answer read
+
+
 def test_resuming_a_finished_run_adds_no_evaluation(tmp_path):
     config = replace(preset("tiny", "walker_walk"), steps=1200, eval_every_steps=1000)
     train(config, tmp_path, progress=False)
