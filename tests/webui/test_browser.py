@@ -599,3 +599,36 @@ def test_a_keyboard_user_keeps_the_focus_on_the_answer_buttons(world, page):
     assert page.evaluate("document.activeElement?.id") == "undo"
     page.wait_for_function("() => document.getElementById('undo').disabled", timeout=10000)
     assert page.evaluate("document.activeElement?.id") == "answer-left"
+
+
+def test_an_admin_closes_a_batch_that_waits_on_pairs_nobody_will_answer(world, page, clips):
+    with world.http(world.trainer) as http:
+        run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "stuck-run"}).json()
+        segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
+        batch = http.post(f"/api/v1/runs/{run['id']}/batches",
+                          json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
+        first, second = (q["id"] for q in batch["queries"])
+        for query in (first, second):
+            for side, data in (("left", clips[0]), ("right", clips[1])):
+                http.put(f"/api/v1/queries/{query}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+    with world.http(world.labeler) as http:
+        assert http.get("/api/v1/queries/next", params={"run_id": run["id"]}).json()["id"] == first
+        assert http.post(f"/api/v1/queries/{first}/labels", json={"choice": "left"}).status_code == 201
+    log_in(page, f"{world.service.url}/admin#batch/{batch['id']}", world.admin)
+    page.wait_for_selector("#close-batch:visible")
+    page.once("dialog", lambda dialog: dialog.dismiss())  # thought better of it: nothing changes
+    page.click("#close-batch")
+    page.wait_for_timeout(500)
+    with world.http(world.admin) as http:
+        assert http.get(f"/api/v1/batches/{batch['id']}").json()["status"] == "open"
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#close-batch")
+    page.wait_for_selector("#batch-summary:has-text('closed')")
+    assert page.inner_text(f".query[data-query='{second}'] .query-status") == "expired"
+    assert page.inner_text(f".query[data-query='{first}'] .query-status") == "labeled"
+    assert page.locator("#close-batch").is_hidden()
+    with world.http(world.admin) as http:
+        stored = http.get(f"/api/v1/batches/{batch['id']}").json()
+        assert stored["status"] == "closed" and stored["n_labeled"] == 1
+    with world.http(world.labeler) as http:  # the expired pair is offered to nobody
+        assert http.get("/api/v1/queries/next", params={"run_id": run["id"]}).status_code == 204

@@ -167,7 +167,15 @@ async function batchView(batchId, first, live = () => true) {
   if (first || view.querySelectorAll(".query").length !== batch.queries.length) {
     view.innerHTML = `<p><a href="#run/${batch.run_id}">← Run ${batch.run_id}</a></p>
       <div class="card"><h2>Batch ${batch.index} of run ${batch.run_id}</h2>
-      <p id="batch-summary"></p></div><div class="queries">${cards}</div>`;
+      <p id="batch-summary"></p>
+      <button type="button" id="close-batch" hidden>Close batch</button></div><div class="queries">${cards}</div>`;
+    // a batch that waits on pairs nobody will answer (say, ones skipped by the only annotator):
+    // its unfinished queries expire, and a trainer waiting on it trains on with what it got
+    $("close-batch").onclick = async () => {
+      if (!confirm(`Close batch ${batch.index}? Its unfinished queries expire: nobody is offered them again, and a waiting trainer trains on without them.`)) return;
+      try { await api("POST", `/api/v1/batches/${batchId}/close`); } catch (e) { banner(`Not closed: ${e.message}`); }
+      batchView(batchId, false, live);
+    };
   } else {  // keep the playing videos; refresh the text, the status and videos uploaded since
     const fresh = new DOMParser().parseFromString(cards, "text/html");
     for (const card of view.querySelectorAll(".query")) {
@@ -185,6 +193,7 @@ async function batchView(batchId, first, live = () => true) {
     video.dataset.watched = "1";
     video.addEventListener("error", () => explainBrokenVideo(video), { once: true });
   }
+  $("close-batch").hidden = batch.status !== "open";
   $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled${skippedOut(batch.n_skipped_out)}`;
 }
 
