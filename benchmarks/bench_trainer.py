@@ -49,7 +49,29 @@ def update_ms(hidden: int, batch_size: int, threads: int, bf16: bool, repeats: i
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--parts", default="steps,sb3",
+                        help="steps: the step-cost table; sb3: beside Stable-Baselines3 (benchmarks/bench_sb3.py)")
+    parser.add_argument("--sb3-trials", type=int, default=3, help="alternating trials of the SB3 comparison")
+    parser.add_argument("--sb3-steps", type=int, default=3000, help="learning steps per loop trial")
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
+    if "steps" in parts:
+        step_costs(args)
+    if "sb3" in parts:
+        import json
+        from pathlib import Path
+
+        import bench_sb3
+
+        result = bench_sb3.compare(repeats=args.sb3_trials, learning_steps=args.sb3_steps)
+        text = bench_sb3.report(result)
+        print("\n" + text)
+        out = Path(__file__).parent / "results"
+        (out / "trainer-sb3.txt").write_text(text + "\n")
+        (out / "trainer-sb3.json").write_text(json.dumps(result, indent=2) + "\n")
+
+
+def step_costs(args) -> None:
     torch.set_flush_denormal(True)
     print("SAC update (walker_walk sizes: obs 24, action 6), median ms")
     print(f"{'networks, batch':<22}{'threads':>8}{'float32':>10}{'bf16':>10}")

@@ -45,7 +45,7 @@ if [ ! -f "$stamp" ]; then
         --extra-index-url https://pypi.org/simple
     fi
   fi
-  .venv/bin/python -m pip install -q -e '.[trainer,dev]'
+  .venv/bin/python -m pip install -q -e '.[trainer,dev,bench]'
   rm -f .venv/.setup-*
   touch "$stamp"
 fi
