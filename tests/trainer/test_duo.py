@@ -145,12 +145,14 @@ def test_duo_asks_at_most_the_batch_with_a_full_record(world, scheme):
         assert all(r["onpolicy_first"] == 0.0 for r in chosen.records)
 
 
-def test_duo_falls_back_when_every_pair_is_consensual(world, monkeypatch):
+def test_duo_falls_back_when_every_pair_is_consensual(world, monkeypatch, caplog):
     buffer, agent, ensemble = world
     monkeypatch.setattr(uncertainty, "consensual", lambda p: np.ones(p.shape[1], dtype=bool))
     chosen = select("duo", buffer, ensemble, 4, 20, np.random.default_rng(4), log_prob=agent.policy_log_prob)
     assert len(chosen.first) >= 1
     assert "every candidate was consensual" in chosen.records[0]["notes"][0]
+    assert [r.getMessage() for r in caplog.records if r.name == "rlhf.trainer.queries"] == [
+        "DUO: every candidate was consensual: longest intervals among all (40 candidates)"]
 
 
 def test_loop_runs_duo(tmp_path):

@@ -29,6 +29,7 @@ Every chosen pair carries a selection record (plain JSON-able values) saying why
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -42,6 +43,7 @@ from .candidates import Pairs, onpolicy_priorities, uniform_pairs
 
 Scheme = Literal["uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d"]
 SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d")
+log = logging.getLogger("rlhf.trainer.queries")
 LogProb = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs [N, d], actions [N, a]) -> log pi(a|s) [N]
 
 
@@ -140,6 +142,7 @@ def select_duo(
         priorities = onpolicy_priorities(o / lengths)
         if priorities is None:
             notes.append("no trajectory with positive on-policy priority: uniform generation")
+            log.warning("DUO: %s (%d trajectories)", notes[-1], len(starts))
     pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities)
     step_first = step_rewards(buffer, ensemble, pool.first, segment_length)  # [E, N, H]
     step_second = step_rewards(buffer, ensemble, pool.second, segment_length)
@@ -152,6 +155,7 @@ def select_duo(
         candidates = uncertainty.most_uncertain(probabilities, wanted)
         if len(candidates) == 0:
             notes.append("every candidate was consensual: longest intervals among all")
+            log.warning("DUO: %s (%d candidates)", notes[-1], len(pool.first))
             candidates = uncertainty.top_k(intervals, wanted)
         elif len(candidates) < wanted:
             notes.append(f"only {len(candidates)} non-consensual candidates of {wanted} wanted")
