@@ -7,10 +7,11 @@ Both learn walker_walk on the true reward with the `cpu` preset's sizes (two hid
   Trainer, evaluation and checkpoints left out) and of SB3's `SAC.learn` on the same task;
 - the update alone: gradient updates per second on a filled buffer (ours `SAC.update` on a
   sampled batch, SB3's `SAC.train(gradient_steps=1)`);
-- the floor: the matrix-multiply FLOPs of one update, counted by torch's FlopCounterMode, over
-  the FLOP rate this CPU reaches on the same matrix products alone (a chain of
-  [batch x 256] @ [256 x 256] products), i.e. the time one update would take if it did nothing
-  but its matrix products at full speed.
+- the floor: the matrix-product FLOPs of one update, counted by torch's FlopCounterMode (each
+  side its own: SB3 does not freeze the critics for the actor's loss, so its backward pass also
+  computes their weight gradients), over the FLOP rate this CPU reaches on a chain of
+  [batch x 256] @ [256 x 256] products alone: the time one update would take if it did nothing
+  but its matrix products at that speed.
 
 The two SACs differ in small ways that are each project's defaults: BPref's (ours) updates the
 target critics every second step and clamps log std to [-5, 2]; SB3 updates them every step.
@@ -31,7 +32,6 @@ import torch
 from trainer.config import preset
 from trainer.envs import make_env
 from trainer.loop import Trainer
-from trainer.sac import Batch
 
 ENV = "walker_walk"
 
@@ -68,8 +68,8 @@ def sb3_agent(seed: int, learning_starts: int):
     )
 
 
-def our_trainer(steps: int, out: Path) -> Trainer:
-    config = replace(preset("cpu", ENV), scheme="sac", steps=steps, threads=1)
+def our_trainer(steps: int, out: Path, random_steps: int = 1000) -> Trainer:
+    config = replace(preset("cpu", ENV), scheme="sac", steps=steps, random_steps=random_steps, threads=1)
     out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, out)
     trainer.evaluate = lambda: None  # the loop alone: no evaluation episodes, no checkpoints
@@ -80,13 +80,15 @@ def our_trainer(steps: int, out: Path) -> Trainer:
 def loop_steps_per_s(which: str, learning_steps: int, random_steps: int) -> float:
     """Env steps per second over the learning part (after the random steps) of a fresh run."""
     def timed(run) -> float:
+        torch.set_flush_denormal(True)  # as `rlhf train` runs (Trainer.run sets it, and clears it after)
         started = time.perf_counter()
         run()
         return time.perf_counter() - started
 
     with tempfile.TemporaryDirectory() as tmp:
         if which == "ours":
-            runs = [our_trainer(n, Path(tmp) / str(i)) for i, n in enumerate((random_steps, random_steps + learning_steps))]
+            runs = [our_trainer(n, Path(tmp) / str(i), random_steps)
+                    for i, n in enumerate((random_steps, random_steps + learning_steps))]
             learn = [lambda t=t: t.run(progress=False) for t in runs]
         else:
             runs = [sb3_agent(0, random_steps) for _ in range(2)]
@@ -124,6 +126,7 @@ def sb3_update_fn():
 
 
 def median_ms(fn, repeats: int, warmup: int = 20) -> float:
+    torch.set_flush_denormal(True)
     for _ in range(warmup):
         fn()
     samples = []
@@ -134,18 +137,13 @@ def median_ms(fn, repeats: int, warmup: int = 20) -> float:
     return statistics.median(samples)
 
 
-def update_flops(trainer: Trainer) -> int:
+def update_flops(update) -> int:
+    """Matrix-product FLOPs of one update (forward and backward), as torch counts them."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    rng = np.random.default_rng(1)
-    batch: Batch = trainer.buffer.sample(trainer.config.sac.batch_size, rng, torch.device("cpu"))
-    trainer.agent.update(batch)  # the first update of a pair updates the target too: count both
-    counts = []
-    for _ in range(2):
-        with FlopCounterMode(display=False) as counter:
-            trainer.agent.update(batch)
-        counts.append(counter.get_total_flops())
-    return int(sum(counts) / 2)
+    with FlopCounterMode(display=False) as counter:
+        update()
+    return int(counter.get_total_flops())
 
 
 def matmul_gflops(rows: int, width: int, repeats: int = 200) -> float:
@@ -177,17 +175,17 @@ def compare(repeats: int = 3, learning_steps: int = 3000, random_steps: int = 10
     for _ in range(repeats):
         updates["ours"].append(median_ms(ours_update, update_repeats))
         updates["sb3"].append(median_ms(sb3_update, update_repeats))
-    flops = update_flops(trainer)
+    flops = {"ours": update_flops(ours_update), "sb3": update_flops(sb3_update)}
     rate = matmul_gflops(trainer.config.sac.batch_size, trainer.config.sac.hidden_dim)
     result = {
         "loop_steps_per_s": {k: statistics.median(v) for k, v in loops.items()},
         "loop_trials": loops,
         "update_ms": {k: statistics.median(v) for k, v in updates.items()},
         "update_trials_ms": updates,
-        "update_mflop": flops / 1e6,
+        "update_mflop": {k: v / 1e6 for k, v in flops.items()},
         "matmul_gflops": rate,
+        "floor_ms": {k: v / (rate * 1e9) * 1000 for k, v in flops.items()},
     }
-    result["floor_ms"] = flops / (rate * 1e9) * 1000
     result["loop_ratio"] = result["loop_steps_per_s"]["ours"] / result["loop_steps_per_s"]["sb3"]
     result["update_ratio"] = result["update_ms"]["sb3"] / result["update_ms"]["ours"]
     return result
@@ -201,9 +199,10 @@ def report(result: dict) -> str:
         f"{'whole loop, env steps/s':<28}{loop['ours']:>10.1f}{loop['sb3']:>10.1f}{result['loop_ratio']:>7.2f}x",
         f"{'update, ms':<28}{upd['ours']:>10.2f}{upd['sb3']:>10.2f}{result['update_ratio']:>7.2f}x",
         f"{'updates/s':<28}{1000 / upd['ours']:>10.1f}{1000 / upd['sb3']:>10.1f}",
-        f"one update: {result['update_mflop']:.0f} MFLOP of matrix products; this thread does "
-        f"{result['matmul_gflops']:.0f} GFLOP/s on such products alone,",
-        f"so the floor is {result['floor_ms']:.2f} ms: ours takes {upd['ours'] / result['floor_ms']:.1f}x the floor, "
-        f"SB3 {upd['sb3'] / result['floor_ms']:.1f}x",
+        f"{'update, MFLOP (matmuls)':<28}{result['update_mflop']['ours']:>10.0f}{result['update_mflop']['sb3']:>10.0f}",
+        f"{'floor, ms':<28}{result['floor_ms']['ours']:>10.2f}{result['floor_ms']['sb3']:>10.2f}",
+        f"{'update / floor':<28}{upd['ours'] / result['floor_ms']['ours']:>9.1f}x{upd['sb3'] / result['floor_ms']['sb3']:>9.1f}x",
+        f"floor: the update's matrix-product FLOPs at the {result['matmul_gflops']:.0f} GFLOP/s this thread reaches on "
+        f"[256 x 256] @ [256 x 256] products alone (the thin first and last layers run slower: a lower bound)",
     ]
     return "\n".join(lines)

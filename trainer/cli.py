@@ -106,6 +106,9 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
         marker = Path(out) / "service-run.json"
         if resume and marker.exists():
             run = client.get_run(json.loads(marker.read_text())["run_id"])
+            if max_skips is not None and max_skips != run["max_skips"]:
+                typer.echo(f"note: service run {run['id']} keeps its max_skips of {run['max_skips']}; "
+                           f"--max-skips {max_skips} applies to new runs only", err=True)
         else:
             run = client.create_run(config.env, config.scheme, run_name, asdict(config), labels_per_query=labels_per_query,
                                     max_skips=max_skips)

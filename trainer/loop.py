@@ -89,6 +89,7 @@ class Trainer:
         self.entropy_stats = RunningStd()
         self.counters = Counters(next_eval_step=0, next_checkpoint_step=config.checkpoint_every_steps)
         self.pending: dict[int, PendingQuery] = {}
+        self._answers_outstanding = False  # since the last checkpoint (see _sessions_between_episodes)
         self.eval_rows: list[dict] = []
         self.train_rows: list[dict] = []
 
@@ -108,17 +109,12 @@ class Trainer:
         bar = _progress(config.steps, c.step, progress)
         obs, episode_return, episode_success, started = None, 0.0, 0.0, time.monotonic()
         steps_at_start = c.step
-        # Answers that come whenever people give them (--no-wait) make a replay from a checkpoint
-        # differ from the first pass, so a session asked after the last checkpoint could not be
-        # asked again the same way on resume. Such sessions wait for the episode's end and a
-        # checkpoint follows each: a resumed run never re-asks one.
-        between_episodes = config.uses_feedback and getattr(self.label_source, "asynchronous", False)
         while c.step < config.steps:
             if obs is None:  # between episodes: evaluate, (a session), checkpoint, reset
                 if c.step >= c.next_eval_step:
                     self.evaluate()
                     c.next_eval_step += config.eval_every_steps
-                asked = between_episodes and self._session_if_due()
+                asked = self._sessions_between_episodes() and self._session_if_due()
                 if c.step >= c.next_checkpoint_step or asked:
                     if c.step >= c.next_checkpoint_step:  # saved with it: a resume does not save again
                         c.next_checkpoint_step += config.checkpoint_every_steps
@@ -131,7 +127,7 @@ class Trainer:
                 action = self.agent.act(obs)
 
             if config.uses_feedback:
-                if not between_episodes:
+                if not self._sessions_between_episodes():
                     self._session_if_due()
                 if c.sessions > 0:
                     c.steps_since_session += 1
@@ -175,6 +171,19 @@ class Trainer:
         return c
 
     # feedback
+
+    def _sessions_between_episodes(self) -> bool:
+        """Whether sessions wait for an episode's end, with a checkpoint after each.
+
+        Answers that come at moments of their own (people with --no-wait, or after a session's
+        wait timed out) make a replay from a checkpoint differ from the first pass: a session
+        asked after that checkpoint could not be asked again the same way on resume (the
+        service refuses another batch under the same key). While such answers can come, a
+        session falls at an episode's end and is checkpointed at once, so a resumed run never
+        re-asks one. A scripted teacher answers within the session: sessions then keep their
+        exact steps, as in PEBBLE."""
+        return self.config.uses_feedback and (
+            getattr(self.label_source, "asynchronous", False) or self._answers_outstanding)
 
     def _session_if_due(self) -> bool:
         """The first session once pre-training is over (it ends pre-training), then one every
@@ -227,12 +236,15 @@ class Trainer:
         self.label_source.submit(queries, SessionContext(self._recent_step_reward(), length))
         c.queries += len(queries)
         c.sessions += 1
-        c.steps_since_session = 0
+        # what a session put off to the episode's end overran counts towards the next one
+        c.steps_since_session = max(0, c.steps_since_session - config.session_every_steps)
         if not self.absorb_labels(wait=True) and c.sessions == 1:
             # No answer yet (people, --no-wait, a timeout): the buffer still holds the true rewards
             # it was filled with before feedback began, which SAC must not see. It learns from the
             # untrained ensemble until the first labels come.
             self.buffer.relabel(self.ensemble.predict_members)
+        if self.pending:  # some answers will come later, whenever they come
+            self._answers_outstanding = True
         return True
 
     def absorb_labels(self, wait: bool = False) -> bool:
@@ -299,6 +311,8 @@ class Trainer:
 
     def save_checkpoint(self) -> Path:
         """Everything a resumed run needs, written between episodes, atomically."""
+        # from here on, answers can come outside a session only for queries unanswered now
+        self._answers_outstanding = bool(self.pending)
         final = self.out_dir / "checkpoint"
         tmp = self.out_dir / "checkpoint.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
@@ -337,6 +351,7 @@ class Trainer:
         self.ensemble.load_state_dict(state["ensemble"])
         self.labels.load_state(state["labels"])
         self.pending = state["pending"]
+        self._answers_outstanding = bool(self.pending)
         self.entropy_stats.load_state_dict(state["entropy_stats"])
         self.rng.bit_generator.state = state["rng"]
         if state["label_source"] is not None:

@@ -158,10 +158,12 @@ def test_a_first_session_without_answers_hides_the_true_reward_from_sac(tmp_path
 
 
 class Trickle(Unanswered):
-    """Answers one earlier query at each collect, whenever the loop asks (people, `--no-wait`)."""
+    """Answers one earlier query at each collect, whenever the loop asks: people with
+    `--no-wait` (asynchronous), or a waiting source whose first wait timed out."""
 
-    def __init__(self, trainer_steps) -> None:
+    def __init__(self, trainer_steps, asynchronous: bool) -> None:
         super().__init__()
+        self.asynchronous = asynchronous
         self.keys: list[int] = []
         self.asked_at: list[int] = []
         self.trainer_steps = trainer_steps
@@ -175,22 +177,38 @@ class Trickle(Unanswered):
         return [(self.keys.pop(0), 0.0)] if self.keys else []
 
 
-def test_with_answers_as_they_come_each_session_is_asked_between_episodes_and_checkpointed(tmp_path):
+@pytest.mark.parametrize("asynchronous", [True, False])
+def test_with_answers_that_come_late_sessions_fall_between_episodes_and_are_checkpointed(tmp_path, asynchronous):
     """A resume replays from the last checkpoint, and answers that came at other moments make the
     replay differ: a session after that checkpoint would be asked again differently (the service
-    refuses a different batch under the same key). So each session is followed by a checkpoint."""
-    config = replace(preset("tiny", "walker_walk"), steps=3000, session_every_steps=300, checkpoint_every_steps=5000)
+    refuses a different batch under the same key). So while answers can come late, each session
+    waits for the episode's end and a checkpoint follows it; what it overran counts towards the next."""
+    config = replace(preset("tiny", "walker_walk"), steps=5000, session_every_steps=1500, checkpoint_every_steps=10_000)
     trainer = Trainer(config, tmp_path, label_source=None)
-    source = Trickle(lambda: trainer.counters.step)
+    source = Trickle(lambda: trainer.counters.step, asynchronous)
     trainer.label_source = source
     saved = []
     save = trainer.save_checkpoint
     trainer.save_checkpoint = lambda: (saved.append((trainer.counters.step, trainer.counters.sessions)), save())[1]
     counters = trainer.run(progress=False)
-    # due at 1000 (pre-training ends), 1300, 1600: asked at the ends of the 1000-step episodes
-    assert source.asked_at == [1000, 2000] and counters.sessions == 2 and counters.labels > 0
+    # due at 1000 (pre-training ends), 2500 and 4000 (the one at 3000 ran 500 over): asked at episode
+    # ends. Waiting, the first is asked at its step (no answer has come late yet: a replay asks it
+    # the same way), and its wait got 1 answer of 10: the later ones wait for episode ends too.
+    assert source.asked_at == [1000, 3000, 4000]
+    assert counters.sessions == 3 and counters.queries == 30 and counters.labels > 0  # the budget spent
     for session, step in enumerate(source.asked_at, start=1):
-        assert (step, session) in saved  # on disk before another step is taken or another answer read
+        if asynchronous or session > 1:
+            assert (step, session) in saved  # on disk before another step is taken or another answer read
+
+
+def test_a_scripted_teacher_keeps_the_sessions_at_their_steps(tmp_path):
+    config = replace(preset("tiny", "walker_walk"), steps=2000, session_every_steps=300, checkpoint_every_steps=10_000)
+    trainer = Trainer(config, tmp_path)
+    asked_at = []
+    select = trainer.feedback_session
+    trainer.feedback_session = lambda scheme: (asked_at.append(trainer.counters.step), select(scheme))[1]
+    trainer.run(progress=False)
+    assert asked_at[:3] == [1000, 1300, 1600]
 
 
 def test_resuming_a_finished_run_adds_no_evaluation(tmp_path):
