@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench_trainer import median_ms
 from trainer.config import preset
 from trainer.envs import make_env
 from trainer.loop import Trainer
@@ -125,18 +126,6 @@ def sb3_update_fn():
     return update
 
 
-def median_ms(fn, repeats: int, warmup: int = 20) -> float:
-    torch.set_flush_denormal(True)
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - started) * 1000)
-    return statistics.median(samples)
-
-
 def update_flops(update) -> int:
     """Matrix-product FLOPs of one update (forward and backward), as torch counts them."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -157,7 +146,7 @@ def matmul_gflops(rows: int, width: int, repeats: int = 200) -> float:
             y = y @ w
         return y
 
-    ms = median_ms(chain, repeats)
+    ms = median_ms(chain, repeats, warmup=20)
     return 8 * 2 * rows * width * width / (ms / 1000) / 1e9
 
 
@@ -173,8 +162,9 @@ def compare(repeats: int = 3, learning_steps: int = 3000, random_steps: int = 10
     sb3_update = sb3_update_fn()
     updates = {"ours": [], "sb3": []}
     for _ in range(repeats):
-        updates["ours"].append(median_ms(ours_update, update_repeats))
-        updates["sb3"].append(median_ms(sb3_update, update_repeats))
+        torch.set_flush_denormal(True)  # our trainer runs above cleared it
+        updates["ours"].append(median_ms(ours_update, update_repeats, warmup=20))
+        updates["sb3"].append(median_ms(sb3_update, update_repeats, warmup=20))
     flops = {"ours": update_flops(ours_update), "sb3": update_flops(sb3_update)}
     rate = matmul_gflops(trainer.config.sac.batch_size, trainer.config.sac.hidden_dim)
     result = {

@@ -537,13 +537,19 @@ def test_a_logged_in_page_that_finds_the_service_down_goes_on_when_it_is_back(wo
     assert page.locator("#login").is_hidden()
 
 
+def two_query_batch(http, name: str) -> tuple[dict, dict, int, int]:
+    """A new run with one batch of two queries (no videos yet): run, batch and the query ids."""
+    run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": name}).json()
+    segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
+    batch = http.post(f"/api/v1/runs/{run['id']}/batches",
+                      json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
+    first, second = (q["id"] for q in batch["queries"])
+    return run, batch, first, second
+
+
 def test_the_batch_view_shows_new_videos_and_states_without_a_reload(world, page, clips):
     with world.http(world.trainer) as http:
-        run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "fresh-run"}).json()
-        segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
-        batch = http.post(f"/api/v1/runs/{run['id']}/batches",
-                          json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
-        first, second = (q["id"] for q in batch["queries"])
+        run, batch, first, second = two_query_batch(http, "fresh-run")
         log_in(page, f"{world.service.url}/admin#batch/{batch['id']}", world.admin)
         page.wait_for_function("() => document.querySelectorAll('.query .no-video').length === 4")
         assert page.inner_text(f".query[data-query='{first}'] .query-status") == "pending"
@@ -603,11 +609,7 @@ def test_a_keyboard_user_keeps_the_focus_on_the_answer_buttons(world, page):
 
 def test_an_admin_closes_a_batch_that_waits_on_pairs_nobody_will_answer(world, page, clips):
     with world.http(world.trainer) as http:
-        run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "stuck-run"}).json()
-        segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
-        batch = http.post(f"/api/v1/runs/{run['id']}/batches",
-                          json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
-        first, second = (q["id"] for q in batch["queries"])
+        run, batch, first, second = two_query_batch(http, "stuck-run")
         for query in (first, second):
             for side, data in (("left", clips[0]), ("right", clips[1])):
                 http.put(f"/api/v1/queries/{query}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
