@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-selection bench-queries bench-render bench-webui bench-stats clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-selection bench-queries bench-render bench-webui bench-stats clean
 
 setup:
 	@scripts/setup.sh
@@ -39,3 +39,6 @@ bench-webui: setup
 
 bench-stats: setup
 	.venv/bin/python benchmarks/bench_stats.py $(ARGS)
+
+bench-parity: setup
+	.venv/bin/python benchmarks/bench_parity.py $(ARGS)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from trainer.buffer import ReplayBuffer
-from trainer.loop import fast_bf16
+from trainer.sac import fast_bf16
 from trainer.queries import diversity, schemes
 from trainer.reward_model import RewardConfig, RewardEnsemble
 from trainer.sac import SAC, SACConfig

@@ -5,6 +5,7 @@ Imports of torch and MuJoCo happen inside the command, so the service's CLI stay
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -27,6 +28,8 @@ def train(
     checkpoint_every_steps: Annotated[Optional[int], typer.Option(help="Env steps between checkpoints.")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch threads (1 when running seeds side by side).")] = None,
+    bf16: Annotated[Optional[bool], typer.Option("--bf16/--no-bf16", help="SAC's network passes under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16).")] = None,
+    fused_adam: Annotated[Optional[bool], typer.Option("--fused-adam/--no-fused-adam", help="SAC's Adam as torch's fused kernel (default: the preset's; cpu: on).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the run folder's last checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     server: Annotated[Optional[str], typer.Option(help="Labeling service URL: queries go there as videos and labels come from it (people or `rlhf teacher`); without it an in-process teacher answers.")] = None,
@@ -59,8 +62,18 @@ def train(
             pretrain_steps=pretrain_steps, eval_every_steps=eval_every_steps,
             checkpoint_every_steps=checkpoint_every_steps, device=device, threads=threads,
         )
+        sac_overrides = {k: v for k, v in {"bf16": bf16, "fused_adam": fused_adam}.items() if v is not None}
+        if sac_overrides:
+            config = dataclasses.replace(config, sac=dataclasses.replace(config.sac, **sac_overrides))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    if resume:
+        from .loop import checkpoint_differences
+
+        differences = checkpoint_differences(out, config)
+        if differences:
+            raise typer.BadParameter(f"{out} was started with other options ({'; '.join(differences)}); "
+                                     "resume it with the options it was started with", param_hint="--resume")
     source = None
     if server is not None:
         if not token:

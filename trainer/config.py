@@ -81,7 +81,8 @@ def preset(name: str, env: str) -> TrainConfig:
             sac = SACConfig(hidden_dim=1024, hidden_depth=2, batch_size=1024, actor_lr=lr, critic_lr=lr)
         return TrainConfig(env=env, sac=sac, device="auto")
     if name == "cpu":
-        sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, actor_lr=5e-4, critic_lr=5e-4)
+        sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, actor_lr=5e-4, critic_lr=5e-4,
+                        bf16=None, fused_adam=True)
         return TrainConfig(
             env=env,
             steps=60_000,

@@ -34,7 +34,7 @@ from .labels import LabelDataset, LabelSource, PendingQuery, ScriptedTeacher, Se
 from .pretrain import RunningStd, state_entropy_reward
 from .queries import schemes
 from .reward_model import RewardEnsemble
-from .sac import SAC
+from .sac import SAC, fast_bf16
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
 EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions"]
@@ -58,13 +58,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-def fast_bf16(device: torch.device) -> bool:
-    """Whether bf16 matmuls are native on `device` (AVX-512 BF16 / AMX on a CPU)."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return device.type == "cpu" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 class Trainer:
@@ -344,7 +337,9 @@ class Trainer:
             return False
         state = torch.load(path / "state.pt", weights_only=False)
         if state["config"] != asdict(self.config):
-            raise ValueError(f"{path} was written by a run with another configuration")
+            differences = "; ".join(config_differences(state["config"], asdict(self.config)))
+            raise ValueError(f"{path} was written by a run with another configuration ({differences}); "
+                             "resume it with the options it was started with")
         self.buffer = ReplayBuffer.load(path / "buffer.npz")
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
@@ -389,6 +384,24 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
     summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending)}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters
+
+
+def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """What differs between a checkpoint's configuration and this run's, field by field."""
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        a, b = saved.get(key, "(absent)"), current.get(key, "(absent)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a} in the checkpoint, {b} now")
+    return out
+
+
+def checkpoint_differences(out_dir: Path, config: TrainConfig) -> list[str]:
+    """How `config` differs from the one the run folder's checkpoint was written with."""
+    state = torch.load(Path(out_dir) / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
+    return config_differences(state["config"], asdict(config))
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict], append: bool = False) -> None:

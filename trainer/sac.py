@@ -34,6 +34,11 @@ class SACConfig:
     target_update_every: int = 2
     actor_update_every: int = 1
     log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    # The networks' forward and backward passes under bfloat16 autocast (weights, optimiser state,
+    # losses and log-densities stay float32): about 1.5x on the update on a CPU with AMX.
+    # None: where the hardware has fast bf16 matmuls (fast_bf16).
+    bf16: bool | None = False
+    fused_adam: bool = False  # torch's fused Adam kernel (one call per optimiser step)
 
 
 class Batch(NamedTuple):
@@ -68,7 +73,7 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def distribution_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.params_of(self.trunk(obs))
+        return self.params_of(self.trunk(obs).float())  # float32 heads after a bf16 trunk
 
     def params_of(self, trunk_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = trunk_out.chunk(2, dim=-1)
@@ -88,19 +93,27 @@ class Actor(nn.Module):
         return squashed_gaussian_log_prob(mean, log_std, actions)
 
 
+def fast_bf16(device: torch.device) -> bool:
+    """Whether bf16 matmuls are native on `device` (AVX-512 BF16 / AMX on a CPU)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 class SAC:
     def __init__(self, obs_dim: int, action_dim: int, config: SACConfig, device: torch.device) -> None:
         self.config = config
         self.device = device
+        self.bf16 = fast_bf16(device) if config.bf16 is None else config.bf16
         self.action_dim = action_dim
         self.actor = Actor(obs_dim, action_dim, config.hidden_dim, config.hidden_depth, config.log_std_bounds).to(device)
         self.critic = self._make_critic(obs_dim, action_dim).to(device)
         self.critic_target = copy.deepcopy(self.critic)
         self.log_alpha = torch.tensor(math.log(config.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(action_dim)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+        self.actor_optimizer = self._adam(self.actor.parameters(), config.actor_lr)
+        self.critic_optimizer = self._adam(self.critic.parameters(), config.critic_lr)
+        self.alpha_optimizer = self._adam([self.log_alpha], config.alpha_lr)
         self.num_updates = 0
         self._obs_dim = obs_dim
 
@@ -117,7 +130,14 @@ class SAC:
         """PEBBLE re-initialises the critics (not the actor) when pre-training ends."""
         self.critic = self._make_critic(self._obs_dim, self.action_dim).to(self.device)
         self.critic_target = copy.deepcopy(self.critic)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=self.config.critic_lr)
+        self.critic_optimizer = self._adam(self.critic.parameters(), self.config.critic_lr)
+
+    def _adam(self, params, lr: float) -> torch.optim.Adam:
+        return torch.optim.Adam(params, lr=lr, fused=True if self.config.fused_adam else None)
+
+    def _autocast(self):
+        """bf16 autocast of the networks' passes where configured (a no-op otherwise)."""
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
@@ -142,25 +162,32 @@ class SAC:
             out[start : start + chunk] = squashed_gaussian_log_prob(mean, log_std, a).double().cpu().numpy()
         return out
 
-    def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.critic(torch.cat([obs, actions], dim=-1))  # [2, B, 1]
+    def q_values(self, obs: torch.Tensor, actions: torch.Tensor, critic: nn.Module | None = None) -> torch.Tensor:
+        with self._autocast():
+            return (critic or self.critic)(torch.cat([obs, actions], dim=-1)).float()  # [2, B, 1]
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One gradient step of the critics, the actor and the temperature.
+
+        Returns the losses, alpha and the entropy as 0-d tensors, detached: reading them (float())
+        is left to whoever logs them, so the step itself converts nothing to Python numbers."""
         config = self.config
         with torch.no_grad():
-            next_action, next_log_prob, _ = self.actor.sample(batch.next_obs)
-            target_q = self.critic_target(torch.cat([batch.next_obs, next_action], dim=-1)).min(0).values
-            target_v = target_q - self.alpha.detach() * next_log_prob
+            with self._autocast():
+                next_action, next_log_prob, _ = self.actor.sample(batch.next_obs)
+            target_q = self.q_values(batch.next_obs, next_action, self.critic_target).min(0).values
+            target_v = target_q - self.alpha * next_log_prob
             target = batch.rewards + batch.not_done * config.discount * target_v
         current_q = self.q_values(batch.obs, batch.actions)
         critic_loss = F.mse_loss(current_q, target.unsqueeze(0).expand_as(current_q)) * 2  # sum of the twins' MSEs
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
-        metrics = {"critic_loss": critic_loss.item()}
+        metrics = {"critic_loss": critic_loss.detach()}
 
         if self.num_updates % config.actor_update_every == 0:
-            action, log_prob, _ = self.actor.sample(batch.obs)
+            with self._autocast():
+                action, log_prob, _ = self.actor.sample(batch.obs)
             for p in self.critic.parameters():
                 p.requires_grad_(False)
             actor_q = self.q_values(batch.obs, action).min(0).values
@@ -174,7 +201,8 @@ class SAC:
             self.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_optimizer.step()
-            metrics |= {"actor_loss": actor_loss.item(), "alpha": self.alpha.item(), "entropy": -log_prob.mean().item()}
+            metrics |= {"actor_loss": actor_loss.detach(), "alpha": self.alpha.detach(),
+                        "entropy": -log_prob.detach().mean()}
 
         if self.num_updates % config.target_update_every == 0:
             soft_update(self.critic_target, self.critic, config.tau)
@@ -207,6 +235,5 @@ class SAC:
 
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """target <- (1 - tau) target + tau source (Polyak averaging)."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.lerp_(s, tau)
+    """target <- (1 - tau) target + tau source (Polyak averaging), one fused call for all tensors."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)

@@ -217,3 +217,20 @@ def test_resuming_a_finished_run_adds_no_evaluation(tmp_path):
     rows = read_csv(tmp_path / "eval.csv")
     train(config, tmp_path, resume=True, progress=False)
     assert read_csv(tmp_path / "eval.csv") == rows and [int(r["step"]) for r in rows] == [0, 1000, 1200]
+
+
+def test_sac_precision_options_reach_the_run_and_a_resume_with_others_names_them(tmp_path):
+    def rlhf(*args):
+        return subprocess.run([sys.executable, "-m", "server", "train", "--preset", "tiny", "--steps", "600",
+                               "--no-progress", "--scheme", "sac", "--out", str(tmp_path / "run"), *args],
+                              capture_output=True, text=True, cwd=ROOT, timeout=300, env={**os.environ, "COLUMNS": "200"})
+
+    first = rlhf("--bf16", "--fused-adam")
+    assert first.returncode == 0, first.stderr
+    sac = json.loads((tmp_path / "run" / "config.json").read_text())["sac"]
+    assert sac["bf16"] is True and sac["fused_adam"] is True  # the tiny preset's own are off
+    other = rlhf("--resume", "--no-bf16", "--fused-adam")
+    assert other.returncode == 2 and "Traceback" not in other.stderr  # a CLI error, before anything runs
+    assert "sac.bf16: True in the checkpoint, False now" in " ".join(other.stderr.replace("│", " ").split())
+    same = rlhf("--resume", "--bf16", "--fused-adam")
+    assert same.returncode == 0, same.stderr

@@ -54,3 +54,56 @@ def test_twin_critics_are_independent():
     q = agent.q_values(torch.randn(10, 4), torch.zeros(10, 2))
     assert q.shape == (2, 10, 1) and not torch.allclose(q[0], q[1])
     assert np.isclose(agent.alpha.item(), 0.1)
+
+
+def _batch(n: int, obs_dim: int = 4, action_dim: int = 2) -> Batch:
+    return Batch(torch.randn(n, obs_dim), torch.rand(n, action_dim) * 2 - 1, torch.randn(n, 1), torch.randn(n, obs_dim),
+                 torch.ones(n, 1))
+
+
+def test_update_metrics_are_detached_tensors_read_only_when_logged():
+    torch.manual_seed(3)
+    agent = SAC(4, 2, SACConfig(hidden_dim=32, batch_size=16), torch.device("cpu"))
+    metrics = agent.update(_batch(16))
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad for v in metrics.values())
+    assert np.isclose(float(metrics["alpha"]), agent.alpha.item())
+
+
+def test_bf16_path_keeps_float32_weights_and_follows_the_float32_path():
+    """bf16 autocast and the fused Adam kernel change rounding, not the update: from the same
+    start, a few steps on the same batches move the weights the way the float32 path does, and
+    everything the update keeps (weights, optimiser moments, alpha) stays float32."""
+    torch.manual_seed(4)
+    batches = [_batch(64, 24, 6) for _ in range(5)]
+    torch.manual_seed(5)
+    start = torch.cat([p.detach().flatten() for p in SAC(24, 6, SACConfig(hidden_dim=64), torch.device("cpu")).critic.parameters()])
+    agents = {}
+    for name, config in (("fp32", SACConfig(hidden_dim=64, batch_size=64)),
+                         ("fast", SACConfig(hidden_dim=64, batch_size=64, bf16=True, fused_adam=True))):
+        torch.manual_seed(5)
+        agent = SAC(24, 6, config, torch.device("cpu"))
+        for batch in batches:
+            torch.manual_seed(6)  # the same reparameterisation noise on both paths
+            metrics = agent.update(batch)
+        agents[name] = (agent, metrics)
+    fast, fp32 = agents["fast"][0], agents["fp32"][0]
+    assert fast.bf16 and not fp32.bf16
+    assert all(p.dtype == torch.float32 for p in [*fast.actor.parameters(), *fast.critic.parameters(), fast.log_alpha])
+    assert all(v.dtype == torch.float32 for state in fast.critic_optimizer.state.values() for v in state.values()
+               if isinstance(v, torch.Tensor) and v.dim() > 0)
+    assert all(torch.isfinite(v) for v in agents["fast"][1].values())
+    moved = {name: torch.cat([p.detach().flatten() for p in agent.critic.parameters()]) - start
+             for name, (agent, _) in agents.items()}
+    assert moved["fp32"].abs().max() > 1e-3  # the critics did learn something
+    # Adam's steps are near sign(gradient): rounding flips a few small gradients, not the direction
+    assert torch.nn.functional.cosine_similarity(moved["fast"], moved["fp32"], dim=0) > 0.9
+    changed = [not torch.equal(a, b) for a, b in zip(fast.actor.parameters(), fp32.actor.parameters())]
+    assert any(changed)  # and bf16 did change the rounding: this is not the float32 path
+
+
+def test_bf16_none_follows_the_hardware():
+    from trainer.sac import fast_bf16
+
+    agent = SAC(4, 2, SACConfig(hidden_dim=16, bf16=None), torch.device("cpu"))
+    assert agent.bf16 == fast_bf16(torch.device("cpu"))
+    assert not SAC(4, 2, SACConfig(hidden_dim=16), torch.device("cpu")).bf16
