@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import diagnostics
 from .buffer import ReplayBuffer
 from .config import TrainConfig
 from .envs import Env, make_env
@@ -37,7 +38,9 @@ from .reward_model import RewardEnsemble
 from .sac import SAC, fast_bf16
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
-EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions"]
+EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
+               "onpolicy_accuracy", "onpolicy_rank_corr"]
+ONPOLICY_PAIRS = 1000  # fresh pairs per evaluation for the on-policy reward diagnostic
 
 
 @dataclass
@@ -266,16 +269,21 @@ class Trainer:
     def evaluate(self) -> dict:
         config, c = self.config, self.counters
         env = make_env(config.env, config.seed + 100_000 + c.step)
-        returns, successes = [], []
+        returns, successes, episodes = [], [], []
         for _ in range(config.eval_episodes):
             obs, total, success, done = env.reset(), 0.0, 0.0, False
+            inputs, rewards = [], []
             while not done:
-                result = env.step(self.agent.act(obs, deterministic=True))
+                action = self.agent.act(obs, deterministic=True)
+                result = env.step(action)
+                inputs.append(np.concatenate([obs, action]))
+                rewards.append(result.reward)
                 total += result.reward
                 success = max(success, result.success) if env.has_success else math.nan
                 obs, done = result.obs, result.terminated or result.truncated
             returns.append(total)
             successes.append(success)
+            episodes.append((np.asarray(inputs, np.float32), np.asarray(rewards)))
         row = {
             "step": c.step,
             "eval_return": float(np.mean(returns)),
@@ -284,6 +292,7 @@ class Trainer:
             "labels": c.labels,
             "reward_accuracy": c.reward_accuracy,
             "sessions": c.sessions,
+            **self._onpolicy_reward_quality(episodes),
         }
         self.eval_rows.append(row)
         _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
@@ -291,6 +300,19 @@ class Trainer:
         if report is not None:  # the dashboard's learning curves
             report(c.step, {k: v for k, v in row.items() if k != "step"})
         return row
+
+    def _onpolicy_reward_quality(self, eval_episodes: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
+        """The reward's accuracy where the current policy goes (trainer/diagnostics.py): fresh pairs
+        from this evaluation's episodes and the last as many training episodes."""
+        config = self.config
+        if not config.uses_feedback:
+            return {"onpolicy_accuracy": math.nan, "onpolicy_rank_corr": math.nan}
+        starts, lengths = self.buffer.stored_episodes(last=config.eval_episodes)
+        training = [(self.buffer.segment_inputs(np.array([s]), n)[0], self.buffer.segment_true_rewards(np.array([s]), n)[0])
+                    for s, n in zip(starts, lengths)]
+        rng = np.random.default_rng([config.seed, 2, self.counters.step])  # its own: the run's draws are untouched
+        return diagnostics.reward_quality(self.ensemble.predict, eval_episodes + training,
+                                          config.reward.segment_length, ONPOLICY_PAIRS, rng)
 
     def _log_train(self, episode_return: float, success: float, rate: float) -> None:
         c = self.counters

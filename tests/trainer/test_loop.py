@@ -43,6 +43,10 @@ def test_smoke_past_pretraining_and_two_feedback_sessions(tmp_path):
     evals = read_csv(tmp_path / "eval.csv")
     assert [int(r["step"]) for r in evals] == [0, 1000, 2000]
     assert int(evals[-1]["queries"]) == 30
+    # the reward's accuracy where the policy goes, measured at every evaluation on unasked pairs
+    assert all(0.0 <= float(r["onpolicy_accuracy"]) <= 1.0 and -1.0 <= float(r["onpolicy_rank_corr"]) <= 1.0
+               for r in evals)
+    assert counters.queries == 30  # not counted as queries
 
 
 def test_sac_on_true_reward_asks_nothing(tmp_path):
@@ -52,6 +56,7 @@ def test_sac_on_true_reward_asks_nothing(tmp_path):
     assert counters.queries == 0 and counters.sessions == 0
     assert trainer.agent.num_updates == 1000
     assert np.array_equal(trainer.buffer.rewards[:1500], trainer.buffer.true_rewards[:1500])
+    assert all(r["onpolicy_accuracy"] == "nan" for r in read_csv(tmp_path / "eval.csv"))  # no learned reward
 
 
 def test_metaworld_task_reports_success(tmp_path):
