@@ -26,6 +26,7 @@ class ReplayBuffer:
         self.capacity = capacity
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.actions = np.zeros((capacity, action_dim), np.float32)
+        self.pre_tanh = np.zeros((capacity, action_dim), np.float32)  # u of each action a = tanh(u)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.rewards = np.zeros(capacity, np.float32)  # what SAC learns from: true or predicted
         self.true_rewards = np.zeros(capacity, np.float32)
@@ -43,8 +44,11 @@ class ReplayBuffer:
         return min(self.total, self.capacity)
 
     def add(self, obs, action, reward: float, true_reward: float, next_obs, terminated: bool, sim_state,
-            member_rewards=None) -> None:
+            member_rewards=None, pre_tanh=None) -> None:
+        """`pre_tanh`: the policy's sample u of action = tanh(u); None for actions not drawn so
+        (the random warm-up), whose u is atanh(action)."""
         row = self.total % self.capacity
+        self.pre_tanh[row] = pre_tanh if pre_tanh is not None else _atanh(action)
         if member_rewards is None:
             self.members_current = False
         else:
@@ -80,7 +84,21 @@ class ReplayBuffer:
         return t % self.capacity
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device) -> Batch:
-        index = rng.integers(0, self.size, size=batch_size)
+        return self._batch(rng.integers(0, self.size, size=batch_size), device)
+
+    def sample_hybrid(self, batch_size: int, rng: np.random.Generator, device: torch.device, recent_episodes: int,
+                      recent_fraction: float) -> Batch:
+        """QPA's hybrid experience replay: `recent_fraction` of the batch drawn uniformly from the
+        steps since the start of the last `recent_episodes` finished episodes (the open episode's
+        steps included), the rest uniformly from the whole buffer."""
+        starts, _ = self.stored_episodes(last=recent_episodes)
+        since = int(starts[0]) if len(starts) else max(0, self.total - self.size)
+        num_recent = int(batch_size * recent_fraction)
+        uniform = rng.integers(0, self.size, size=batch_size - num_recent)
+        recent = self.rows(rng.integers(since, self.total, size=num_recent))
+        return self._batch(np.concatenate([uniform, recent]), device)
+
+    def _batch(self, index: np.ndarray, device: torch.device) -> Batch:
         as_tensor = lambda a: torch.as_tensor(a[index], device=device)  # noqa: E731
         return Batch(
             obs=as_tensor(self.obs),
@@ -134,7 +152,7 @@ class ReplayBuffer:
     def save(self, path: Path) -> None:
         np.savez(
             path,
-            obs=self.obs, actions=self.actions, next_obs=self.next_obs, rewards=self.rewards,
+            obs=self.obs, actions=self.actions, pre_tanh=self.pre_tanh, next_obs=self.next_obs, rewards=self.rewards,
             true_rewards=self.true_rewards, not_done=self.not_done, sim_states=self.sim_states,
             member_rewards=self.member_rewards,
             counters=np.array([self.total, self._open_episode_start, self.capacity, int(self.members_current)]),
@@ -150,8 +168,14 @@ class ReplayBuffer:
                      data["member_rewards"].shape[1])
         for name in ("obs", "actions", "next_obs", "rewards", "true_rewards", "not_done", "sim_states", "member_rewards"):
             getattr(buffer, name)[:] = data[name]
+        # checkpoints from before the pre-tanh samples were kept: atanh of the stored actions
+        buffer.pre_tanh[:] = data["pre_tanh"] if "pre_tanh" in data.files else _atanh(data["actions"])
         buffer.total, buffer._open_episode_start = total, open_start
         buffer.members_current = bool(members_current)
         buffer.episode_starts = data["episode_starts"].tolist()
         buffer.episode_lengths = data["episode_lengths"].tolist()
         return buffer
+
+
+def _atanh(action) -> np.ndarray:
+    return np.arctanh(np.clip(np.asarray(action, np.float32), -1 + 1e-6, 1 - 1e-6))

@@ -14,7 +14,7 @@ import typer
 
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
-    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, duo, or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
+    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq) or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
     budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,
@@ -55,7 +55,7 @@ def train(
         typer.echo("note: --labels-per-query, --max-skips and --video-size apply only with --server; ignored", err=True)
     check_task(env, seed)
     try:
-        base = config_module.preset(preset, env)
+        base = config_module.preset(preset, env, scheme)
         config = config_module.with_overrides(
             base, scheme=scheme, teacher=teacher, budget=budget, steps=steps, seed=seed,
             queries_per_session=queries_per_session, session_every_steps=session_every_steps,

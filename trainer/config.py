@@ -16,11 +16,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from .queries.schemes import SCHEMES
 from .reward_model import RewardConfig
 from .sac import SACConfig
 
 Preset = Literal["cpu", "gpu"]
-TRAIN_SCHEMES = ("sac", "uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d")
+TRAIN_SCHEMES = ("sac", *SCHEMES)
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,11 @@ class TrainConfig:
     reset_update_steps: int = 100
     update_every_steps: int = 1  # one SAC update every n env steps
     knn_k: int = 5
-    recent_episodes: int = 100
+    recent_episodes: int = 100  # the window uniform, disagreement, entropy (and qpa) draw segments from
+    # QPA's hybrid experience replay: this fraction of every SAC batch comes from the last
+    # `hybrid_replay_episodes` episodes while the budget is not spent (0: plain replay)
+    hybrid_replay_fraction: float = 0.0
+    hybrid_replay_episodes: int = 10
     pool_multiplier: int = 10
     onpolicy_bf16: bool | None = None  # DUO's log pi under bf16 autocast; None: where the hardware has fast bf16
     eval_every_steps: int = 10_000
@@ -64,6 +69,8 @@ class TrainConfig:
             raise ValueError("budget must be >= 0, queries_per_session and session_every_steps >= 1")
         if self.steps < 1 or self.random_steps < 0 or self.pretrain_steps < 0:
             raise ValueError("steps must be >= 1; random_steps and pretrain_steps >= 0")
+        if not 0.0 <= self.hybrid_replay_fraction <= 1.0 or self.hybrid_replay_episodes < 1:
+            raise ValueError("hybrid_replay_fraction must be in [0, 1] and hybrid_replay_episodes >= 1")
         return self
 
 
@@ -71,8 +78,28 @@ def _is_metaworld(env: str) -> bool:
     return "-" in env
 
 
-def preset(name: str, env: str) -> TrainConfig:
-    """The named preset for an environment; override fields with `dataclasses.replace`."""
+def preset(name: str, env: str, scheme: str | None = None) -> TrainConfig:
+    """The named preset for an environment (and a scheme, which may bring settings of its own:
+    qpa's); override fields with `dataclasses.replace`."""
+    config = _preset(name, env)
+    if scheme is None:
+        return config
+    config = replace(config, scheme=scheme)
+    return with_qpa_settings(config) if scheme == "qpa" else config
+
+
+def with_qpa_settings(config: TrainConfig) -> TrainConfig:
+    """QPA's own settings (huxiao09/QPA's code, for DMC): queries uniform from the last 10
+    episodes, hybrid replay of half of every SAC batch from the last 10 episodes while the budget
+    lasts, one reward network, temporal-crop augmentation x20 on dm_control (not Meta-World),
+    reward training until 0.98 accuracy. The run's budget, sessions, networks and reward epochs
+    stay the preset's (see the README's QPA section for where that departs from QPA's scripts)."""
+    reward = replace(config.reward, ensemble_size=1, accuracy_stop=0.98,
+                     crop_repeats=0 if _is_metaworld(config.env) else 20)
+    return replace(config, recent_episodes=10, hybrid_replay_fraction=0.5, hybrid_replay_episodes=10, reward=reward)
+
+
+def _preset(name: str, env: str) -> TrainConfig:
     if name == "gpu":
         if _is_metaworld(env):
             sac = SACConfig(hidden_dim=256, hidden_depth=3, batch_size=512, actor_lr=3e-4, critic_lr=3e-4)

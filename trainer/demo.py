@@ -77,7 +77,7 @@ def demo(
     if teacher is not None and teacher not in TEACHERS:
         raise typer.BadParameter(f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher")
     try:  # the trainer's settings are checked before anything starts
-        config_module.with_overrides(config_module.preset(preset, env), scheme=scheme, steps=steps, budget=budget)
+        config_module.with_overrides(config_module.preset(preset, env, scheme), scheme=scheme, steps=steps, budget=budget)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     check_task(env)

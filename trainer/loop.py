@@ -119,8 +119,9 @@ class Trainer:
 
             if c.step < config.random_steps:
                 action = self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+                pre_tanh = None
             else:
-                action = self.agent.act(obs)
+                action, pre_tanh = self.agent.act_with_pre_tanh(obs)
 
             if config.uses_feedback:
                 if not self._sessions_between_episodes():
@@ -129,7 +130,7 @@ class Trainer:
                     c.steps_since_session += 1
 
             if c.step >= config.random_steps and c.step % config.update_every_steps == 0:
-                batch = self.buffer.sample(config.sac.batch_size, self.rng, self.device)
+                batch = self._sac_batch()
                 if config.uses_feedback and c.sessions == 0:  # unsupervised pre-training
                     observed = torch.as_tensor(self.buffer.obs[: self.buffer.size], device=self.device)
                     batch = batch._replace(
@@ -143,7 +144,7 @@ class Trainer:
             if config.uses_feedback and c.sessions > 0:
                 members = self.ensemble.predict_members(np.concatenate([obs, action])[None])[0]
                 reward = float(members.mean())
-            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state, members)
+            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state, members, pre_tanh)
             episode_return += result.reward
             episode_success = max(episode_success, result.success) if self.env.has_success else math.nan
             obs = result.obs
@@ -165,6 +166,14 @@ class Trainer:
         self.save_checkpoint()
         bar.close()
         return c
+
+    def _sac_batch(self):
+        """A uniform batch, or QPA's hybrid one (part from the last episodes) while the budget lasts."""
+        config, c = self.config, self.counters
+        if config.hybrid_replay_fraction > 0 and c.sessions > 0 and c.queries < config.budget:
+            return self.buffer.sample_hybrid(config.sac.batch_size, self.rng, self.device,
+                                             config.hybrid_replay_episodes, config.hybrid_replay_fraction)
+        return self.buffer.sample(config.sac.batch_size, self.rng, self.device)
 
     # feedback
 

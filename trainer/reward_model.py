@@ -28,6 +28,23 @@ class RewardConfig:
     max_epochs: int = 200
     accuracy_stop: float = 0.97
     segment_length: int = 50
+    # QPA's temporal-crop augmentation: every labelled pair used `crop_repeats` times per
+    # minibatch, both segments cropped to one random length of H - crop_shorter_by[1] ..
+    # H - crop_shorter_by[0] steps with starts of their own (0: off, as PEBBLE)
+    crop_repeats: int = 0
+    crop_shorter_by: tuple[int, int] = (5, 15)
+
+
+def crop_masks(num_pairs: int, length: int, repeats: int, shorter_by: tuple[int, int],
+               rng: np.random.Generator) -> np.ndarray:
+    """Masks [2, repeats, num_pairs, length] of QPA's temporal crops: per repeat and pair one crop
+    length L drawn from length - shorter_by[1] .. length - shorter_by[0] (inclusive), shared by both
+    segments, and a start of its own for each segment, so that mask[j] covers L consecutive steps."""
+    low, high = max(1, length - shorter_by[1]), max(1, length - shorter_by[0])
+    crop = rng.integers(low, high + 1, size=(repeats, num_pairs))
+    starts = (rng.random((2, repeats, num_pairs)) * (length - crop + 1)).astype(np.int64)
+    steps = np.arange(length)
+    return (steps >= starts[..., None]) & (steps < (starts + crop)[..., None])
 
 
 def bradley_terry_loss(returns_first: torch.Tensor, returns_second: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -120,9 +137,16 @@ class RewardEnsemble:
             losses = []
             for start in range(0, num_pairs, batch_size):
                 index = order[:, start : start + batch_size]  # [E, b]: each member its own pairs
-                returns_first = self.own_rewards(first_t[index]).sum(-1)  # [E, b]
-                returns_second = self.own_rewards(second_t[index]).sum(-1)
+                step_first = self.own_rewards(first_t[index])  # [E, b, H]
+                step_second = self.own_rewards(second_t[index])
                 batch_targets = targets_t[index]
+                if self.config.crop_repeats:  # [E, b, H] -> [E, repeats * b] cropped returns
+                    returns_first, returns_second = self._cropped_returns(step_first, step_second, rng)
+                    batch_targets = batch_targets.repeat(1, self.config.crop_repeats)
+                    mask = strict[index].repeat(1, self.config.crop_repeats)
+                else:
+                    returns_first, returns_second = step_first.sum(-1), step_second.sum(-1)  # [E, b]
+                    mask = strict[index]
                 loss = F.binary_cross_entropy_with_logits(returns_second - returns_first, batch_targets, reduction="none")
                 loss = loss.mean(1).sum()  # each member's mean, summed: members learn independently
                 self.optimizer.zero_grad(set_to_none=True)
@@ -130,7 +154,6 @@ class RewardEnsemble:
                 self.optimizer.step()
                 losses.append(loss.item() / ensemble)
                 with torch.no_grad():
-                    mask = strict[index]
                     hit = ((returns_second > returns_first) == (batch_targets > 0.5)) & mask
                     correct += hit.sum(1)
                     counted += mask.sum(1)
@@ -139,6 +162,16 @@ class RewardEnsemble:
             if accuracy > self.config.accuracy_stop:
                 break
         return FitResult(epoch, accuracy, loss_value, num_pairs)
+
+    def _cropped_returns(self, step_first: torch.Tensor, step_second: torch.Tensor,
+                         rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """QPA's crops as masks on per-step rewards: [E, b, H] each -> [E, repeats * b] each."""
+        ensemble, b, length = step_first.shape
+        masks = crop_masks(ensemble * b, length, self.config.crop_repeats, self.config.crop_shorter_by, rng)
+        masks = torch.as_tensor(masks, dtype=step_first.dtype, device=self.device)
+        masks = masks.reshape(2, self.config.crop_repeats, ensemble, b, length)
+        returns = [(m * steps.unsqueeze(0)).sum(-1) for m, steps in zip(masks, (step_first, step_second))]
+        return tuple(r.permute(1, 0, 2).reshape(ensemble, -1) for r in returns)  # repeat-major per member
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}

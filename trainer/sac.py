@@ -141,25 +141,36 @@ class SAC:
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-        action, _, mean_action = self.actor.sample(obs_t)
-        return (mean_action if deterministic else action)[0].cpu().numpy()
+        return self.act_with_pre_tanh(obs, deterministic)[0]
 
     @torch.no_grad()
-    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536, bf16: bool = False) -> np.ndarray:
-        """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau).
+    def act_with_pre_tanh(self, obs, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """An action a = tanh(u) and its pre-tanh sample u (the mean, when deterministic)."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        mean, log_std = self.actor.distribution_params(obs_t)
+        noise = torch.randn_like(mean)  # drawn either way, as Actor.sample does: one stream of draws
+        pre_tanh = mean if deterministic else mean + log_std.exp() * noise
+        return torch.tanh(pre_tanh)[0].cpu().numpy(), pre_tanh[0].cpu().numpy()
+
+    @torch.no_grad()
+    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536, bf16: bool = False,
+                        pre_tanh: bool = False) -> np.ndarray:
+        """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau);
+        with `pre_tanh`, `actions` are the pre-tanh samples u of a = tanh(u), which is exact also
+        where tanh saturates (atanh of a clamped action is not).
 
         `bf16` runs the actor's MLP under bfloat16 autocast (about twice as fast on a CPU with
         AMX) and the log-density itself in float32; per-trajectory means keep their order
         (checked in the tests)."""
         out = np.empty(len(obs), dtype=np.float64)
+        density = _log_prob_of_pre_tanh if pre_tanh else squashed_gaussian_log_prob
         for start in range(0, len(obs), chunk):
             o = torch.as_tensor(obs[start : start + chunk], dtype=torch.float32, device=self.device)
             a = torch.as_tensor(actions[start : start + chunk], dtype=torch.float32, device=self.device)
             with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=bf16):
                 trunk_out = self.actor.trunk(o)
             mean, log_std = self.actor.params_of(trunk_out.float())
-            out[start : start + chunk] = squashed_gaussian_log_prob(mean, log_std, a).double().cpu().numpy()
+            out[start : start + chunk] = density(mean, log_std, a).double().cpu().numpy()
         return out
 
     def q_values(self, obs: torch.Tensor, actions: torch.Tensor, critic: nn.Module | None = None) -> torch.Tensor:

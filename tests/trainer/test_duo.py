@@ -128,7 +128,7 @@ def test_trajectory_log_likelihood_is_the_sum_of_step_log_densities(world):
     assert len(o) == 10 and o[1] == pytest.approx(by_hand, rel=1e-9)
 
 
-@pytest.mark.parametrize("scheme", ["duo", "duo-no-o", "duo-no-u", "duo-no-d"])
+@pytest.mark.parametrize("scheme", ["duo", "duo-sign", "duo-pretanh", "duo-ev90", "duo-no-o", "duo-no-u", "duo-no-d"])
 def test_duo_asks_at_most_the_batch_with_a_full_record(world, scheme):
     buffer, agent, ensemble = world
     chosen = select(scheme, buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
@@ -193,3 +193,83 @@ def test_selection_reads_the_buffers_member_rewards_when_current(world):
     cached.member_rewards[:] = 7.0  # proof that it is read, not recomputed
     assert np.all(step_rewards(cached, ensemble, starts, 20) == 7.0)
     assert stale.segment_member_rewards(starts, 20) is None
+
+
+def test_oriented_features_put_a_pair_and_its_swap_in_one_cluster(world, monkeypatch):
+    """duo-sign: the k-means features of a pair and of the same pair swapped are one point."""
+    buffer, agent, ensemble = world
+    seen = {}
+
+    def spy(features, max_k, seed, rule="chord"):
+        seen["features"] = features
+        return original(features, max_k, seed, rule)
+
+    original = diversity.representatives
+    monkeypatch.setattr(diversity, "representatives", spy)
+    select("duo-sign", buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    oriented = seen["features"]
+    assert np.all(oriented.sum(axis=1) >= 0)  # every row oriented to a positive sum
+    select("duo", buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    plain = seen["features"]
+    assert np.any(plain.sum(axis=1) < 0)  # the default keeps the order the pairs were drawn in
+    assert np.allclose(np.abs(oriented), np.abs(plain))  # the same pairs, some flipped
+
+
+def test_pre_tanh_log_density_is_exact_where_tanh_saturates():
+    torch.manual_seed(2)
+    agent = SAC(3, 2, SACConfig(hidden_dim=16), torch.device("cpu"))
+    obs = np.zeros((2, 3), np.float32)
+    pre_tanh = np.array([[0.3, -0.5], [12.0, -11.0]], np.float32)  # tanh(12) is 1.0 in float32
+    actions = np.tanh(pre_tanh)
+    assert np.all(np.abs(actions[1]) == 1.0)
+    from_pre_tanh = agent.policy_log_prob(obs, pre_tanh, pre_tanh=True)
+    from_actions = agent.policy_log_prob(obs, actions)
+    assert from_pre_tanh[0] == pytest.approx(from_actions[0], abs=1e-3)  # the same where tanh is invertible
+    mean, log_std = (t.double() for t in agent.actor.distribution_params(torch.as_tensor(obs[1:])))
+    u = torch.as_tensor(pre_tanh[1:], dtype=torch.float64)
+    exact = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+             - torch.log1p(-torch.tanh(u) ** 2 + 1e-300)).sum().item()
+    assert exact < -30 and from_pre_tanh[1] == pytest.approx(exact, rel=1e-3)
+    assert abs(from_actions[1] - exact) > 5  # atanh of the clamped action lands far from it
+
+
+def test_the_loop_keeps_the_pre_tanh_sample_of_every_policy_action(tmp_path):
+    config = replace(preset("tiny", "walker_walk"), scheme="duo-pretanh", steps=1200)
+    trainer = Trainer(config, tmp_path)
+    trainer.run(progress=False)
+    buffer, random_steps = trainer.buffer, config.random_steps
+    policy = slice(random_steps, buffer.total)
+    assert np.allclose(np.tanh(buffer.pre_tanh[policy]), buffer.actions[policy], atol=1e-6)
+    assert np.allclose(buffer.pre_tanh[:random_steps], np.arctanh(buffer.actions[:random_steps]), atol=1e-4)
+    assert trainer.counters.queries > 0
+
+
+def test_k_range_of_the_kept_candidates_can_exceed_the_batch_and_asks_the_largest_clusters(world, monkeypatch):
+    buffer, agent, ensemble = world
+    scans = []
+    original = diversity.representatives
+
+    def spy(features, max_k, seed, rule="chord"):
+        clusters = original(features, max_k, seed, rule)
+        scans.append((len(features), max_k, clusters))
+        return clusters
+
+    monkeypatch.setattr(diversity, "representatives", spy)
+    monkeypatch.setattr(diversity, "elbow", lambda inertias: len(inertias))  # force the largest K
+    chosen = select("duo-kq", buffer, ensemble, 4, 20, np.random.default_rng(5), log_prob=agent.policy_log_prob)
+    kept, max_k, clusters = scans[-1]
+    assert max_k == kept == 8 and clusters.k == 8 > 4  # scanned up to |Q_U| = 2 x batch
+    assert len(chosen.first) == 4  # but asks at most the batch: the 4 largest clusters
+    assert sorted(r["cluster_size"] for r in chosen.records) == sorted(clusters.sizes)[-4:]
+    select("duo", buffer, ensemble, 4, 20, np.random.default_rng(5), log_prob=agent.policy_log_prob)
+    assert scans[-1][1] == 4  # the default scans 1..batch
+
+
+def test_explained_variance_rule():
+    assert diversity.explained_variance_k(np.array([100.0, 50.0, 9.0, 5.0])) == 3
+    assert diversity.explained_variance_k(np.array([100.0, 60.0, 30.0])) == 3  # never reached: the largest K
+    assert diversity.explained_variance_k(np.array([0.0, 0.0])) == 1
+    points, _ = three_blobs(np.random.default_rng(0))
+    assert diversity.representatives(points, 10, seed=0, rule="ev90").k == 3
+    with pytest.raises(ValueError, match="unknown elbow rule"):
+        diversity.representatives(points, 10, seed=0, rule="knee")

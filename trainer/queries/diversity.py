@@ -25,6 +25,21 @@ import numpy as np
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 
+ELBOW_RULES = ("chord", "ev90")
+
+
+def explained_variance_k(inertias: np.ndarray, share: float = 0.9) -> int:
+    """The other elbow rule measured (`duo-ev90`): the smallest K whose clusters explain `share`
+    of the spread that one cluster leaves, i.e. inertia(K) <= (1 - share) inertia(1)."""
+    inertias = np.asarray(inertias, dtype=np.float64)
+    if len(inertias) == 0:
+        raise ValueError("no inertia to choose from")
+    if inertias[0] <= 0:
+        return 1
+    below = np.flatnonzero(inertias <= (1.0 - share) * inertias[0])
+    return int(below[0]) + 1 if len(below) else len(inertias)
+
+
 def elbow(inertias: np.ndarray) -> int:
     """The chosen K (1-based) for inertias of K = 1..len(inertias)."""
     inertias = np.asarray(inertias, dtype=np.float64)
@@ -51,14 +66,17 @@ class Clusters:
     inertias: np.ndarray  # for K = 1..K_max
 
 
-def representatives(features: np.ndarray, max_k: int, seed: int) -> Clusters:
-    """Cluster rows of `features` [N, H] with the elbow-chosen K; the row nearest each centre."""
+def representatives(features: np.ndarray, max_k: int, seed: int, rule: str = "chord") -> Clusters:
+    """Cluster rows of `features` [N, H] with the elbow-chosen K; the row nearest each centre.
+    `rule`: "chord" (the farthest point from the chord, the default) or "ev90"."""
+    if rule not in ELBOW_RULES:
+        raise ValueError(f"unknown elbow rule {rule!r}; choose from {', '.join(ELBOW_RULES)}")
     features = np.asarray(features, dtype=np.float64)
     max_k = max(1, min(max_k, len(features)))
     seeds, _ = kmeans_plusplus(features, max_k, random_state=seed)
     models = [KMeans(n_clusters=k, init=seeds[:k], n_init=1).fit(features) for k in range(1, max_k + 1)]
     inertias = np.array([m.inertia_ for m in models])
-    k = elbow(inertias)
+    k = elbow(inertias) if rule == "chord" else explained_variance_k(inertias)
     model = models[k - 1]
     chosen, sizes = nearest_to_centres(features, model.labels_, model.cluster_centers_)
     return Clusters(chosen, model.labels_, sizes, k, inertias)

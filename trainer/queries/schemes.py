@@ -1,6 +1,8 @@
 """Each query scheme as a composition of candidate generation and selection, by name.
 
 uniform       pairs drawn uniformly from the last `recent_episodes` episodes
+qpa           the same, from QPA's window of the last 10 episodes (its other parts, hybrid
+              replay and crop augmentation, live in the loop and the reward model)
 disagreement  a pool of `pool_multiplier` x batch uniform pairs, the top by ensemble std
 entropy       the same pool, the top by the members' mean binary entropy (PEBBLE's default)
 duo           xi_D(xi_U(xi_O(B))), the DUO paper's eq. 3:
@@ -11,6 +13,13 @@ duo           xi_D(xi_U(xi_O(B))), the DUO paper's eq. 3:
                     longest member interval max_i P_i - min_i P_i;
               xi_D  k-means on the per-step reward differences, K by the elbow, one query
                     per cluster (so at most `batch` queries, often fewer).
+duo-sign      DUO with each pair's reward differences oriented to a positive sum before k-means
+              (a pair and its swap are one question; unoriented, their features are negatives)
+duo-pretanh   DUO with log pi of the stored pre-tanh samples (exact at the tanh bounds, where
+              atanh of a clamped action is near-arbitrary)
+duo-kq        DUO with k-means scanning K = 1..|Q_U| (the other reading of the paper), asking at
+              most `batch` of the representatives (those of the largest clusters)
+duo-ev90      DUO with K the smallest that explains 90% of the spread (another elbow rule)
 duo-no-o      DUO with uniform generation over the same trajectories (ablation)
 duo-no-u      DUO without the uncertainty filter: xi_D on the whole pool (ablation)
 duo-no-d      DUO without the diversity filter: the `batch` longest intervals (ablation)
@@ -32,8 +41,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
-
 import numpy as np
 
 from ..buffer import ReplayBuffer
@@ -41,10 +48,13 @@ from ..reward_model import RewardEnsemble
 from . import diversity, uncertainty
 from .candidates import Pairs, onpolicy_priorities, uniform_pairs
 
-Scheme = Literal["uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d"]
-SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "duo", "duo-no-o", "duo-no-u", "duo-no-d")
+DUO_VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
+DUO_ABLATIONS = ("duo-no-o", "duo-no-u", "duo-no-d")
+SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "qpa", "duo", *DUO_VARIANTS, *DUO_ABLATIONS)
 log = logging.getLogger("rlhf.trainer.queries")
-LogProb = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs [N, d], actions [N, a]) -> log pi(a|s) [N]
+# (obs [N, d], actions [N, a], pre_tanh=False) -> log pi(a|s) [N]; with pre_tanh=True the second
+# argument holds the pre-tanh samples u of a = tanh(u)
+LogProb = Callable[..., np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -68,15 +78,21 @@ def select(
     log_prob: LogProb | None = None,
 ) -> Selection:
     if scheme.startswith("duo"):
+        if scheme not in SCHEMES:
+            raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
         return select_duo(
             buffer, ensemble, num_queries, segment_length, rng,
             onpolicy=scheme != "duo-no-o", uncertain=scheme != "duo-no-u", diverse=scheme != "duo-no-d",
             pool_multiplier=pool_multiplier, uncertain_multiplier=uncertain_multiplier, log_prob=log_prob,
+            orient=scheme == "duo-sign", pre_tanh=scheme == "duo-pretanh",
+            k_range="kept" if scheme == "duo-kq" else "batch", elbow_rule="ev90" if scheme == "duo-ev90" else "chord",
+            name=scheme,
         )
     starts, lengths = buffer.stored_episodes(last=recent_episodes)
-    if scheme == "uniform":
+    if scheme in ("uniform", "qpa"):
         pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng)
-        return Selection(pairs.first, pairs.second, [{"scheme": "uniform"} for _ in range(num_queries)])
+        return Selection(pairs.first, pairs.second, [{"scheme": scheme, "window_episodes": int(len(starts))}
+                                                     for _ in range(num_queries)])
     if scheme not in ("disagreement", "entropy"):
         raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
     pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng)
@@ -109,10 +125,15 @@ def member_probabilities(buffer: ReplayBuffer, ensemble: RewardEnsemble, pairs: 
                                     step_rewards(buffer, ensemble, pairs.second, segment_length))
 
 
-def trajectory_log_likelihoods(buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb) -> np.ndarray:
-    """O(tau) = sum_t log pi(a_t | s_t) of each stored trajectory under the current policy (eq. 4)."""
+def trajectory_log_likelihoods(buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb,
+                               pre_tanh: bool = False) -> np.ndarray:
+    """O(tau) = sum_t log pi(a_t | s_t) of each stored trajectory under the current policy (eq. 4);
+    `pre_tanh`: from the stored pre-tanh samples instead of atanh of the stored actions."""
     rows = np.concatenate([buffer.rows(np.arange(s, s + n)) for s, n in zip(starts, lengths)])
-    per_step = log_prob(buffer.obs[rows], buffer.actions[rows])
+    if pre_tanh:
+        per_step = log_prob(buffer.obs[rows], buffer.pre_tanh[rows], pre_tanh=True)
+    else:
+        per_step = log_prob(buffer.obs[rows], buffer.actions[rows])
     return np.add.reduceat(per_step, np.concatenate([[0], np.cumsum(lengths)[:-1]]))
 
 
@@ -129,8 +150,14 @@ def select_duo(
     pool_multiplier: int = 10,
     uncertain_multiplier: int = 2,
     log_prob: LogProb | None = None,
+    orient: bool = False,
+    pre_tanh: bool = False,
+    k_range: str = "batch",
+    elbow_rule: str = "chord",
+    name: str | None = None,
 ) -> Selection:
-    """DUO's selection, each step switchable for the ablations (see the module docstring)."""
+    """DUO's selection, each step switchable for the ablations and each open numeric for the
+    variants (see the module docstring)."""
     starts, lengths = buffer.stored_episodes()
     notes: list[str] = []
     # xi_O: on-policy generation
@@ -138,7 +165,7 @@ def select_duo(
     if onpolicy:
         if log_prob is None:
             raise ValueError("DUO's on-policy step needs the policy's log-density")
-        o = trajectory_log_likelihoods(buffer, starts, lengths, log_prob)
+        o = trajectory_log_likelihoods(buffer, starts, lengths, log_prob, pre_tanh=pre_tanh)
         priorities = onpolicy_priorities(o / lengths)
         if priorities is None:
             notes.append("no trajectory with positive on-policy priority: uniform generation")
@@ -162,18 +189,24 @@ def select_duo(
     # xi_D: one representative per cluster of reward-difference sequences
     if diverse:
         differences = (step_second - step_first).mean(axis=0)[candidates]  # [n, H], ensemble mean
-        clusters = diversity.representatives(differences, num_queries, seed=int(rng.integers(2**31)))
-        chosen = candidates[clusters.chosen]
+        if orient:  # the predicted-better segment second: a pair and its swap get one feature
+            differences = differences * np.where(differences.sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
+        max_k = len(candidates) if k_range == "kept" else num_queries
+        clusters = diversity.representatives(differences, max_k, seed=int(rng.integers(2**31)), rule=elbow_rule)
+        keep = np.argsort(-clusters.sizes, kind="stable")[:num_queries]  # all of them unless K > batch
+        keep.sort()
+        representatives, sizes = clusters.chosen[keep], clusters.sizes[keep]
+        chosen = candidates[representatives]
         # the k-means label of each representative's cluster (empty clusters have none)
-        cluster_of = {int(c): (int(clusters.labels[j]), int(clusters.sizes[i]))
-                      for i, (c, j) in enumerate(zip(chosen, clusters.chosen))}
+        cluster_of = {int(c): (int(clusters.labels[j]), int(size))
+                      for c, j, size in zip(chosen, representatives, sizes)}
         k = clusters.k
     else:
         chosen = candidates[:num_queries]
         cluster_of, k = {}, None
     o_prime = priorities if priorities is not None else np.zeros(len(starts))
-    name = {(False, True, True): "duo-no-o", (True, False, True): "duo-no-u", (True, True, False): "duo-no-d"}.get(
-        (onpolicy, uncertain, diverse), "duo")
+    name = name or {(False, True, True): "duo-no-o", (True, False, True): "duo-no-u",
+                    (True, True, False): "duo-no-d"}.get((onpolicy, uncertain, diverse), "duo")
     records = []
     for index in chosen:
         cluster, size = cluster_of.get(int(index), (None, None))
