@@ -10,7 +10,8 @@ numerics, so the preset takes them only if learning holds. This runs, on walker_
 
 each on the old path (`--no-bf16 --no-fused-adam`: float32 and torch's per-tensor Adam) and on
 the new one (the preset's default). The old path's runs are bench-queries' walker runs of the
-same seeds and settings, kept in benchmarks/results/queries/runs/: the old path is the code
+same seeds and settings (its budget-400 profile, kept in benchmarks/results/queries-b400/runs/):
+the old path is the code
 they were made with (a run with `--no-bf16 --no-fused-adam` reproduces their evaluations
 exactly; `--check-old` re-runs the first 15k steps of seed 0 and compares). Missing ones are
 run here. The verdict: the new path's mean final return lies within the old path's mean ± its
@@ -35,11 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-import bench_queries
-from bench_queries import BUDGET, ROOT, Run, execute, read_curve
+from bench_queries import ROOT, execute, read_curve
 
 RESULTS = ROOT / "benchmarks" / "results"
+OLD_RUNS = RESULTS / "queries-b400" / "runs"  # bench-queries' runs of the budget-400 profile
 ENV = "walker_walk"
+BUDGET = 400  # the cpu preset's own budget, sessions (20 every 2500 steps) and 60k steps
+STEPS = 60_000
 SCHEMES = ("sac", "entropy")
 PATHS = ("old", "new")
 OLD_FLAGS = ("--no-bf16", "--no-fused-adam")
@@ -47,22 +50,32 @@ CHECK_STEPS = 15_000
 
 
 @dataclass(frozen=True)
-class ParityRun(Run):
+class ParityRun:
+    env: str
+    scheme: str
+    seed: int
     path: str = "new"
+    teacher: str = "oracle"
+    budget: int = BUDGET
+
+    @property
+    def name(self) -> str:
+        return f"sac-s{self.seed}" if self.scheme == "sac" else f"{self.scheme}-oracle-b{BUDGET}-s{self.seed}"
 
     @property
     def result(self) -> Path:
         if self.path == "old":  # bench-queries' run of the same seed and settings
-            return super().result
+            return OLD_RUNS / self.env / f"{self.name}.csv"
         return RESULTS / "parity" / "runs" / self.env / f"{self.name}.csv"
 
     def command(self) -> list[str]:
-        return super().command() + (list(OLD_FLAGS) if self.path == "old" else [])
+        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
+               "--threads", "1", "--no-progress"]
+        return cmd + (list(OLD_FLAGS) if self.path == "old" else [])
 
 
 def plan(seeds: list[int]) -> list[ParityRun]:
-    return [ParityRun("parity", ENV, scheme, "oracle", BUDGET, seed, path=path)
-            for path in PATHS for scheme in SCHEMES for seed in seeds]
+    return [ParityRun(ENV, scheme, seed, path=path) for path in PATHS for scheme in SCHEMES for seed in seeds]
 
 
 def steps_per_s(run: ParityRun, runs_dir: Path) -> float | None:
@@ -102,7 +115,7 @@ def aggregate(runs: list[ParityRun], runs_dir: Path) -> dict:
         gap = new["final_mean"] - old["final_mean"]
         verdicts[scheme] = {"gap": gap, "old_std": old["final_std"], "within_spread": abs(gap) <= old["final_std"]}
     complete = all(v is not None for v in verdicts.values())
-    result = {"env": ENV, "preset": "cpu", "steps": bench_queries.TOTAL_STEPS, "old_flags": list(OLD_FLAGS),
+    result = {"env": ENV, "preset": "cpu", "steps": STEPS, "old_flags": list(OLD_FLAGS),
               "cells": cells, "verdicts": verdicts,
               "new_path_is_default": complete and all(v["within_spread"] for v in verdicts.values())}
     (RESULTS / f"parity-{ENV}.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -164,7 +177,7 @@ def check_old(runs_dir: Path) -> bool:
     """Re-run the first CHECK_STEPS of seed 0 on the old path and compare with the kept curves."""
     ok = True
     for scheme in SCHEMES:
-        run = ParityRun("parity", ENV, scheme, "oracle", BUDGET, 0, path="old")
+        run = ParityRun(ENV, scheme, 0, path="old")
         out = runs_dir / "check-old" / run.name
         cmd = [sys.executable, "-m", "server", "train", *run.command(), "--steps", str(CHECK_STEPS), "--out", str(out)]
         subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
@@ -192,7 +205,7 @@ def main() -> None:
     if todo and not args.aggregate_only:
         print(f"[bench-parity] running {len(todo)} of {len(runs)}, {args.jobs} at a time", flush=True)
         with ThreadPoolExecutor(args.jobs) as pool:
-            list(pool.map(lambda run: execute(run, args.runs_dir / run.path), todo))
+            list(pool.map(lambda run: execute(run, args.runs_dir / run.path, tag="bench-parity"), todo))
     result = aggregate(runs, args.runs_dir / "new")
     print(report(result))
 

@@ -1,27 +1,33 @@
-"""`make bench-queries`: query efficiency of DUO against the other schemes (issue 4).
+"""`make bench-queries`: does DUO's query selection buy a better policy per label (issue 16)?
 
-Parts, run in this order (each a list of `rlhf train --preset cpu` runs, one per seed):
+The fair profile (the `cpu` preset with the budget, spacing and length below; the README says
+why): every preference run spends its whole budget B = 100 before it ends, DUO included. DUO's
+elbow keeps 4-8 of the 20 pairs a session offers (measured on the earlier budget-400 profile:
+4.7-7.3 a session after the first), so with a session every 2000 steps from step 5000 the
+slowest DUO seed measured there would spend 100 by about 37k of the 60k steps.
 
-  walker        duo, entropy, disagreement, uniform and sac (true reward) on walker_walk, budget B
-  entropy-2b    entropy with budget 2B (and twice the queries per session) on walker_walk:
-                does DUO with B reach what entropy reaches with 2B?
-  cheetah       the same five on cheetah_run, budget B
-  teachers      duo and entropy with each irrational B-Pref teacher on walker_walk
-  ablations     duo-no-o, duo-no-u, duo-no-d on walker_walk
-  duo-batch     duo with twice the queries per session (40) at the same budget B on walker_walk:
-                the elbow asks fewer than a session's batch, so at 20 DUO does not spend B by
-                60k steps; the paper's sensitivity study (its figure 4c-d) varies this batch size
+Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0-4):
 
-Hours of CPU: resumable, in parts, across sessions. A finished run's evaluation curve is kept
-in the repository (benchmarks/results/queries/runs/<env>/<run>.csv) and never run again; an
-interrupted run continues from its checkpoint under --runs-dir. `--max-runs` stops after that
-many new runs, so that a session can do a slice. Every call aggregates whatever is finished:
-summary.csv, one PNG per part, and the Markdown table for the README.
+  walker      duo, entropy, disagreement, uniform, qpa and sac (true reward) on walker_walk
+  cheetah     the same six on cheetah_run
+  variants    duo's open numerics on walker_walk: duo-sign, duo-pretanh, duo-kq, duo-ev90
+  spread      the baselines asked at DUO's spread over time (the paper's section 5.2, Fig. 2d):
+              queries per session = B / the sessions DUO needed to spend B (the mean over the
+              finished duo runs of the task), so that "DUO queries for longer" is not the only
+              difference; walker_walk, then cheetah_run
 
-Runs go `--jobs` at a time with one torch thread each (seeds at two threads slow each other
-5-7x). The final return is the last evaluation (5 deterministic episodes at 60k steps); the mean
-return over the run averages every evaluation (every 5k steps, 13 points): an area under the
-learning curve, less noisy than the last point alone.
+A finished run's evaluation curve is kept in the repository
+(benchmarks/results/queries/runs/<env>/<run>.csv) and never run again; an interrupted run
+continues from its checkpoint under --runs-dir. `--max-runs` stops after that many new runs.
+Every call aggregates whatever is finished: summary.csv (mean and IQM of the final return with
+95% stratified-bootstrap confidence intervals, and DUO's probability of improvement over each
+baseline with its interval, computed as rliable does for one task), plots with intervals, the mechanism's
+curves (the reward's accuracy on fresh on-policy pairs, and its rank correlation with the true
+reward, against queries asked), and the Markdown table for the README.
+
+Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
+(5 deterministic episodes at 60k steps). Results of the earlier budget-400 profile (three seeds,
+75 runs) are kept in benchmarks/results/queries-b400/.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -41,14 +48,18 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "queries"
-BUDGET = 400  # the cpu preset's
+BUDGET = 100
 QUERIES_PER_SESSION = 20
+SESSION_EVERY = 2000
 TOTAL_STEPS = 60_000  # the cpu preset's
+SEEDS = (0, 1, 2, 3, 4)
 PROGRESS_EVERY_S = 300  # a line per running run this often
-MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "sac")
-IRRATIONAL = ("noisy", "mistake", "skip", "myopic", "equal")
-ABLATIONS = ("duo-no-o", "duo-no-u", "duo-no-d")
-PARTS = ("walker", "entropy-2b", "cheetah", "teachers", "ablations", "duo-batch")
+MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
+BASELINES = ("entropy", "disagreement", "uniform", "qpa")
+VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
+TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run"}
+PARTS = ("walker", "cheetah", "variants", "spread")
+BOOTSTRAP_REPS = 2000
 
 
 @dataclass(frozen=True)
@@ -59,11 +70,11 @@ class Run:
     teacher: str
     budget: int
     seed: int
-    per_session: int = 0  # queries per session; 0: QUERIES_PER_SESSION scaled with the budget
+    per_session: int = 0  # queries per session; 0: QUERIES_PER_SESSION
 
     @property
     def queries_per_session(self) -> int:
-        return self.per_session or QUERIES_PER_SESSION * self.budget // BUDGET
+        return self.per_session or QUERIES_PER_SESSION
 
     @property
     def name(self) -> str:
@@ -77,9 +88,8 @@ class Run:
         if self.scheme == "sac":
             return "SAC, true reward"
         teacher = "" if self.teacher == "oracle" else f", {self.teacher}"
-        budget = "" if self.budget == BUDGET else f", budget {self.budget}"
         batch = f", {self.per_session} per session" if self.per_session else ""
-        return f"{self.scheme}{teacher}{budget}{batch}"
+        return f"{self.scheme}{teacher}{batch}"
 
     @property
     def result(self) -> Path:
@@ -87,42 +97,54 @@ class Run:
 
     def command(self) -> list[str]:
         cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
-               "--threads", "1", "--no-progress"]
+               "--threads", "1", "--no-progress", "--steps", str(TOTAL_STEPS)]
         if self.scheme != "sac":
             cmd += ["--teacher", self.teacher, "--budget", str(self.budget),
-                    "--queries-per-session", str(self.queries_per_session)]
+                    "--queries-per-session", str(self.queries_per_session),
+                    "--session-every-steps", str(SESSION_EVERY)]
         return cmd
+
+
+def duo_spread(env: str) -> int | None:
+    """Queries per session at DUO's spread: B over the sessions DUO needed to spend B (the mean
+    over the task's finished duo runs); None while none is finished."""
+    sessions = []
+    for seed in SEEDS:
+        path = Run("walker", env, "duo", "oracle", BUDGET, seed).result
+        if path.exists():
+            rows = read_curve(path)
+            if rows[-1]["queries"] >= BUDGET:
+                sessions.append(rows[-1]["sessions"])
+    return max(1, round(BUDGET / float(np.mean(sessions)))) if sessions else None
 
 
 def plan(parts: list[str], seeds: list[int]) -> list[Run]:
     runs: list[Run] = []
     for part in parts:
-        for seed in seeds:
-            if part in ("walker", "cheetah"):
-                env = "walker_walk" if part == "walker" else "cheetah_run"
-                runs += [Run(part, env, s, "oracle", BUDGET, seed) for s in MAIN_SCHEMES]
-            elif part == "entropy-2b":
-                runs.append(Run(part, "walker_walk", "entropy", "oracle", 2 * BUDGET, seed))
-            elif part == "teachers":
-                runs += [Run(part, "walker_walk", s, t, BUDGET, seed) for t in IRRATIONAL for s in ("duo", "entropy")]
-            elif part == "ablations":
-                runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for s in ABLATIONS]
-            elif part == "duo-batch":
-                runs.append(Run(part, "walker_walk", "duo", "oracle", BUDGET, seed, per_session=2 * QUERIES_PER_SESSION))
-            else:
-                raise SystemExit(f"unknown part {part!r}; choose from {', '.join(PARTS)}")
+        if part in TASKS:
+            runs += [Run(part, TASKS[part], s, "oracle", BUDGET, seed) for seed in seeds for s in MAIN_SCHEMES]
+        elif part == "variants":
+            runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for seed in seeds for s in VARIANTS]
+        elif part == "spread":
+            for env in TASKS.values():
+                per_session = duo_spread(env)
+                if per_session is not None:  # waits for the task's duo runs
+                    runs += [Run(part, env, s, "oracle", BUDGET, seed, per_session=per_session)
+                             for seed in seeds for s in BASELINES]
+        else:
+            raise SystemExit(f"unknown part {part!r}; choose from {', '.join(PARTS)}")
     return runs
 
 
-def execute(run: Run, runs_dir: Path) -> bool:
-    """Train one run (resuming its checkpoint); on success keep its curve under RESULTS."""
+def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
+    """Train one run (resuming its checkpoint); on success keep its curve under its result path."""
     out = runs_dir / run.env / run.name
     cmd = [sys.executable, "-m", "server", "train", *run.command(), "--out", str(out)]
     resumed = (out / "checkpoint" / "state.pt").exists()
     if resumed:
         cmd.append("--resume")
     out.mkdir(parents=True, exist_ok=True)
-    print(f"[bench-queries] start {run.env} {run.name}{' (resume)' if resumed else ''}", flush=True)
+    print(f"[{tag}] start {run.env} {run.name}{' (resume)' if resumed else ''}", flush=True)
     started = time.monotonic()
     with open(out / "log.txt", "a") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -131,17 +153,19 @@ def execute(run: Run, runs_dir: Path) -> bool:
                 code = proc.wait(timeout=PROGRESS_EVERY_S)
                 break
             except subprocess.TimeoutExpired:
-                print(f"[bench-queries] {run.env} {run.name}: {progress(out / 'train.csv')}", flush=True)
+                print(f"[{tag}] {run.env} {run.name}: {progress(out / 'train.csv')}", flush=True)
     minutes = (time.monotonic() - started) / 60
     if code != 0 or not (out / "summary.json").exists():
-        print(f"[bench-queries] FAILED ({code}) {run.env} {run.name} after {minutes:.1f} min; see {out / 'log.txt'}",
-              flush=True)
+        print(f"[{tag}] FAILED ({code}) {run.env} {run.name} after {minutes:.1f} min; see {out / 'log.txt'}", flush=True)
         return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
     if run.scheme != "sac":
         record_answers(out, run)
     shutil.copyfile(out / "eval.csv", run.result)
-    print(f"[bench-queries] done {run.env} {run.name} in {minutes:.1f} min", flush=True)
+    asked = read_curve(run.result)[-1]["queries"]
+    spent = "" if run.scheme == "sac" else (
+        f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
+    print(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}", flush=True)
     return True
 
 
@@ -150,8 +174,7 @@ def answers_path(run: Run) -> Path:
 
 
 def record_answers(out: Path, run: Run) -> None:
-    """How the teacher answered over the run (from the final checkpoint): an irrational teacher's
-    skips and equal answers, which its curve alone does not show."""
+    """How the teacher answered over the run (from the final checkpoint)."""
     import torch
 
     try:
@@ -178,9 +201,16 @@ def progress(train_csv: Path) -> str:
     return f"step {int(last['step']):,} of {TOTAL_STEPS:,}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} queries"
 
 
+def _float(value: str | None) -> float:
+    return float(value) if value not in (None, "") else math.nan
+
+
 def read_curve(path: Path) -> list[dict]:
     with open(path) as handle:
-        return [{"step": int(r["step"]), "eval_return": float(r["eval_return"]), "queries": int(r["queries"])}
+        return [{"step": int(r["step"]), "eval_return": float(r["eval_return"]), "queries": int(r["queries"]),
+                 "sessions": int(r.get("sessions") or 0), "success": _float(r.get("eval_success")),
+                 "onpolicy_accuracy": _float(r.get("onpolicy_accuracy")),
+                 "onpolicy_rank_corr": _float(r.get("onpolicy_rank_corr"))}
                 for r in csv.DictReader(handle)]
 
 
@@ -193,116 +223,160 @@ def groups(runs: list[Run]) -> dict[tuple[str, str, str], list[Run]]:
     return grouped
 
 
+def interval(scores: np.ndarray, statistic: str, seed: int = 0) -> tuple[float, float, float]:
+    """The statistic over seeds (mean, or IQM: the mean of the middle half) and its 95% percentile
+    bootstrap interval (scipy; with one task this is rliable's stratified bootstrap)."""
+    from scipy import stats
+
+    fn = np.mean if statistic == "mean" else (lambda x, axis=-1: stats.trim_mean(x, 0.25, axis=axis))
+    value = float(fn(scores))
+    if len(scores) < 2 or np.ptp(scores) == 0:
+        return value, math.nan, math.nan
+    ci = stats.bootstrap((scores,), fn, n_resamples=BOOTSTRAP_REPS, method="percentile",
+                         random_state=np.random.default_rng(seed)).confidence_interval
+    return value, float(ci.low), float(ci.high)
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
+    """P(X > Y) for a run of each (ties count a half: the Mann-Whitney U over n m, as rliable
+    computes it), with a 95% percentile bootstrap interval resampling each side's seeds."""
+    def poi(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # along the last axis
+        diff = a[..., :, None] - b[..., None, :]
+        return ((diff > 0) + 0.5 * (diff == 0)).mean(axis=(-1, -2))
+
+    if len(x) < 2 or len(y) < 2:
+        return math.nan, math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    draws = poi(x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))], y[rng.integers(0, len(y), (BOOTSTRAP_REPS, len(y)))])
+    return float(poi(x, y)), float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
+
+
+def final_scores(members: list[Run]) -> np.ndarray:
+    """Final return per seed (success rate on Meta-World tasks)."""
+    curves = [read_curve(r.result) for r in members]
+    metaworld = "-" in members[0].env
+    return np.array([c[-1]["success"] if metaworld else c[-1]["eval_return"] for c in curves])
+
+
 def aggregate(runs: list[Run]) -> list[dict]:
     RESULTS.mkdir(parents=True, exist_ok=True)
+    grouped = groups(runs)
     summary = []
-    for (part, env, label), members in groups(runs).items():
+    for (part, env, label), members in grouped.items():
         curves = [read_curve(r.result) for r in members]
-        finals = [c[-1]["eval_return"] for c in curves]
-        answers = [json.loads(answers_path(r).read_text()) for r in members if answers_path(r).exists()]
-        overall = [np.mean([p["eval_return"] for p in c]) for c in curves]  # the area under the curve, per step
-        summary.append({
-            "part": part, "env": env, "label": label, "scheme": members[0].scheme, "teacher": members[0].teacher,
-            "budget": 0 if members[0].scheme == "sac" else members[0].budget, "seeds": len(members),
-            "final_step": curves[0][-1]["step"], "final_mean": round(float(np.mean(finals)), 1),
-            "final_std": round(float(np.std(finals)), 1),
-            "curve_mean": round(float(np.mean(overall)), 1), "curve_std": round(float(np.std(overall)), 1),
-            "queries_asked": round(float(np.mean([c[-1]["queries"] for c in curves])), 1),
-            # means over the seeds whose answers are recorded; blank where none is (their
-            # checkpoints were gone when this was added)
-            "answers_recorded": len(answers),
-            "skipped": round(float(np.mean([a["skip"] for a in answers])), 1) if answers else "",
-            "equal": round(float(np.mean([a["equal"] for a in answers])), 1) if answers else "",
-        })
+        finals = final_scores(members)
+        mean, mean_low, mean_high = interval(finals, "mean")
+        iqm, iqm_low, iqm_high = interval(finals, "iqm")
+        asked = [c[-1]["queries"] for c in curves]
+        scheme = members[0].scheme
+        accuracy = [np.nanmean([p["onpolicy_accuracy"] for p in c if p["queries"] > 0] or [math.nan]) for c in curves]
+        row = {
+            "part": part, "env": env, "label": label, "scheme": scheme, "teacher": members[0].teacher,
+            "budget": 0 if scheme == "sac" else members[0].budget,
+            "queries_per_session": 0 if scheme == "sac" else members[0].queries_per_session,
+            "seeds": len(members), "final_step": curves[0][-1]["step"],
+            "metric": "success rate" if "-" in env else "return",
+            "final_mean": round(mean, 3), "final_ci_low": round(mean_low, 3), "final_ci_high": round(mean_high, 3),
+            "final_iqm": round(iqm, 3), "iqm_ci_low": round(iqm_low, 3), "iqm_ci_high": round(iqm_high, 3),
+            "final_std": round(float(np.std(finals)), 3),
+            "queries_asked_min": min(asked), "queries_asked_max": max(asked),
+            "budget_spent": "" if scheme == "sac" else all(a == members[0].budget for a in asked),
+            "sessions_to_spend": round(float(np.mean([c[-1]["sessions"] for c in curves])), 1),
+            "onpolicy_accuracy_mean": round(float(np.nanmean(accuracy)), 4) if np.isfinite(accuracy).any() else "",
+            "onpolicy_accuracy_final": round(float(np.nanmean([c[-1]["onpolicy_accuracy"] for c in curves])), 4)
+            if scheme != "sac" else "",
+            "duo_p_improvement": "", "duo_p_low": "", "duo_p_high": "",
+        }
+        duo = [m for (p, e, lab), m in grouped.items() if e == env and lab == "duo"]
+        if scheme not in ("duo", "sac") and duo:  # DUO's probability of improvement over this row
+            p, low, high = probability_of_improvement(final_scores(duo[0]), finals)
+            row |= {"duo_p_improvement": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
+        summary.append(row)
     with open(RESULTS / "summary.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(summary[0]) if summary else ["part"])
         writer.writeheader()
         writer.writerows(summary)
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot(runs)
+    plot(grouped)
     return summary
 
 
-def plot(runs: list[Run]) -> None:
+def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
+    """Per task: the return against env steps and against queries asked, and the mechanism's two
+    curves against queries asked; mean over seeds with a 95% bootstrap band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    grouped = groups(runs)
     figures: dict[tuple[str, str], list[tuple[str, list[Run]]]] = {}
     for (part, env, label), members in grouped.items():
-        figure = "walker" if part == "entropy-2b" else part  # the 2B curve belongs beside the main ones
-        figures.setdefault((figure, env), []).append((label, members))
-    for (figure, env), series in figures.items():
-        if figure == "teachers":  # beside the oracle's runs of the walker part
-            oracle = [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
-            plot_teachers(plt, oracle + series)
-            continue
-        if figure in ("ablations", "duo-batch"):
-            series += [(label, m) for (p, e, label), m in grouped.items() if p == "walker" and label in ("duo", "entropy")]
-        fig, (ax, by_queries) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+        figures.setdefault((part, env), []).append((label, members))
+    for (part, env), series in figures.items():
+        if part in ("variants", "spread"):  # beside DUO and the baselines of the main part
+            series = series + [(label, m) for (p, e, label), m in grouped.items()
+                               if e == env and p in TASKS and (label == "duo" or part == "spread")]
+        fig, axes = plt.subplots(2, 2, figsize=(13, 9))
+        (by_steps, by_queries), (accuracy, rank_corr) = axes
         for label, members in series:
             curves = [read_curve(r.result) for r in members]
-            steps = [p["step"] for p in curves[0]]
-            returns = np.array([[p["eval_return"] for p in c][: len(steps)] for c in curves])
-            queries = np.array([[p["queries"] for p in c][: len(steps)] for c in curves]).mean(0)
-            mean, std = returns.mean(0), returns.std(0)
-            seeds = f"{len(members)} seed{'s' if len(members) > 1 else ''}"
-            line, = ax.plot(steps, mean, label=f"{label} ({seeds})")
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
-            if members[0].scheme != "sac":  # SAC asks nothing
-                by_queries.plot(queries, mean, color=line.get_color(), marker=".")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("true episode return (deterministic evaluation)")
-        ax.set_title(f"{env}: {figure}, cpu profile, budget {BUDGET}")
-        by_queries.set_xlabel("queries asked so far")
-        by_queries.set_title("the same runs against queries asked")
-        for a in (ax, by_queries):
-            a.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+            steps = np.array([p["step"] for p in curves[0]])
+            n = min(len(c) for c in curves)
+            returns = np.array([[p["eval_return"] for p in c][:n] for c in curves])
+            queries = np.array([[p["queries"] for p in c][:n] for c in curves]).mean(0)
+            line, = by_steps.plot(steps[:n], returns.mean(0), label=f"{label} (n={len(members)})")
+            low, high = _band(returns)
+            by_steps.fill_between(steps[:n], low, high, alpha=0.12, color=line.get_color())
+            if members[0].scheme == "sac":
+                continue  # SAC asks nothing and has no learned reward
+            style = dict(color=line.get_color(), marker=".")
+            by_queries.plot(queries, returns.mean(0), **style)
+            for ax, key in ((accuracy, "onpolicy_accuracy"), (rank_corr, "onpolicy_rank_corr")):
+                values = np.array([[p[key] for p in c][:n] for c in curves])
+                if np.isfinite(values).any():
+                    ax.plot(queries, np.nanmean(values, 0), **style)
+                    low, high = _band(values)
+                    ax.fill_between(queries, low, high, alpha=0.12, color=line.get_color())
+        by_steps.set(xlabel="environment steps", ylabel="true return (deterministic evaluation)",
+                     title=f"{env}: {part}, budget {BUDGET} (band: 95% bootstrap CI of the mean)")
+        by_queries.set(xlabel="queries asked so far", ylabel="true return", title="the same runs against queries asked")
+        accuracy.set(xlabel="queries asked so far", ylabel="accuracy on fresh on-policy pairs",
+                     title="the reward where the policy goes: preference accuracy")
+        rank_corr.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
+                      title="predicted against true per-step reward, on-policy")
+        for ax in axes.flat:
+            ax.grid(alpha=0.3)
+        by_steps.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(RESULTS / f"{figure}-{env}.png", dpi=120)
+        fig.savefig(RESULTS / f"{part}-{env}.png", dpi=110)
         plt.close(fig)
 
 
-def plot_teachers(plt, series: list[tuple[str, list[Run]]]) -> None:
-    """Final return of duo and entropy for each teacher (the oracle first), with the seeds and
-    the queries asked written on each bar."""
-    finals = {}
-    for _, members in series:
-        curves = [read_curve(r.result) for r in members]
-        values = [c[-1]["eval_return"] for c in curves]
-        queries = np.mean([c[-1]["queries"] for c in curves])
-        finals[(members[0].teacher, members[0].scheme)] = (np.mean(values), np.std(values), len(values), queries)
-    teachers = [t for t in ("oracle", *IRRATIONAL) if any((t, s) in finals for s in ("duo", "entropy"))]
-    fig, ax = plt.subplots(figsize=(8.5, 4.8))
-    for offset, scheme in ((-0.2, "duo"), (0.2, "entropy")):
-        xs = [i + offset for i, t in enumerate(teachers) if (t, scheme) in finals]
-        values = [finals[(t, scheme)] for t in teachers if (t, scheme) in finals]
-        ax.bar(xs, [v[0] for v in values], 0.4, yerr=[v[1] for v in values], label=scheme, capsize=3)
-        for x, (mean, std, seeds, queries) in zip(xs, values):
-            ax.annotate(f"n={seeds}\n{queries:.0f} q", (x, mean + std), textcoords="offset points", xytext=(0, 3),
-                        ha="center", fontsize=7)
-    ax.set_xticks(range(len(teachers)), teachers)
-    ax.set_ylabel("final true return (mean ± std over seeds)")
-    ax.set_title(f"walker_walk, B-Pref teachers, budget {BUDGET} (on each bar: seeds n, queries asked q)")
-    ax.grid(alpha=0.3, axis="y")
-    top = max(mean + std for mean, std, _, _ in finals.values())
-    ax.set_ylim(0, top * 1.3)  # room for the notes and the legend
-    ax.legend(loc="upper center", ncol=2)
-    fig.tight_layout()
-    fig.savefig(RESULTS / "teachers-walker_walk.png", dpi=120)
-    plt.close(fig)
+def _band(values: np.ndarray, reps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """A 95% bootstrap interval of the mean over seeds (rows), point by point."""
+    rng = np.random.default_rng(0)
+    if len(values) < 2:
+        return values[0], values[0]
+    draws = rng.integers(0, len(values), size=(reps, len(values)))
+    means = np.nanmean(values[draws], axis=1)
+    return np.nanpercentile(means, 2.5, axis=0), np.nanpercentile(means, 97.5, axis=0)
 
 
 def markdown(summary: list[dict]) -> str:
-    lines = ["| part | env | run | seeds | return at 60k steps (mean ± std) | mean return over the run | queries asked |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| part | env | run | seeds | final return, mean [95% CI] | IQM [95% CI] | queries asked | "
+             "on-policy accuracy (mean over the run) | P(DUO > this) [95% CI] |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in summary:
-        lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | "
-                     f"{s['final_mean']:.0f} ± {s['final_std']:.0f} | {s['curve_mean']:.0f} ± {s['curve_std']:.0f} | "
-                     f"{s['queries_asked']:.0f} |")
+        digits = 2 if s["metric"] == "success rate" else 0
+        fmt = lambda v: "-" if v in ("", None) or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"  # noqa: E731
+        asked = "-" if s["scheme"] == "sac" else (
+            f"{s['queries_asked_min']}" if s["queries_asked_min"] == s["queries_asked_max"]
+            else f"{s['queries_asked_min']}-{s['queries_asked_max']}")
+        p = "" if s["duo_p_improvement"] == "" else f"{s['duo_p_improvement']:.2f} [{s['duo_p_low']:.2f}, {s['duo_p_high']:.2f}]"
+        accuracy = "" if s["onpolicy_accuracy_mean"] == "" else f"{s['onpolicy_accuracy_mean']:.3f}"
+        lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | {fmt(s['final_mean'])} "
+                     f"[{fmt(s['final_ci_low'])}, {fmt(s['final_ci_high'])}] | {fmt(s['final_iqm'])} "
+                     f"[{fmt(s['iqm_ci_low'])}, {fmt(s['iqm_ci_high'])}] | {asked} | {accuracy} | {p} |")
     return "\n".join(lines)
 
 
@@ -321,7 +395,7 @@ def write_readme(table: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated, from: " + ", ".join(PARTS))
-    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--seeds", default=",".join(map(str, SEEDS)))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-queries")
@@ -329,28 +403,37 @@ def main() -> None:
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
     parser.add_argument("--readme", action="store_true", help="also write the table into README.md")
     args = parser.parse_args()
-    runs = plan(args.parts.split(","), [int(s) for s in args.seeds.split(",")])
-    todo = [r for r in runs if not r.result.exists()]
+    parts, seeds = args.parts.split(","), [int(s) for s in args.seeds.split(",")]
+    runs = plan(parts, seeds)
     if args.list:
         for r in runs:
-            print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<11} {r.env:<12} {r.name}")
-        print(f"{len(runs) - len(todo)} of {len(runs)} finished")
+            print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}")
+        print(f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
+              + ("" if "spread" not in parts or all(duo_spread(e) for e in TASKS.values())
+                 else " (spread: waits for the duo runs of a task)"))
         return
-    if not args.aggregate_only and todo:
-        todo = todo[: args.max_runs] if args.max_runs is not None else todo
-        print(f"[bench-queries] {len(runs) - len(todo)} of {len(runs)} runs finished or skipped; "
-              f"running {len(todo)}, {args.jobs} at a time", flush=True)
-        with ThreadPoolExecutor(args.jobs) as pool:
-            list(pool.map(lambda run: execute(run, args.runs_dir), todo))
-    # the summary, plots and table cover every part, whichever this call ran
-    everything = plan(list(PARTS), sorted({0, 1, 2} | {r.seed for r in runs}))
-    for run in everything:  # answers of finished runs whose checkpoints are still here
-        checkpoint = args.runs_dir / run.env / run.name
-        if run.scheme != "sac" and run.result.exists() and not answers_path(run).exists() \
-                and (checkpoint / "summary.json").exists():
-            record_answers(checkpoint, run)
+    if not args.aggregate_only:
+        done = 0
+        while True:  # the spread part's runs appear once the duo runs they follow are finished
+            todo = [r for r in plan(parts, seeds) if not r.result.exists()]
+            if args.max_runs is not None:
+                todo = todo[: max(0, args.max_runs - done)]
+            if not todo:
+                break
+            batch = todo[: args.jobs * 4]
+            print(f"[bench-queries] {len(todo)} runs to go; running {len(batch)}, {args.jobs} at a time", flush=True)
+            with ThreadPoolExecutor(args.jobs) as pool:
+                finished = list(pool.map(lambda run: execute(run, args.runs_dir), batch))
+            done += len(batch)
+            if not all(finished):
+                break
+    everything = plan(list(PARTS), list(SEEDS))
     summary = aggregate(everything)
     print(markdown(summary))
+    unspent = [s for s in summary if s["budget_spent"] is False]
+    for s in unspent:
+        print(f"[bench-queries] NOT a same-budget comparison: {s['env']} {s['label']} asked "
+              f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
     if args.readme:
         write_readme(markdown(summary))
     print(f"results: {RESULTS}")
