@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-selection bench-queries bench-render bench-webui bench-stats clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-render bench-webui bench-stats clean
 
 setup:
 	@scripts/setup.sh
@@ -42,3 +42,6 @@ bench-stats: setup
 
 bench-parity: setup
 	.venv/bin/python benchmarks/bench_parity.py $(ARGS)
+
+bench-first-pair: setup
+	.venv/bin/python benchmarks/bench_first_pair.py $(ARGS)

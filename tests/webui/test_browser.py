@@ -57,7 +57,8 @@ class World:
                                 headers={"Content-Type": "video/mp4"}).status_code == 200
         for step, value in ((0, 20.0), (5000, 80.0), (10000, 150.0)):
             http.post(f"/api/v1/runs/{self.run['id']}/metrics",
-                      json={"step": step, "values": {"eval_return": value, "reward_accuracy": 0.5 + step / 40000}})
+                      json={"step": step, "values": {"eval_return": value, "reward_accuracy": 0.5 + step / 40000,
+                                                     **({"onpolicy_accuracy": 0.6} if step else {})}})
         self.first_start = {q["id"]: q["segments"][0]["start_step"] for q in self.batch["queries"]}
 
     def http(self, bearer: str) -> httpx.Client:
@@ -275,6 +276,8 @@ def test_dashboard(world, page):
     assert page.inner_text(".batch-progress") == f"1 / {QUERIES}"
     assert "Invalid" not in page.inner_text("#view")
     page.wait_for_function("() => Chart.getChart('chart-return')?.data.datasets[0].data.length === 3")
+    accuracy = page.evaluate("Chart.getChart('chart-accuracy').data.datasets.map(d => [d.label, d.data.length])")
+    assert accuracy == [["on-policy pairs (true reward)", 2], ["its own training labels", 3]]
     assert page.evaluate("Chart.getChart('chart-choices').data.datasets[0].data") == [1, 0, 0, 0]
     assert page.evaluate("Chart.getChart('chart-sessions').data.datasets[0].data") == [QUERIES]  # one session of 16
     people = page.inner_text("#people")

@@ -88,7 +88,7 @@ async function runView(runId, first, live = () => true) {
         <p><a href="/api/v1/runs/${run.id}/export" download>Export queries and labels (JSON Lines)</a></p></div>
       <div class="card"><h3>Learning curves</h3><div class="charts">
         <div class="chart"><canvas id="chart-return" aria-label="true return or success rate against environment steps" role="img"></canvas></div>
-        <div class="chart"><canvas id="chart-accuracy" aria-label="reward model accuracy against environment steps" role="img"></canvas></div>
+        <div class="chart"><canvas id="chart-accuracy" aria-label="reward model accuracy on fresh on-policy pairs and on its training labels, against environment steps" role="img"></canvas></div>
         <div class="chart"><canvas id="chart-choices" aria-label="label distribution" role="img"></canvas></div>
         <div class="chart"><canvas id="chart-sessions" aria-label="queries asked in each feedback session" role="img"></canvas></div></div></div>
       <div class="card"><h3>Batches</h3><table aria-label="Batches"><thead><tr><th>batch</th><th>status</th><th>labelled</th><th>created</th></tr></thead>
@@ -96,7 +96,13 @@ async function runView(runId, first, live = () => true) {
       <div class="card"><h3>Annotators</h3><table aria-label="Annotators"><thead><tr><th>name</th><th>source</th><th>labels</th>
         <th>median response</th><th>position bias</th><th>agreement with true reward</th></tr></thead><tbody id="people"></tbody></table></div>`;
     lineChart($("chart-return"), success ? "success rate" : "true return", series[success ? "eval_success" : "eval_return"] ?? [], "#1f6feb");
-    lineChart($("chart-accuracy"), "reward model accuracy", series.reward_accuracy ?? [], "#1a7f37");
+    // the reward where the policy goes (fresh pairs from its own episodes, judged by the true
+    // reward: only where the trainer knows it) beside the accuracy on the labels it was fitted to
+    const accuracyChart = lineChart($("chart-accuracy"), "reward model accuracy", series.onpolicy_accuracy ?? [], "#1a7f37");
+    accuracyChart.data.datasets[0].label = "on-policy pairs (true reward)";
+    accuracyChart.data.datasets.push({ label: "its own training labels", data: series.reward_accuracy ?? [],
+      borderColor: "#8c959f", backgroundColor: "#8c959f", borderDash: [4, 3], pointRadius: 2, tension: 0.1 });
+    accuracyChart.options.plugins.legend.display = true;
     charts.push(new Chart($("chart-choices"), {
       type: "bar",
       data: { labels: ["left", "right", "equal", "skip"], datasets: [{ label: "labels", data: [], backgroundColor: ["#1f6feb", "#8250df", "#9a6700", "#8c959f"] }] },
@@ -129,7 +135,8 @@ async function runView(runId, first, live = () => true) {
   returns.data.datasets[0].label = returnTitle;
   returns.options.plugins.title.text = returnTitle;
   returns.options.scales.y.title.text = returnTitle;
-  accuracy.data.datasets[0].data = series.reward_accuracy ?? [];
+  accuracy.data.datasets[0].data = series.onpolicy_accuracy ?? [];
+  accuracy.data.datasets[1].data = series.reward_accuracy ?? [];
   choices.data.datasets[0].data = ["left", "right", "equal", "skip"].map((c) => stats.choices[c]);
   for (const chart of charts) chart.update();
   for (const row of view.querySelectorAll("tr[data-href]")) {
