@@ -13,6 +13,11 @@ Both learn walker_walk on the true reward with the `cpu` preset's sizes (two hid
   [batch x 256] @ [256 x 256] products alone: the time one update would take if it did nothing
   but its matrix products at that speed.
 
+Ours runs twice: as the `cpu` preset has it (bf16 autocast of the networks' passes and fused
+Adam, where the CPU has fast bf16) and on its float32 path (`--no-bf16 --no-fused-adam`, what it
+was before issue 15). The floor is given at the float32 rate for every side and, for the bf16
+path, also at the bfloat16 rate it runs its products at.
+
 The two SACs differ in small ways that are each project's defaults: BPref's (ours) updates the
 target critics every second step and clamps log std to [-5, 2]; SB3 updates them every step.
 Medians over `--repeats` alternating trials; run on an idle machine.
@@ -69,8 +74,14 @@ def sb3_agent(seed: int, learning_starts: int):
     )
 
 
-def our_trainer(steps: int, out: Path, random_steps: int = 1000) -> Trainer:
+FLOAT32 = {"bf16": False, "fused_adam": False}  # the path before issue 15: float32, per-tensor Adam
+OURS = {"ours": {}, "ours-fp32": FLOAT32}  # the cpu preset as it is, and its float32 path
+
+
+def our_trainer(steps: int, out: Path, random_steps: int = 1000, sac_overrides: dict | None = None) -> Trainer:
     config = replace(preset("cpu", ENV), scheme="sac", steps=steps, random_steps=random_steps, threads=1)
+    if sac_overrides:
+        config = replace(config, sac=replace(config.sac, **sac_overrides))
     out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, out)
     trainer.evaluate = lambda: None  # the loop alone: no evaluation episodes, no checkpoints
@@ -87,8 +98,8 @@ def loop_steps_per_s(which: str, learning_steps: int, random_steps: int) -> floa
         return time.perf_counter() - started
 
     with tempfile.TemporaryDirectory() as tmp:
-        if which == "ours":
-            runs = [our_trainer(n, Path(tmp) / str(i), random_steps)
+        if which in OURS:
+            runs = [our_trainer(n, Path(tmp) / str(i), random_steps, OURS[which])
                     for i, n in enumerate((random_steps, random_steps + learning_steps))]
             learn = [lambda t=t: t.run(progress=False) for t in runs]
         else:
@@ -98,8 +109,8 @@ def loop_steps_per_s(which: str, learning_steps: int, random_steps: int) -> floa
     return learning_steps / max(total - random_part, 1e-9)
 
 
-def our_update_fn():
-    trainer = our_trainer(2000, Path(tempfile.mkdtemp()))
+def our_update_fn(sac_overrides: dict | None = None):
+    trainer = our_trainer(2000, Path(tempfile.mkdtemp()), sac_overrides=sac_overrides)
     obs = trainer.env.reset()
     rng = np.random.default_rng(0)
     for _ in range(2000):
@@ -135,10 +146,13 @@ def update_flops(update) -> int:
     return int(counter.get_total_flops())
 
 
-def matmul_gflops(rows: int, width: int, repeats: int = 200) -> float:
-    """FLOP rate of a chain of [rows x width] @ [width x width] products on this thread."""
+def matmul_gflops(rows: int, width: int, repeats: int = 200, bf16: bool = False) -> float:
+    """FLOP rate of a chain of [rows x width] @ [width x width] products on this thread (in
+    bfloat16 under autocast with `bf16`, as the bf16 path runs them)."""
     x = torch.randn(rows, width)
     weights = [torch.randn(width, width) / width**0.5 for _ in range(8)]
+    if bf16:
+        x, weights = x.bfloat16(), [w.bfloat16() for w in weights]
 
     def chain():
         y = x
@@ -150,49 +164,67 @@ def matmul_gflops(rows: int, width: int, repeats: int = 200) -> float:
     return 8 * 2 * rows * width * width / (ms / 1000) / 1e9
 
 
+SIDES = ("ours", "ours-fp32", "sb3")
+
+
 def compare(repeats: int = 3, learning_steps: int = 3000, random_steps: int = 1000,
             update_repeats: int = 300) -> dict:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    loops = {"ours": [], "sb3": []}
-    for _ in range(repeats):  # alternating, so that drift in the machine hits both alike
+    loops = {side: [] for side in SIDES}
+    for _ in range(repeats):  # alternating, so that drift in the machine hits every side alike
         for which in loops:
             loops[which].append(loop_steps_per_s(which, learning_steps, random_steps))
-    ours_update, trainer = our_update_fn()
-    sb3_update = sb3_update_fn()
-    updates = {"ours": [], "sb3": []}
+    update_fns = {which: our_update_fn(overrides) for which, overrides in OURS.items()}
+    trainer = update_fns["ours"][1]
+    update_fns = {which: fn for which, (fn, _) in update_fns.items()} | {"sb3": sb3_update_fn()}
+    updates = {side: [] for side in SIDES}
     for _ in range(repeats):
-        torch.set_flush_denormal(True)  # our trainer runs above cleared it
-        updates["ours"].append(median_ms(ours_update, update_repeats, warmup=20))
-        updates["sb3"].append(median_ms(sb3_update, update_repeats, warmup=20))
-    flops = {"ours": update_flops(ours_update), "sb3": update_flops(sb3_update)}
-    rate = matmul_gflops(trainer.config.sac.batch_size, trainer.config.sac.hidden_dim)
+        for which, fn in update_fns.items():
+            torch.set_flush_denormal(True)  # our trainer runs above cleared it
+            updates[which].append(median_ms(fn, update_repeats, warmup=20))
+    flops = {which: update_flops(fn) for which, fn in update_fns.items()}
+    sac = trainer.config.sac
+    rate = matmul_gflops(sac.batch_size, sac.hidden_dim)
+    rate_bf16 = matmul_gflops(sac.batch_size, sac.hidden_dim, bf16=True)
+    rates = {"ours": rate_bf16 if trainer.agent.bf16 else rate, "ours-fp32": rate, "sb3": rate}
     result = {
+        "bf16": trainer.agent.bf16,
         "loop_steps_per_s": {k: statistics.median(v) for k, v in loops.items()},
         "loop_trials": loops,
         "update_ms": {k: statistics.median(v) for k, v in updates.items()},
         "update_trials_ms": updates,
         "update_mflop": {k: v / 1e6 for k, v in flops.items()},
         "matmul_gflops": rate,
-        "floor_ms": {k: v / (rate * 1e9) * 1000 for k, v in flops.items()},
+        "matmul_gflops_bf16": rate_bf16,
+        "floor_ms": {k: v / (rates[k] * 1e9) * 1000 for k, v in flops.items()},  # at each side's own precision
+        "floor_fp32_ms": {k: v / (rate * 1e9) * 1000 for k, v in flops.items()},
     }
     result["loop_ratio"] = result["loop_steps_per_s"]["ours"] / result["loop_steps_per_s"]["sb3"]
     result["update_ratio"] = result["update_ms"]["sb3"] / result["update_ms"]["ours"]
+    result["loop_ratio_fp32"] = result["loop_steps_per_s"]["ours-fp32"] / result["loop_steps_per_s"]["sb3"]
     return result
 
 
 def report(result: dict) -> str:
-    loop, upd = result["loop_steps_per_s"], result["update_ms"]
+    loop, upd, floor, floor32 = (result[k] for k in ("loop_steps_per_s", "update_ms", "floor_ms", "floor_fp32_ms"))
+    row = lambda name, values, f: f"{name:<30}" + "".join(f"{f(values[s]):>11}" for s in SIDES)  # noqa: E731
+    ours_path = "bf16 autocast + fused Adam" if result["bf16"] else "float32 + fused Adam"
     lines = [
         "this trainer's SAC beside Stable-Baselines3's (walker_walk, 2x256, batch 256, 1 thread, medians)",
-        f"{'':<28}{'ours':>10}{'SB3':>10}{'ratio':>8}",
-        f"{'whole loop, env steps/s':<28}{loop['ours']:>10.1f}{loop['sb3']:>10.1f}{result['loop_ratio']:>7.2f}x",
-        f"{'update, ms':<28}{upd['ours']:>10.2f}{upd['sb3']:>10.2f}{result['update_ratio']:>7.2f}x",
-        f"{'updates/s':<28}{1000 / upd['ours']:>10.1f}{1000 / upd['sb3']:>10.1f}",
-        f"{'update, MFLOP (matmuls)':<28}{result['update_mflop']['ours']:>10.0f}{result['update_mflop']['sb3']:>10.0f}",
-        f"{'floor, ms':<28}{result['floor_ms']['ours']:>10.2f}{result['floor_ms']['sb3']:>10.2f}",
-        f"{'update / floor':<28}{upd['ours'] / result['floor_ms']['ours']:>9.1f}x{upd['sb3'] / result['floor_ms']['sb3']:>9.1f}x",
-        f"floor: the update's matrix-product FLOPs at the {result['matmul_gflops']:.0f} GFLOP/s this thread reaches on "
-        f"[256 x 256] @ [256 x 256] products alone (the thin first and last layers run slower: a lower bound)",
+        f"ours: the cpu preset ({ours_path}); ours-fp32: --no-bf16 --no-fused-adam (the path before issue 15)",
+        f"{'':<30}{'ours':>11}{'ours-fp32':>11}{'SB3':>11}",
+        row("whole loop, env steps/s", loop, lambda v: f"{v:.1f}"),
+        row("  ratio to SB3", {s: loop[s] / loop["sb3"] for s in SIDES}, lambda v: f"{v:.2f}x"),
+        row("update, ms", upd, lambda v: f"{v:.2f}"),
+        row("  SB3's time / this", {s: upd["sb3"] / upd[s] for s in SIDES}, lambda v: f"{v:.2f}x"),
+        row("update, MFLOP (matmuls)", result["update_mflop"], lambda v: f"{v:.0f}"),
+        row("floor at float32 rate, ms", floor32, lambda v: f"{v:.2f}"),
+        row("update / float32 floor", {s: upd[s] / floor32[s] for s in SIDES}, lambda v: f"{v:.1f}x"),
+        row("floor at own precision, ms", floor, lambda v: f"{v:.2f}"),
+        row("update / own floor", {s: upd[s] / floor[s] for s in SIDES}, lambda v: f"{v:.1f}x"),
+        f"floor: the update's matrix-product FLOPs at the rate this thread reaches on [256 x 256] @ [256 x 256] "
+        f"products alone: {result['matmul_gflops']:.0f} GFLOP/s in float32, {result['matmul_gflops_bf16']:.0f} in "
+        f"bfloat16 (the thin first and last layers run slower: a lower bound)",
     ]
     return "\n".join(lines)

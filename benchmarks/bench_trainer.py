@@ -8,7 +8,6 @@ Run it on an otherwise idle machine; the cpu preset in trainer/config.py is size
 from __future__ import annotations
 
 import argparse
-import contextlib
 import statistics
 import time
 
@@ -32,18 +31,15 @@ def median_ms(fn, repeats: int, warmup: int = 10) -> float:
     return statistics.median(samples)
 
 
-def update_ms(hidden: int, batch_size: int, threads: int, bf16: bool, repeats: int) -> float:
+def update_ms(hidden: int, batch_size: int, threads: int, fast: bool, repeats: int) -> float:
+    """One SAC update; `fast`: the cpu preset's path (bf16 autocast of the networks, fused Adam),
+    else float32 with torch's per-tensor Adam."""
     torch.set_num_threads(threads)
-    agent = SAC(24, 6, SACConfig(hidden_dim=hidden, hidden_depth=2, batch_size=batch_size), torch.device("cpu"))
+    config = SACConfig(hidden_dim=hidden, hidden_depth=2, batch_size=batch_size, bf16=fast, fused_adam=fast)
+    agent = SAC(24, 6, config, torch.device("cpu"))
     batch = Batch(torch.randn(batch_size, 24), torch.rand(batch_size, 6) * 2 - 1, torch.randn(batch_size, 1),
                   torch.randn(batch_size, 24), torch.ones(batch_size, 1))
-    context = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
-
-    def step():
-        with context():
-            agent.update(batch)
-
-    return median_ms(step, repeats)
+    return median_ms(lambda: agent.update(batch), repeats)
 
 
 def main() -> None:
@@ -74,12 +70,12 @@ def main() -> None:
 def step_costs(args) -> None:
     torch.set_flush_denormal(True)
     print("SAC update (walker_walk sizes: obs 24, action 6), median ms")
-    print(f"{'networks, batch':<22}{'threads':>8}{'float32':>10}{'bf16':>10}")
+    print(f"{'networks, batch':<22}{'threads':>8}{'float32':>10}{'bf16+fused':>12}")
     for hidden, batch_size, repeats in ((256, 256, args.repeats), (512, 256, args.repeats // 2), (1024, 1024, 10)):
         for threads in (1, 2):
             fp32 = update_ms(hidden, batch_size, threads, False, repeats)
             bf16 = update_ms(hidden, batch_size, threads, True, repeats)
-            print(f"{f'2x{hidden}, {batch_size}':<22}{threads:>8}{fp32:>10.2f}{bf16:>10.2f}")
+            print(f"{f'2x{hidden}, {batch_size}':<22}{threads:>8}{fp32:>10.2f}{bf16:>12.2f}")
     torch.set_num_threads(1)
     agent = SAC(24, 6, SACConfig(hidden_dim=256, batch_size=256), torch.device("cpu"))
     obs = np.random.default_rng(0).normal(size=24).astype(np.float32)
