@@ -48,7 +48,7 @@ class EnsembleMLP(nn.Module):
         dims = [in_features] + [hidden_dim] * hidden_depth
         layers: list[nn.Module] = []
         for d_in, d_out in zip(dims[:-1], dims[1:]):
-            layers += [EnsembleLinear(ensemble_size, d_in, d_out), activation()]
+            layers += [EnsembleLinear(ensemble_size, d_in, d_out), activation(inplace=True)]  # no extra tensor
         layers.append(EnsembleLinear(ensemble_size, dims[-1], out_features))
         if output_activation is not None:
             layers.append(output_activation)
@@ -63,7 +63,7 @@ def mlp(in_features: int, out_features: int, hidden_dim: int, hidden_depth: int)
     dims = [in_features] + [hidden_dim] * hidden_depth
     layers: list[nn.Module] = []
     for d_in, d_out in zip(dims[:-1], dims[1:]):
-        layers += [nn.Linear(d_in, d_out), nn.ReLU()]
+        layers += [nn.Linear(d_in, d_out), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(dims[-1], out_features))
     return nn.Sequential(*layers)
 

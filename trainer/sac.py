@@ -205,12 +205,13 @@ class SAC:
             for p in self.critic.parameters():
                 p.requires_grad_(True)
             actor_loss = (self.alpha.detach() * log_prob - actor_q).mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_optimizer.step()
             alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
+            # one backward pass for both: neither loss reaches the other's parameters (alpha is
+            # detached in the actor's, log pi in alpha's), so each gets exactly its own gradient
+            self.actor_optimizer.zero_grad(set_to_none=True)
             self.alpha_optimizer.zero_grad(set_to_none=True)
-            alpha_loss.backward()
+            (actor_loss + alpha_loss).backward()
+            self.actor_optimizer.step()
             self.alpha_optimizer.step()
             metrics |= {"actor_loss": actor_loss.detach(), "alpha": self.alpha.detach(),
                         "entropy": -log_prob.detach().mean()}
