@@ -14,7 +14,9 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
   spread      the baselines asked at DUO's spread over time (the paper's section 5.2, Fig. 2d):
               queries per session = B / the sessions DUO needed to spend B (the mean over the
               finished duo runs of the task), so that "DUO queries for longer" is not the only
-              difference; walker_walk, then cheetah_run
+              difference; for each task once its duo runs are finished
+  quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
+  drawer      the six on Meta-World's drawer-open, scored by success rate
 
 A finished run's evaluation curve is kept in the repository
 (benchmarks/results/queries/runs/<env>/<run>.csv) and never run again; an interrupted run
@@ -57,8 +59,8 @@ PROGRESS_EVERY_S = 300  # a line per running run this often
 MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
-TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run"}
-PARTS = ("walker", "cheetah", "variants", "spread")
+TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
+PARTS = ("walker", "cheetah", "variants", "spread", "quadruped", "drawer")
 BOOTSTRAP_REPS = 2000
 
 
