@@ -19,7 +19,8 @@ standard deviation over the seeds (the seeds' spread), for both schemes.
 
 Writes benchmarks/results/parity-walker_walk.{json,txt,png} and the new runs' curves under
 benchmarks/results/parity/runs/. Resumable like bench-queries (a finished run is kept, an
-interrupted one continues from its checkpoint under --runs-dir).
+interrupted one continues from its checkpoint under --runs-dir). `--seeds 3,4 --schemes entropy`
+adds seeds to one scheme (old and new path); every call aggregates every seed run so far.
 """
 
 from __future__ import annotations
@@ -64,9 +65,11 @@ class ParityRun:
 
     @property
     def result(self) -> Path:
-        if self.path == "old":  # bench-queries' run of the same seed and settings
-            return OLD_RUNS / self.env / f"{self.name}.csv"
-        return RESULTS / "parity" / "runs" / self.env / f"{self.name}.csv"
+        kept = OLD_RUNS / self.env / f"{self.name}.csv"
+        if self.path == "old" and kept.exists():  # bench-queries' run of the same seed and settings
+            return kept
+        folder = "runs-old" if self.path == "old" else "runs"  # seeds bench-queries did not run
+        return RESULTS / "parity" / folder / self.env / f"{self.name}.csv"
 
     def command(self) -> list[str]:
         cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
@@ -74,8 +77,13 @@ class ParityRun:
         return cmd + (list(OLD_FLAGS) if self.path == "old" else [])
 
 
-def plan(seeds: list[int]) -> list[ParityRun]:
-    return [ParityRun(ENV, scheme, seed, path=path) for path in PATHS for scheme in SCHEMES for seed in seeds]
+def plan(seeds: list[int], schemes: tuple[str, ...] = SCHEMES) -> list[ParityRun]:
+    return [ParityRun(ENV, scheme, seed, path=path) for path in PATHS for scheme in schemes for seed in seeds]
+
+
+def finished(max_seed: int = 10) -> list[ParityRun]:
+    """Every run with a kept curve, whichever call ran it."""
+    return [r for r in plan(list(range(max_seed))) if r.result.exists()]
 
 
 def steps_per_s(run: ParityRun, runs_dir: Path) -> float | None:
@@ -109,7 +117,7 @@ def aggregate(runs: list[ParityRun], runs_dir: Path) -> dict:
     verdicts = {}
     for scheme in SCHEMES:
         old, new = cells[f"{scheme}/old"], cells[f"{scheme}/new"]
-        if old["final_mean"] is None or new["final_mean"] is None or len(new["seeds"]) < len(old["seeds"]):
+        if old["final_mean"] is None or new["final_mean"] is None or old["seeds"] != new["seeds"]:
             verdicts[scheme] = None
             continue
         gap = new["final_mean"] - old["final_mean"]
@@ -193,6 +201,7 @@ def check_old(runs_dir: Path) -> bool:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated, from: " + ", ".join(SCHEMES))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-parity")
     parser.add_argument("--aggregate-only", action="store_true")
@@ -200,13 +209,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.check_old and not check_old(args.runs_dir):
         raise SystemExit("bench-parity: the old path no longer reproduces the kept runs")
-    runs = plan([int(s) for s in args.seeds.split(",")])
+    runs = plan([int(s) for s in args.seeds.split(",")], tuple(args.schemes.split(",")))
     todo = [r for r in runs if not r.result.exists()]
     if todo and not args.aggregate_only:
         print(f"[bench-parity] running {len(todo)} of {len(runs)}, {args.jobs} at a time", flush=True)
         with ThreadPoolExecutor(args.jobs) as pool:
             list(pool.map(lambda run: execute(run, args.runs_dir / run.path, tag="bench-parity"), todo))
-    result = aggregate(runs, args.runs_dir / "new")
+    result = aggregate(finished(), args.runs_dir / "new")  # every seed run so far, by any call
     print(report(result))
 
 
