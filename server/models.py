@@ -30,7 +30,7 @@ NAMING_CONVENTION = {
 }
 
 ROLES = ("admin", "trainer", "labeler", "teacher")
-QUERY_STATUSES = ("pending", "ready", "assigned", "labeled", "expired")
+QUERY_STATUSES = ("pending", "ready", "assigned", "labeled", "expired", "withdrawn")
 CHOICES = ("left", "right", "equal", "skip")
 OUTCOMES = ("first", "second", "equal", "skip")
 
@@ -95,6 +95,10 @@ class Run(Base):
     max_skips: Mapped[int] = mapped_column(Integer, default=3)
     owner_id: Mapped[int] = mapped_column(ForeignKey("annotators.id"), index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # where the trainer last said it was (PUT .../progress): each label's age is counted from it
+    progress_step: Mapped[int | None] = mapped_column(Integer)
+    progress_updates: Mapped[int | None] = mapped_column(Integer)
+    progress_at: Mapped[datetime | None]
 
     owner: Mapped[Annotator] = relationship()
 
@@ -127,8 +131,11 @@ class Batch(Base):
     client_key: Mapped[str | None] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     closed_at: Mapped[datetime | None]
+    step: Mapped[int | None] = mapped_column(Integer)  # env step and SAC update at which its pairs were selected
+    updates: Mapped[int | None] = mapped_column(Integer)
 
-    queries: Mapped[list[Query]] = relationship(back_populates="batch", order_by="Query.id")
+    queries: Mapped[list[Query]] = relationship(back_populates="batch", order_by="Query.id",
+                                                foreign_keys="Query.batch_id")
 
 
 class Video(Base):
@@ -145,7 +152,8 @@ class Video(Base):
 
 class Query(Base):
     """A pair of segments. `status` is `ready` while it can take another lease and `assigned`
-    while its leases fill it; `lease_expires_at` is then when the earliest lease runs out."""
+    while its leases fill it; `lease_expires_at` is then when the earliest lease runs out.
+    `withdrawn`: a later batch of the run superseded it before anyone was handed it."""
 
     __tablename__ = "queries"
     __table_args__ = (
@@ -170,8 +178,9 @@ class Query(Base):
     lease_expires_at: Mapped[datetime | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     finished_at: Mapped[datetime | None]
+    withdrawn_by: Mapped[int | None] = mapped_column(ForeignKey("batches.id", ondelete="SET NULL"), index=True)
 
-    batch: Mapped[Batch] = relationship(back_populates="queries")
+    batch: Mapped[Batch] = relationship(back_populates="queries", foreign_keys=[batch_id])
     segments: Mapped[list[Segment]] = relationship(order_by="Segment.position", cascade="all, delete-orphan")
 
 
@@ -238,5 +247,10 @@ class Label(Base):
     swapped: Mapped[bool] = mapped_column(Boolean)
     response_ms: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # how old the query was when this answer came: since its pairs were selected, in env steps
+    # and SAC updates (from the run's last progress report), and seconds (since its batch was posted)
+    age_steps: Mapped[int | None] = mapped_column(Integer)
+    age_updates: Mapped[int | None] = mapped_column(Integer)
+    age_s: Mapped[float | None] = mapped_column(Float)
 
     annotator: Mapped[Annotator] = relationship(lazy="joined")

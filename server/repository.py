@@ -8,6 +8,8 @@ Locking. On SQLite every write transaction already holds the database's write lo
 - A label insert first locks its run's row (`FOR NO KEY UPDATE`). Label ids therefore commit
   in id order within a run, and the feed's cursor (`id > after`) never passes over a label
   that commits later with a smaller id.
+- Withdrawing superseded queries locks their rows, then checks again that nobody holds a lease
+  on them (as `prune_videos` does for videos): a `next` that leased one meanwhile keeps it.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from . import schemas
 from .auth import Principal, hash_token, new_token
 from .models import Annotator, Assignment, Batch, Label, Metric, Query, Run, Segment, Video, utcnow
 
-FINAL_STATUSES = ("labeled", "expired")
+FINAL_STATUSES = ("labeled", "expired", "withdrawn")
 LEASABLE = ("ready", "assigned")
 
 
@@ -132,10 +134,11 @@ def _lock_run(session: Session, run_id: int) -> None:
 SKIPPED_OUT = and_(Query.status == "labeled", Query.n_labels == 0)
 
 
-def loaded_batch_counts(batch: Batch) -> tuple[int, int, int]:
+def loaded_batch_counts(batch: Batch) -> tuple[int, int, int, int]:
     """batch_counts of one batch whose queries are loaded."""
     labeled = [q for q in batch.queries if q.status == "labeled"]
-    return len(batch.queries), len(labeled), sum(q.n_labels == 0 for q in labeled)
+    return (len(batch.queries), len(labeled), sum(q.n_labels == 0 for q in labeled),
+            sum(q.status == "withdrawn" for q in batch.queries))
 
 
 def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
@@ -146,13 +149,13 @@ def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
             select(Batch.run_id, func.count()).where(Batch.run_id.in_(ids)).group_by(Batch.run_id)
         ):
             counts[run_id]["n_batches"] = n
-        for run_id, n, n_labeled, n_skipped_out in session.execute(
+        for run_id, n, n_labeled, n_skipped_out, n_withdrawn in session.execute(
             select(Query.run_id, func.count(), func.count().filter(Query.status == "labeled"),
-                   func.count().filter(SKIPPED_OUT))
+                   func.count().filter(SKIPPED_OUT), func.count().filter(Query.status == "withdrawn"))
             .where(Query.run_id.in_(ids))
             .group_by(Query.run_id)
         ):
-            counts[run_id].update(n_queries=n, n_labeled=n_labeled, n_skipped_out=n_skipped_out)
+            counts[run_id].update(n_queries=n, n_labeled=n_labeled, n_skipped_out=n_skipped_out, n_withdrawn=n_withdrawn)
         for run_id, n in session.execute(
             select(Label.run_id, func.count()).where(Label.run_id.in_(ids)).group_by(Label.run_id)
         ):
@@ -165,6 +168,13 @@ def list_runs(session: Session, caller: Principal) -> list[Run]:
     if caller.role == "trainer":
         stmt = stmt.where(Run.owner_id == caller.id)
     return list(session.scalars(stmt))
+
+
+def set_progress(session: Session, run: Run, step: int, updates: int | None, now: datetime) -> None:
+    """Where the trainer is: the labels given from now on count their age from it."""
+    if run.status != "running":
+        raise Conflict(f"run {run.id} is {run.status}: it takes no progress reports")
+    run.progress_step, run.progress_updates, run.progress_at = step, updates, now
 
 
 def add_metrics(session: Session, run: Run, data: schemas.MetricsIn) -> int:
@@ -194,7 +204,8 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
                 raise Conflict(f"Idempotency-Key {client_key!r} was used for a different batch")
             return existing, False
     index = session.scalar(select(func.coalesce(func.max(Batch.index), -1)).where(Batch.run_id == run.id)) + 1
-    batch = Batch(run_id=run.id, index=index, client_key=client_key)
+    now = utcnow()
+    batch = Batch(run_id=run.id, index=index, client_key=client_key, step=data.step, updates=data.updates, created_at=now)
     session.add(batch)
     session.flush()
     for query_in in data.queries:
@@ -219,7 +230,43 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
         )
         batch.queries.append(query)
     session.flush()
+    if data.step is not None:  # the trainer is where it selected these pairs
+        set_progress(session, run, data.step, data.updates, now)
+    if data.withdraw_superseded:
+        _withdraw_superseded(session, run, batch, now)
     return batch, True
+
+
+def _withdraw_superseded(session: Session, run: Run, batch: Batch, now: datetime) -> None:
+    """The run's queries of earlier batches that nobody has been handed yet are withdrawn by
+    `batch`: they are off-policy by now, and the trainer gives their budget back. The rows are
+    locked, then checked again by a second statement, which on PostgreSQL sees a lease that a
+    `next` committed while this waited for the rows."""
+    never_leased = ~exists().where(Assignment.query_id == Query.id)
+    superseded = select(Query.id).where(Query.run_id == run.id, Query.batch_id != batch.id,
+                                        Query.status.in_(("pending", "ready")), never_leased)
+    candidates = list(session.scalars(_for_update(session, superseded, of=Query)))
+    chunks = [candidates[i:i + 500] for i in range(0, len(candidates), 500)]
+    still = [query_id for chunk in chunks for query_id in session.scalars(superseded.where(Query.id.in_(chunk)))]
+    batches = set()
+    for chunk in (still[i:i + 500] for i in range(0, len(still), 500)):
+        batches.update(session.scalars(select(Query.batch_id).where(Query.id.in_(chunk)).distinct()))
+        session.execute(update(Query).where(Query.id.in_(chunk))
+                        .values(status="withdrawn", finished_at=now, lease_expires_at=None, withdrawn_by=batch.id)
+                        .execution_options(synchronize_session=False))
+    for batch_id in sorted(batches):  # a batch whose last open queries these were is complete
+        _finish_batch_if_done(session, batch_id, now)
+
+
+def withdrew(session: Session, batch_ids: list[int]) -> dict[int, list[int]]:
+    """The queries each batch's post withdrew."""
+    by_batch: dict[int, list[int]] = {batch_id: [] for batch_id in batch_ids}
+    if batch_ids:
+        for query_id, batch_id in session.execute(
+            select(Query.id, Query.withdrawn_by).where(Query.withdrawn_by.in_(batch_ids)).order_by(Query.id)
+        ):
+            by_batch[batch_id].append(query_id)
+    return by_batch
 
 
 def get_batch(session: Session, caller: Principal, batch_id: int) -> Batch:
@@ -270,16 +317,16 @@ def _finish_batch_if_done(session: Session, batch_id: int, now: datetime) -> Non
     )
 
 
-def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int, int]]:
-    """(queries, labelled, skipped out) of each batch."""
-    counts = {batch_id: (0, 0, 0) for batch_id in batch_ids}
-    for batch_id, n, n_labeled, n_skipped_out in session.execute(
+def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int, int, int]]:
+    """(queries, labelled, skipped out, withdrawn) of each batch."""
+    counts = {batch_id: (0, 0, 0, 0) for batch_id in batch_ids}
+    for batch_id, n, n_labeled, n_skipped_out, n_withdrawn in session.execute(
         select(Query.batch_id, func.count(), func.count().filter(Query.status == "labeled"),
-               func.count().filter(SKIPPED_OUT))
+               func.count().filter(SKIPPED_OUT), func.count().filter(Query.status == "withdrawn"))
         .where(Query.batch_id.in_(batch_ids))
         .group_by(Query.batch_id)
     ):
-        counts[batch_id] = (n, n_labeled, n_skipped_out)
+        counts[batch_id] = (n, n_labeled, n_skipped_out, n_withdrawn)
     return counts
 
 
@@ -491,6 +538,7 @@ def submit_label(session: Session, caller: Principal, query_id: int, data: schem
     _lock_run(session, query.run_id)
     if final:
         _finish_batch_if_done(session, query.batch_id, now)
+    age_steps, age_updates, age_s = _answer_age(session, query, now)
     label = Label(
         query_id=query_id,
         run_id=query.run_id,
@@ -503,10 +551,28 @@ def submit_label(session: Session, caller: Principal, query_id: int, data: schem
         swapped=assignment.swapped,
         response_ms=data.response_ms,
         created_at=now,
+        age_steps=age_steps,
+        age_updates=age_updates,
+        age_s=age_s,
     )
     session.add(label)
     session.flush()
     return label
+
+
+def _answer_age(session: Session, query: Query, now: datetime) -> tuple[int | None, int | None, float]:
+    """How old `query` is now: env steps and SAC updates since its pairs were selected, by the
+    run's last progress report (read under the run's lock), and seconds since its batch's post."""
+    row = session.execute(
+        select(Batch.step, Batch.updates, Batch.created_at, Run.progress_step, Run.progress_updates)
+        .join(Run, Run.id == Batch.run_id).where(Batch.id == query.batch_id)
+    ).one()
+
+    def since(selected: int | None, latest: int | None) -> int | None:
+        return None if selected is None or latest is None else max(0, latest - selected)
+
+    return (since(row.step, row.progress_step), since(row.updates, row.progress_updates),
+            max(0.0, (now - row.created_at).total_seconds()))
 
 
 def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label]:
@@ -562,6 +628,70 @@ def run_stats(session: Session, run: Run) -> dict:
     return {"run_id": run.id, "labels": sum(r.labels for r in rows), "choices": choices, "annotators": annotators}
 
 
+def run_pace(session: Session, run: Run, window_s: int, now: datetime, points: int = 300) -> dict:
+    """How fast the run asks and is answered, and how old its queries are when answered (the
+    dashboard's pace view): counts, rates over the run and over the last `window_s` seconds,
+    the age summaries, and the timeline and ages thinned to at most `points` each."""
+    counts = session.execute(
+        select(func.count(), func.count().filter(Query.status == "labeled"),
+               func.count().filter(Query.status == "withdrawn"), func.count().filter(Query.status.not_in(FINAL_STATUSES)))
+        .where(Query.run_id == run.id)
+    ).one()
+    posted, answered, withdrawn, unanswered = counts
+    withdrew_at = dict(session.execute(
+        select(Query.withdrawn_by, func.count()).where(Query.run_id == run.id, Query.withdrawn_by.is_not(None))
+        .group_by(Query.withdrawn_by)
+    ).all())
+    asks = [(created, n - withdrew_at.get(batch_id, 0)) for batch_id, created, n in session.execute(
+        select(Batch.id, Batch.created_at, func.count(Query.id)).join(Query, Query.batch_id == Batch.id)
+        .where(Batch.run_id == run.id).group_by(Batch.id, Batch.created_at).order_by(Batch.created_at)
+    )]
+    labels = session.execute(
+        select(Label.created_at, Label.age_steps, Label.age_updates, Label.age_s, Batch.step)
+        .join(Batch, Batch.id == Label.batch_id).where(Label.run_id == run.id).order_by(Label.id)
+    ).all()
+    events = sorted([(at, n, 0) for at, n in asks] + [(label.created_at, 0, 1) for label in labels], key=lambda e: e[0])
+    timeline, asked, given = [], 0, 0
+    for at, n, label in events:
+        asked, given = asked + n, given + label
+        timeline.append({"at": at, "asked": asked, "labels": given})
+    span_min = (events[-1][0] - events[0][0]).total_seconds() / 60 if events else 0.0
+    since = now - timedelta(seconds=window_s)
+    recent_asked = sum(n for at, n in asks if at > since)
+    recent_labels = sum(label.created_at > since for label in labels)
+    ages = [{"at": label.created_at, "age_steps": label.age_steps, "age_s": label.age_s,
+             "step": None if label.age_steps is None or label.step is None else label.step + label.age_steps}
+            for label in labels]
+    return {
+        "run_id": run.id, "asked": posted - withdrawn, "answered": answered, "unanswered": unanswered,
+        "withdrawn": withdrawn, "labels": len(labels), "window_s": window_s,
+        "ask_per_min": (posted - withdrawn) / span_min if span_min > 0 else None,
+        "answer_per_min": len(labels) / span_min if span_min > 0 else None,
+        "recent_ask_per_min": recent_asked / (window_s / 60), "recent_answer_per_min": recent_labels / (window_s / 60),
+        "age_steps": _summary([label.age_steps for label in labels]),
+        "age_updates": _summary([label.age_updates for label in labels]),
+        "age_s": _summary([label.age_s for label in labels]),
+        "progress_step": run.progress_step, "progress_at": run.progress_at,
+        "timeline": _thin(timeline, points), "ages": _thin(ages, points),
+    }
+
+
+def _summary(values: list[float | None]) -> dict:
+    known = [float(v) for v in values if v is not None]
+    if not known:
+        return {"labels": 0}
+    p90 = statistics.quantiles(known, n=10, method="inclusive")[-1] if len(known) > 1 else known[0]
+    return {"labels": len(known), "mean": statistics.fmean(known), "median": statistics.median(known), "p90": p90}
+
+
+def _thin(rows: list[dict], points: int) -> list[dict]:
+    """At most `points` rows, evenly spaced, the first and the last always kept."""
+    if len(rows) <= points:
+        return rows
+    keep = sorted({round(i * (len(rows) - 1) / (points - 1)) for i in range(points)})
+    return [rows[i] for i in keep]
+
+
 def labels_of_queries(session: Session, query_ids: list[int]) -> dict[int, list[Label]]:
     by_query: dict[int, list[Label]] = {query_id: [] for query_id in query_ids}
     if query_ids:
@@ -607,7 +737,7 @@ def prunable_videos(session: Session, before: datetime, *, lock: bool = False,
     `lock` takes their rows (PostgreSQL: FOR UPDATE); `among` looks only at these hashes."""
     open_use = exists().where(
         or_(Query.video_first == Video.sha256, Query.video_second == Video.sha256),
-        or_(Query.status.notin_(("labeled", "expired")), Query.finished_at.is_(None), Query.finished_at >= before),
+        or_(Query.status.notin_(FINAL_STATUSES), Query.finished_at.is_(None), Query.finished_at >= before),
     )
     stmt = select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use).order_by(Video.created_at)
     if among is not None:

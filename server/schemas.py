@@ -12,7 +12,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validat
 Role = Literal["admin", "trainer", "labeler", "teacher"]
 Choice = Literal["left", "right", "equal", "skip"]
 Outcome = Literal["first", "second", "equal", "skip"]
-QueryStatus = Literal["pending", "ready", "assigned", "labeled", "expired"]
+QueryStatus = Literal["pending", "ready", "assigned", "labeled", "expired", "withdrawn"]
 RunStatus = Literal["running", "finished", "failed", "stopped"]
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.:@+-]*$")
@@ -120,6 +120,23 @@ class RunPublic(Output):
     n_labeled: int = 0
     n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips, with no other answer.")
     n_labels: int = 0
+    n_withdrawn: int = Field(0, description="Of n_queries: withdrawn by a later batch before anyone was handed "
+                             "them; the trainer's budget got them back.")
+    progress_step: int | None = Field(None, description="The env step the trainer last reported (PUT .../progress).")
+    progress_updates: int | None = Field(None, description="The SAC updates the trainer last reported.")
+    progress_at: datetime | None = None
+
+
+class ProgressIn(Input):
+    step: int = Field(ge=0, le=DB_INT_MAX, description="Env steps taken so far.")
+    updates: int = Field(ge=0, le=DB_INT_MAX, description="Policy (SAC) updates made so far.")
+
+
+class ProgressPublic(BaseModel):
+    run_id: int
+    step: int
+    updates: int
+    at: datetime
 
 
 class MetricsIn(Input):
@@ -180,6 +197,11 @@ class QueryIn(Input):
 
 class BatchCreate(Input):
     queries: list[QueryIn] = Field(min_length=1, max_length=1000)
+    step: int | None = Field(None, ge=0, le=DB_INT_MAX, description="The env step at which the pairs were selected: "
+                             "each label's age in steps counts from it. It also becomes the run's progress.")
+    updates: int | None = Field(None, ge=0, le=DB_INT_MAX, description="The SAC updates made when the pairs were selected.")
+    withdraw_superseded: bool = Field(False, description="Withdraw the run's earlier queries that nobody has been "
+                                      "handed yet (pending or ready, never leased): they take no labels any more.")
 
 
 class Videos(BaseModel):
@@ -200,6 +222,10 @@ class LabelPublic(Output):
     swapped: bool
     response_ms: int | None = None
     created_at: datetime
+    age_steps: int | None = Field(None, description="Env steps the trainer took between selecting the pair and "
+                                  "this answer (by its last progress report); null when it sent no step.")
+    age_updates: int | None = Field(None, description="SAC updates between selecting the pair and this answer.")
+    age_s: float | None = Field(None, description="Seconds between the batch's post and this answer.")
 
 
 class QueryPublic(BaseModel):
@@ -242,6 +268,11 @@ class BatchPublic(BaseModel):
     n_queries: int
     n_labeled: int
     n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips, with no other answer.")
+    n_withdrawn: int = Field(0, description="Of n_queries: withdrawn by a later batch.")
+    step: int | None = None
+    updates: int | None = None
+    withdrew: list[int] = Field(default_factory=list, description="Queries of earlier batches that this batch's "
+                                "post withdrew (`withdraw_superseded`).")
     queries: list[QueryPublic] = Field(default_factory=list)
 
 
@@ -264,6 +295,50 @@ class RunStats(BaseModel):
     labels: int
     choices: dict[str, int]
     annotators: list[AnnotatorStats]
+
+
+class AgeSummary(BaseModel):
+    labels: int = Field(description="Labels whose age is known.")
+    mean: float | None = None
+    median: float | None = None
+    p90: float | None = None
+
+
+class PacePoint(BaseModel):
+    at: datetime
+    asked: int = Field(description="Queries asked so far, withdrawn ones not counted.")
+    labels: int = Field(description="Labels given so far.")
+
+
+class AgePoint(BaseModel):
+    at: datetime
+    step: int | None = Field(None, description="The trainer's env step when the answer came.")
+    age_steps: int | None = None
+    age_s: float | None = None
+
+
+class RunPace(BaseModel):
+    """How fast a run asks and is answered, and how old its queries are when answered."""
+
+    run_id: int
+    asked: int = Field(description="Queries asked, withdrawn ones not counted.")
+    answered: int = Field(description="Queries with a final label.")
+    unanswered: int = Field(description="Queries still waiting for a final label (not expired or withdrawn).")
+    withdrawn: int
+    labels: int
+    window_s: int = Field(description="The recent window of the recent rates, in seconds up to now.")
+    ask_per_min: float | None = Field(description="Queries asked per minute, from the first batch to the last event.")
+    answer_per_min: float | None = Field(description="Labels per minute over the same span.")
+    recent_ask_per_min: float = Field(description="Queries asked per minute over the recent window.")
+    recent_answer_per_min: float = Field(description="Labels per minute over the recent window.")
+    age_steps: AgeSummary
+    age_updates: AgeSummary
+    age_s: AgeSummary
+    progress_step: int | None = None
+    progress_at: datetime | None = None
+    timeline: list[PacePoint] = Field(description="Queries asked and labels given so far, at each batch and label "
+                                      "(evenly thinned to at most 300 points, the last one kept).")
+    ages: list[AgePoint] = Field(description="Each label's age (thinned likewise).")
 
 
 class RunWaiting(BaseModel):

@@ -36,6 +36,9 @@ def label_public(label: Label, annotator_name: str | None = None) -> schemas.Lab
         swapped=label.swapped,
         response_ms=label.response_ms,
         created_at=label.created_at,
+        age_steps=label.age_steps,
+        age_updates=label.age_updates,
+        age_s=label.age_s,
     )
 
 
@@ -91,7 +94,8 @@ def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: i
 
 
 def batch_public(
-    batch: Batch, counts: tuple[int, int, int], queries: list[schemas.QueryPublic] | None = None
+    batch: Batch, counts: tuple[int, int, int, int], queries: list[schemas.QueryPublic] | None = None,
+    withdrew: list[int] = (),
 ) -> schemas.BatchPublic:
     return schemas.BatchPublic(
         id=batch.id,
@@ -103,5 +107,9 @@ def batch_public(
         n_queries=counts[0],
         n_labeled=counts[1],
         n_skipped_out=counts[2],
+        n_withdrawn=counts[3],
+        step=batch.step,
+        updates=batch.updates,
+        withdrew=list(withdrew),
         queries=queries or [],
     )

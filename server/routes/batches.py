@@ -18,7 +18,7 @@ def _batch_view(session, caller, batch_id: int, media, settings) -> schemas.Batc
     labels = repo.labels_of_queries(session, [q.id for q in batch.queries])
     now = utcnow()
     queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now, labels[q.id]) for q in batch.queries]
-    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries)
+    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries, repo.withdrew(session, [batch.id])[batch.id])
 
 
 @router.get("/{batch_id}", response_model=schemas.BatchPublic, responses=error_responses(401, 403, 404, 422, 503))

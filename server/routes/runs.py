@@ -46,6 +46,17 @@ def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session:
     return repo.run_public(session, [run])[0]
 
 
+@router.put("/{run_id}/progress", response_model=schemas.ProgressPublic,
+            responses=error_responses(401, 403, 404, 409, 422, 503))
+def put_progress(run_id: Id, data: schemas.ProgressIn, caller: TrainerDep, session: WriteSession):
+    """Where the trainer is (env steps, SAC updates): each label records its query's age from it."""
+    run = repo.get_run(session, caller, run_id)
+    now = utcnow()
+    repo.set_progress(session, run, data.step, data.updates, now)
+    session.commit()
+    return schemas.ProgressPublic(run_id=run.id, step=data.step, updates=data.updates, at=now)
+
+
 @router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted,
              responses=RUN_ERRORS)
 def post_metrics(run_id: Id, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
@@ -89,20 +100,22 @@ def create_batch(
     if run.status != "running":
         raise repo.Conflict(f"run {run_id} is {run.status}: it takes no new batches")
     batch, created = repo.create_batch(session, run, data, idempotency_key)
+    withdrew = repo.withdrew(session, [batch.id])[batch.id]
     session.commit()
     if not created:
         response.status_code = status.HTTP_200_OK
     now = utcnow()
     queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now) for q in batch.queries]
-    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries)
+    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries, withdrew)
 
 
 @router.get("/{run_id}/batches", response_model=list[schemas.BatchPublic], responses=RUN_ERRORS)
 def list_batches(run_id: Id, caller: TrainerDep, session: ReadSession):
     run = repo.get_run(session, caller, run_id)
     batches = repo.list_batches(session, run)
-    counts = repo.batch_counts(session, [b.id for b in batches])
-    return [views.batch_public(b, counts[b.id]) for b in batches]
+    ids = [b.id for b in batches]
+    counts, withdrew = repo.batch_counts(session, ids), repo.withdrew(session, ids)
+    return [views.batch_public(b, counts[b.id], withdrew=withdrew[b.id]) for b in batches]
 
 
 @router.get("/{run_id}/labels", response_model=schemas.LabelFeed, responses=RUN_ERRORS)
@@ -122,6 +135,17 @@ def label_feed(
 def run_stats(run_id: Id, caller: TrainerDep, session: ReadSession):
     """Label distribution and per-annotator figures (for the dashboard)."""
     return repo.run_stats(session, repo.get_run(session, caller, run_id))
+
+
+@router.get("/{run_id}/pace", response_model=schemas.RunPace, responses=RUN_ERRORS)
+def run_pace(
+    run_id: Id,
+    caller: TrainerDep,
+    session: ReadSession,
+    window_s: Annotated[int, Query(ge=60, le=86_400, description="The recent rates' window, in seconds.")] = 600,
+):
+    """Ask and answer rates and the age of answered queries (for the dashboard)."""
+    return repo.run_pace(session, repo.get_run(session, caller, run_id), window_s, utcnow())
 
 
 @router.get(

@@ -229,7 +229,7 @@ def snapshot(api: Api) -> dict:
     """Row counts of every table, the status columns a request could flip, and the media files."""
     with api.database.session(write=False) as session:
         statuses = {
-            "runs": sorted(tuple(row) for row in session.execute(select(Run.id, Run.status))),
+            "runs": sorted(tuple(row) for row in session.execute(select(Run.id, Run.status, Run.progress_step))),
             "batches": sorted(tuple(row) for row in session.execute(select(Batch.id, Batch.status))),
             "queries": sorted(
                 tuple(row) for row in session.execute(
@@ -296,6 +296,8 @@ def every_endpoint(w: World) -> Iterator[dict]:
     yield w.req("GET", f"/api/v1/batches/{w.batch}", None)
     yield w.req("POST", f"/api/v1/batches/{w.batch}/close", None)
     yield w.req("GET", f"/api/v1/runs/{w.run}/stats", None)
+    yield w.req("PUT", f"/api/v1/runs/{w.run}/progress", None, json={"step": 10, "updates": 9})
+    yield w.req("GET", f"/api/v1/runs/{w.run}/pace", None)
     yield w.req("GET", "/api/v1/queries/next", None)
     yield w.req("GET", "/api/v1/queries/waiting", None)
     yield w.req("POST", f"/api/v1/queries/{w.leased}/labels", None, json={"choice": "left"})
@@ -413,6 +415,13 @@ ROLE_CASES = [
          lambda w: w.req("GET", f"/api/v1/batches/{w.batch}", "other_trainer")),
     case("other-trainer-closes-batch", 403, "belongs to another trainer",
          lambda w: w.req("POST", f"/api/v1/batches/{w.batch}/close", "other_trainer")),
+    case("labeler-reports-progress", 403, "role 'labeler'",
+         lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", "labeler", json={"step": 1, "updates": 1})),
+    case("trainer-reports-other-progress", 403, "belongs to another trainer",
+         lambda w: w.req("PUT", f"/api/v1/runs/{w.other_run}/progress", json={"step": 1, "updates": 1})),
+    case("teacher-reads-pace", 403, "role 'teacher'", lambda w: w.req("GET", f"/api/v1/runs/{w.run}/pace", "teacher")),
+    case("trainer-reads-other-pace", 403, "belongs to another trainer",
+         lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}/pace")),
 ]
 
 
@@ -460,6 +469,15 @@ ID_CASES = [
          lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 0})),
     case("feed-limit-too-big", 422, "query.limit: Input should be less than or equal to 10000",
          lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 10_001})),
+    case("progress-unknown-run", 404, f"run {MISSING} does not exist",
+         lambda w: w.req("PUT", f"/api/v1/runs/{MISSING}/progress", json={"step": 1, "updates": 1})),
+    case("progress-negative-step", 422, "body.step: Input should be greater than or equal to 0",
+         lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", json={"step": -5, "updates": 1})),
+    case("progress-of-a-finished-run", 409, "is finished: it takes no progress reports",
+         lambda w: w.req("PUT", f"/api/v1/runs/{w.finished_run}/progress", json={"step": 1, "updates": 1})),
+    case("pace-unknown-run", 404, f"run {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/pace")),
+    case("pace-window-too-short", 422, "query.window_s: Input should be greater than or equal to 60",
+         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/pace", params={"window_s": 1})),
     case("export-unknown-run", 404, f"run {MISSING} does not exist",
          lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/export", "admin")),
     case("export-run-id-string", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/x/export", "admin")),
@@ -680,6 +698,10 @@ BATCH_CASES = [
     case("segment-extra-field", 422, "segments.0.reward: " + EXTRA, post_batch(one_query(seg(0, reward=1.0), seg(10)))),
     case("query-extra-field", 422, "body.queries.0.videos: " + EXTRA, post_batch(one_query(*GOOD_PAIR, videos={}))),
     case("batch-extra-field", 422, "body.index: " + EXTRA, post_batch({**one_query(*GOOD_PAIR), "index": 3})),
+    case("batch-step-negative", 422, "body.step: Input should be greater than or equal to 0",
+         post_batch({**one_query(*GOOD_PAIR), "step": -1, "updates": 0})),
+    case("batch-withdraw-not-a-flag", 422, "body.withdraw_superseded: Input should be a valid boolean",
+         post_batch({**one_query(*GOOD_PAIR), "withdraw_superseded": "all"})),
     case("segments-object", 422, "body.queries.0.segments: Input should be a valid list",
          post_batch({"queries": [{"segments": {"0": seg(0), "1": seg(10)}}]})),
     case("queries-object", 422, "body.queries: Input should be a valid list",

@@ -91,6 +91,8 @@ CALLERS: dict[str, tuple[str, ...]] = {
     "GET /api/v1/runs/{run_id}/batches": TRAINER,
     "GET /api/v1/runs/{run_id}/labels": TRAINER,
     "GET /api/v1/runs/{run_id}/stats": TRAINER,
+    "PUT /api/v1/runs/{run_id}/progress": TRAINER,
+    "GET /api/v1/runs/{run_id}/pace": TRAINER,
     "GET /api/v1/runs/{run_id}/export": (),
     "GET /api/v1/batches/{batch_id}": TRAINER,
     "POST /api/v1/batches/{batch_id}/close": TRAINER,

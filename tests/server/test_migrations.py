@@ -101,6 +101,35 @@ def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_databa
     assert returns == {1: 4.0, 2: -0.75, 3: None, 4: None}
 
 
+def test_0006_keeps_existing_rows_and_its_downgrade_turns_withdrawn_queries_expired(empty_database_url):
+    from alembic import command
+
+    url = empty_database_url
+    migrate.upgrade(url, "0005")
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        run_and_batch(conn)
+        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'ready', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP), "
+                          "(2, 1, 1, 'labeled', '{}', 1, 3, 1, 0, CURRENT_TIMESTAMP)"))
+    engine.dispose()
+    migrate.upgrade(url)
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        assert conn.execute(text("SELECT step, updates FROM batches")).one() == (None, None)
+        assert conn.execute(text("SELECT progress_step FROM runs")).scalar() is None
+        conn.execute(text("UPDATE queries SET status = 'withdrawn', withdrawn_by = 1 WHERE id = 1"))
+    engine.dispose()
+    command.downgrade(migrate.alembic_config(url), "0005")
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        statuses = dict(conn.execute(text("SELECT id, status FROM queries ORDER BY id")).all())
+    engine.dispose()
+    assert statuses == {1: "expired", 2: "labeled"}
+    migrate.upgrade(url)
+    migrate.check(url)
+
+
 def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
     """SQLite rebuilds a table to drop a column; with foreign keys enforced that drop would fail
     (annotators, queries) or cascade (segments, labels of a rebuilt queries table)."""
