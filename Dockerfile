@@ -24,6 +24,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY server ./server
 COPY trainer ./trainer
+COPY launcher ./launcher
 COPY webui ./webui
 COPY migrations ./migrations
 RUN pip install '.[trainer]'

@@ -162,8 +162,8 @@ def media_prune(
 
 
 def _register_trainer_commands() -> None:
+    from launcher.demo import demo
     from trainer.cli import teacher, train
-    from trainer.demo import demo
 
     app.command("train")(train)
     app.command("teacher")(teacher)

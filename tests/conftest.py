@@ -2,10 +2,13 @@
 
 PostgreSQL comes from RLHF_TEST_POSTGRES_URL (default: the local server, database `test`,
 user postgres, trust auth). Each test session makes a database of its own and drops it after.
+
+The suite leaves no process behind (`no_process_left_behind`).
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import socket
@@ -28,6 +31,85 @@ from server.models import Base
 
 POSTGRES_URL = os.environ.get("RLHF_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 ROOT = Path(__file__).resolve().parent.parent
+PR_SET_CHILD_SUBREAPER = 36  # linux/prctl.h
+
+
+# --- processes ----------------------------------------------------------------------------------
+
+
+def process_table() -> dict[int, tuple[int, str]]:
+    """Every process on the machine: pid -> (parent pid, state letter), from /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:  # it ended meanwhile
+            continue
+        fields = stat.rsplit(")", 1)[1].split()  # after "pid (command)", which may hold spaces
+        table[int(entry.name)] = (int(fields[1]), fields[0])
+    return table
+
+
+def descendants(pid: int) -> set[int]:
+    """The processes under `pid` that are alive (zombies, which have ended, left out)."""
+    table = process_table()
+    children: dict[int, list[int]] = {}
+    for child, (parent, _) in table.items():
+        children.setdefault(parent, []).append(child)
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return {p for p in found if table[p][1] not in "ZX"}
+
+
+def alive(pids: set[int]) -> set[int]:
+    """Those of `pids` still running (not ended, not a zombie)."""
+    table = process_table()
+    return {p for p in pids if p in table and table[p][1] not in "ZX"}
+
+
+def command_line(pid: int) -> str:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+    except OSError:
+        return "?"
+
+
+def wait_until_gone(pids: set[int], timeout_s: float) -> set[int]:
+    """Wait up to `timeout_s` for `pids` to end; those still running."""
+    deadline = time.monotonic() + timeout_s
+    while (left := alive(pids)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_left_behind() -> Iterator[None]:
+    """The suite leaves no process running. Pytest becomes a child subreaper, so that a process
+    orphaned during a test (a render worker whose trainer was killed, say) is re-parented to it
+    rather than to init; at the end every process under it must have ended (after a grace for
+    the last ones): those left are named, killed, and fail the run."""
+    if sys.platform != "linux":
+        yield
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1)
+    yield
+    from multiprocessing import resource_tracker
+
+    own_tracker = getattr(resource_tracker._resource_tracker, "_pid", None)  # ends with pytest itself
+    left = wait_until_gone(descendants(os.getpid()) - {own_tracker}, timeout_s=15)
+    described = [f"{pid}: {command_line(pid)[:200]}" for pid in sorted(left)]
+    for pid in left:
+        try:
+            os.kill(pid, 9)
+        except ProcessLookupError:
+            pass
+    if left:
+        pytest.fail("processes left running by the tests:\n" + "\n".join(described), pytrace=False)
 
 
 def _postgres_admin_engine():

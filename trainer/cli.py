@@ -1,17 +1,38 @@
 """`rlhf train`: one PEBBLE (or SAC) run. Registered on the `rlhf` command by server/cli.py.
 
 Imports of torch and MuJoCo happen inside the command, so the service's CLI stays light.
+Both commands stop on SIGTERM or SIGINT wherever they are (trainer/stopping.py), a retry
+against an unreachable service included; the trainer ends its render worker on the way out.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import logging
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 
+def _stops_on_signals(command):
+    """`command` under trainer/stopping.py: on SIGTERM or SIGINT it unwinds (its render worker
+    ends with it) and exits with 128 + the signal's number, saying so."""
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        from .stopping import Stopped, stop_on_signals
+
+        with stop_on_signals():
+            try:
+                return command(*args, **kwargs)
+            except Stopped as stop:
+                typer.echo(f"stopped by {stop.name}; the run folder's last checkpoint resumes it (--resume)", err=True)
+                raise typer.Exit(stop.exit_code) from None
+    return run
+
+
+@_stops_on_signals
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
     scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq) or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
@@ -40,11 +61,15 @@ def train(
     run_name: Annotated[Optional[str], typer.Option(help="The run's name in the service.")] = None,
     labels_per_query: Annotated[int, typer.Option(min=1, max=20, help="With --server: how many annotators label each query; the trainer trains on the mean of their answers.")] = 1,
     max_skips: Annotated[Optional[int], typer.Option(min=1, max=100, help="With --server: skips after which a query is final (default: the service's, 3). A skipped query goes to someone else, so with one annotator use 1, or a waiting session waits for --label-timeout.")] = None,
+    max_unanswered: Annotated[Optional[int], typer.Option(min=0, help="With --server --no-wait: the cap on unanswered queries. A session that falls due with this many unanswered is deferred (training goes on, no budget is spent) until answers come; one that falls due with fewer asks at most the difference (default: one session's worth, --queries-per-session; 0: no cap).")] = None,
+    withdraw_superseded: Annotated[bool, typer.Option("--withdraw-superseded", help="With --server --no-wait: each session withdraws the run's earlier queries that nobody has been handed yet (they are off-policy by then); the budget gets them back.")] = False,
 ) -> None:
     """Train PEBBLE with a query scheme and scripted or human labels (or SAC on the true reward)."""
     from . import config as config_module
     from .loop import train as run_training
     from .teachers import TEACHERS
+
+    _log_progress_notes()
 
     if teacher not in TEACHERS:
         raise typer.BadParameter(f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher")
@@ -53,6 +78,8 @@ def train(
                                  param_hint="--resume")
     if server is None and (labels_per_query != 1 or video_size != 224 or max_skips is not None):
         typer.echo("note: --labels-per-query, --max-skips and --video-size apply only with --server; ignored", err=True)
+    if (server is None or wait) and (max_unanswered is not None or withdraw_superseded):
+        typer.echo("note: --max-unanswered and --withdraw-superseded apply only with --server --no-wait; ignored", err=True)
     check_task(env, seed)
     try:
         base = config_module.preset(preset, env, scheme)
@@ -78,12 +105,20 @@ def train(
     if server is not None:
         if not token:
             raise typer.BadParameter("--server needs a trainer token (--token or RLHF_TOKEN)", param_hint="--token")
+        cap = None if wait else (config.queries_per_session if max_unanswered is None else max_unanswered or None)
         source = _service_source(config, out, server, token, resume=resume, wait=wait, timeout_s=label_timeout,
                                  video_size=video_size, run_name=run_name, labels_per_query=labels_per_query,
-                                 max_skips=max_skips)
+                                 max_skips=max_skips, max_unanswered=cap,
+                                 withdraw_superseded=withdraw_superseded and not wait)
     counters = run_training(config, out, resume=resume, progress=progress, label_source=source)
     typer.echo(f"done: {counters.step} steps, {counters.episode} episodes, {counters.queries} queries, "
                f"{counters.labels} labels; results in {out}")
+
+
+def _log_progress_notes() -> None:
+    """The trainer's own notes (a session deferred at the cap, ...) at INFO; libraries stay at WARNING."""
+    logging.basicConfig(format="%(levelname)s:%(name)s:%(message)s")
+    logging.getLogger("rlhf.trainer").setLevel(logging.INFO)
 
 
 def check_task(env: str, seed: int = 0) -> None:
@@ -97,7 +132,8 @@ def check_task(env: str, seed: int = 0) -> None:
 
 
 def _service_source(config, out: Path, server: str, token: str, *, resume: bool, wait: bool, timeout_s: float,
-                    video_size: int, run_name: str | None, labels_per_query: int = 1, max_skips: int | None = None):
+                    video_size: int, run_name: str | None, labels_per_query: int = 1, max_skips: int | None = None,
+                    max_unanswered: int | None = None, withdraw_superseded: bool = False):
     """The service-backed label source; the service run is made once and kept in out/service-run.json."""
     import json
     from dataclasses import asdict
@@ -123,8 +159,10 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
                 typer.echo(f"note: service run {run['id']} keeps its max_skips of {run['max_skips']}; "
                            f"--max-skips {max_skips} applies to new runs only", err=True)
         else:
-            run = client.create_run(config.env, config.scheme, run_name, asdict(config), labels_per_query=labels_per_query,
-                                    max_skips=max_skips)
+            # the pacing settings go with the configuration, for the dashboard
+            pacing = {"wait": wait, "max_unanswered": max_unanswered, "withdraw_superseded": withdraw_superseded}
+            run = client.create_run(config.env, config.scheme, run_name, {**asdict(config), **pacing},
+                                    labels_per_query=labels_per_query, max_skips=max_skips)
             Path(out).mkdir(parents=True, exist_ok=True)
             marker.write_text(json.dumps({"run_id": run["id"], "server": server}))
     except ServiceError as exc:
@@ -136,7 +174,7 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
     renderer = RenderWorker(config.env, server, token, spec.width, spec.height)
     return ServiceLabelSource(
         client, run["id"], max_skips=run["max_skips"], labels_per_query=run["labels_per_query"], renderer=renderer,
-        wait=wait, timeout_s=timeout_s,
+        wait=wait, timeout_s=timeout_s, max_unanswered=max_unanswered, withdraw_superseded=withdraw_superseded,
         video={"width": spec.width, "height": spec.height, "fps": fps},
     )
 
@@ -150,27 +188,37 @@ def teacher(
     max_labels: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many labels.")] = None,
     idle_exit: Annotated[Optional[float], typer.Option(min=0, help="Stop after this many seconds with nothing to label.")] = None,
     poll: Annotated[float, typer.Option(min=0.01, help="Seconds between polls while nothing is ready.")] = 0.5,
+    pace: Annotated[Optional[str], typer.Option(help="Answer at a person's pace: seconds from a pair's hand-out to its answer, fixed (3) or log-normal with a median and the log's standard deviation (lognormal:3:0.5). Default: at once.")] = None,
 ) -> None:
     """A scripted B-Pref teacher that labels over REST, as a person would (the `teacher` role)."""
     from . import teachers
-    from .rest_teacher import RestTeacher
+    from .rest_teacher import RestTeacher, parse_pace
     from .service import ServiceClient, ServiceError
+    from .stopping import Stopped, stop_on_signals
 
     if preset not in teachers.TEACHERS:
         raise typer.BadParameter(f"unknown teacher {preset!r}; choose from {', '.join(teachers.TEACHERS)}",
                                  param_hint="--preset")
+    try:
+        response_time = parse_pace(pace) if pace is not None else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--pace") from exc
     if not token:
         raise typer.BadParameter("a teacher token is needed (--token or RLHF_TOKEN)", param_hint="--token")
     client = ServiceClient(server, token, retry_for_s=60.0)
-    worker = RestTeacher(client, preset, run_id=run, seed=seed, poll_s=poll)
-    try:
-        worker.check_role()
-        client.retry_for_s = 600.0
-        typer.echo(f"{preset} teacher labelling at {server}" + (f", run {run}" if run else ""), err=True)
-        stats = worker.run(max_labels=max_labels, idle_exit_s=idle_exit)
-    except ServiceError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--server/--token") from exc
-    finally:
-        client.close()
+    worker = RestTeacher(client, preset, run_id=run, seed=seed, poll_s=poll, pace=response_time)
+    with stop_on_signals():
+        try:
+            worker.check_role()
+            client.retry_for_s = 600.0
+            typer.echo(f"{preset} teacher labelling at {server}" + (f", run {run}" if run else "")
+                       + (f", {pace} s an answer" if pace else ""), err=True)
+            stats = worker.run(max_labels=max_labels, idle_exit_s=idle_exit)
+        except Stopped:  # before labelling began
+            raise typer.Exit(0) from None
+        except ServiceError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--server/--token") from exc
+        finally:
+            client.close()
     typer.echo(f"labelled {stats.labels} queries ({', '.join(f'{k} {v}' for k, v in stats.by_choice.items())}); "
                f"{stats.conflicts} lost to expired leases")

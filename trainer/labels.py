@@ -1,8 +1,12 @@
-"""Where labels come from: one small interface for a scripted teacher and (later) the service.
+"""Where labels come from: one small interface for a scripted teacher and the service.
 
 The loop `submit`s the queries of a feedback session and later `collect`s whatever answers have
 arrived. A scripted teacher answers at once; people answer whenever they get to it.
 Answers are P[second better]: 1.0, 0.0, 0.5 (equal), NaN (skip; never trained on).
+
+What only an asynchronous source has, the loop looks up by name: `max_unanswered` (the cap on
+queries asked and not yet answered), `withdrawn()` (queries the service took back), `progress()`
+(where training is, for the age of each answer), `report()` and `finish()`.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ class PendingQuery:
 class SessionContext:
     mean_step_reward: float  # true reward per step over the last 10 episodes (teacher thresholds)
     segment_length: int
+    step: int = 0  # env steps and SAC updates when the pairs were selected: each answer's age counts from here
+    updates: int = 0
 
 
 class LabelSource(Protocol):

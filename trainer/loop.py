@@ -10,6 +10,12 @@
 
 `scheme="sac"` skips 2-4 and learns from the true reward: the upper bound.
 Checkpoints are written between episodes; `resume=True` continues from the last one.
+
+With a label source that answers whenever people get to it, a run keeps at most the source's
+`max_unanswered` queries unanswered: a session that falls due at the cap is deferred (training
+goes on with the labels it has, no budget is spent) and asked once answers have made room, with
+at most as many queries as there is room for. A query asked long before its answer is no longer
+on-policy, which is what DUO selects for.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import csv
 import functools
 import json
+import logging
 import math
 import os
 import shutil
@@ -36,6 +43,9 @@ from .pretrain import RunningStd, state_entropy_reward
 from .queries import schemes
 from .reward_model import RewardEnsemble
 from .sac import SAC, fast_bf16
+from .stopping import signals_held
+
+log = logging.getLogger("rlhf.trainer.loop")
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
 EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
@@ -50,6 +60,9 @@ class Counters:
     queries: int = 0  # asked, counted against the budget
     labels: int = 0  # answers received (skips included)
     sessions: int = 0
+    withdrawn: int = 0  # asked, then taken back by the service unseen (not counted in `queries`)
+    sessions_deferred: int = 0  # sessions put off at the cap on unanswered queries
+    deferring: bool = False  # a session is due and waits for room under the cap
     steps_since_session: int = 0
     next_query_key: int = 0
     reward_accuracy: float = math.nan
@@ -80,6 +93,7 @@ class Trainer:
                                    reward_members=config.reward.ensemble_size)
         self.labels = LabelDataset(config.reward.segment_length, input_dim)
         self.label_source = label_source or ScriptedTeacher(config.teacher, np.random.default_rng([config.seed, 1]))
+        self._tell_progress = getattr(self.label_source, "progress", None)
         bf16 = fast_bf16(self.device) if config.onpolicy_bf16 is None else config.onpolicy_bf16
         self.log_prob = functools.partial(self.agent.policy_log_prob, bf16=bf16)
         self.entropy_stats = RunningStd()
@@ -150,6 +164,8 @@ class Trainer:
             obs = result.obs
             c.step += 1
             bar.update(1)
+            if self._tell_progress is not None:  # the service dates each answer by it
+                self._tell_progress(c.step, self.agent.num_updates)
 
             if result.terminated or result.truncated:
                 self.buffer.end_episode()
@@ -202,8 +218,19 @@ class Trainer:
                 self.agent.update(self.buffer.sample(config.sac.batch_size, self.rng, self.device))
             return True
         if c.steps_since_session >= config.session_every_steps and c.queries < config.budget:
+            if self._room() <= 0:
+                if not c.deferring:
+                    c.deferring, c.sessions_deferred = True, c.sessions_deferred + 1
+                    log.info("step %d: session deferred, %d queries unanswered (the cap); training goes on",
+                             c.step, len(self.pending))
+                return False
             return self.feedback_session(scheme=config.scheme)
         return False
+
+    def _room(self) -> float:
+        """How many more queries may be asked before the cap on unanswered ones (inf: no cap)."""
+        cap = getattr(self.label_source, "max_unanswered", None)
+        return math.inf if cap is None else cap - len(self.pending)
 
     def feedback_session(self, scheme: str) -> bool:
         """Select pairs, ask for labels, fit the ensemble on every label, relabel the buffer.
@@ -212,7 +239,7 @@ class Trainer:
         first episode has ended)."""
         config, c = self.config, self.counters
         length = config.reward.segment_length
-        num = min(config.queries_per_session, config.budget - c.queries)
+        num = min(config.queries_per_session, config.budget - c.queries, self._room())
         if num <= 0 or len(self.buffer.stored_episodes()[0]) == 0:
             return False
         selection = schemes.select(
@@ -238,11 +265,16 @@ class Trainer:
             ))
             c.next_query_key += 1
         self.pending.update((q.key, q) for q in queries)
-        self.label_source.submit(queries, SessionContext(self._recent_step_reward(), length))
+        context = SessionContext(self._recent_step_reward(), length, c.step, self.agent.num_updates)
+        self.label_source.submit(queries, context)
         c.queries += len(queries)
         c.sessions += 1
-        # what a session put off to the episode's end overran counts towards the next one
-        c.steps_since_session = max(0, c.steps_since_session - config.session_every_steps)
+        if c.deferring:  # the time a session waited at the cap does not bring the next one sooner
+            c.deferring, c.steps_since_session = False, 0
+            log.info("step %d: deferred session asked (%d queries)", c.step, len(queries))
+        else:  # what a session put off to the episode's end overran counts towards the next one
+            c.steps_since_session = max(0, c.steps_since_session - config.session_every_steps)
+        self._take_back_withdrawn()
         if not self.absorb_labels(wait=True) and c.sessions == 1:
             # No answer yet (people, --no-wait, a timeout): the buffer still holds the true rewards
             # it was filled with before feedback began, which SAC must not see. It learns from the
@@ -251,6 +283,15 @@ class Trainer:
         if self.pending:  # some answers will come later, whenever they come
             self._answers_outstanding = True
         return True
+
+    def _take_back_withdrawn(self) -> None:
+        """Queries the service withdrew (superseded before anyone was shown them) are no longer
+        waited for, and the budget gets them back."""
+        withdrawn = getattr(self.label_source, "withdrawn", None)
+        for key in withdrawn() if withdrawn is not None else ():
+            if self.pending.pop(key, None) is not None:
+                self.counters.queries -= 1
+                self.counters.withdrawn += 1
 
     def absorb_labels(self, wait: bool = False) -> bool:
         """Train on whatever answers have come in (`wait`: the source may block for them first);
@@ -334,7 +375,12 @@ class Trainer:
     # checkpoints
 
     def save_checkpoint(self) -> Path:
-        """Everything a resumed run needs, written between episodes, atomically."""
+        """Everything a resumed run needs, written between episodes, atomically (a stop signal
+        waits for the end)."""
+        with signals_held():
+            return self._save_checkpoint()
+
+    def _save_checkpoint(self) -> Path:
         # from here on, answers can come outside a session only for queries unanswered now
         self._answers_outstanding = bool(self.pending)
         final = self.out_dir / "checkpoint"
@@ -397,6 +443,7 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, out_dir, label_source)
+    finished = False
     try:
         if resume and not trainer.load_checkpoint():
             raise FileNotFoundError(f"no checkpoint to resume in {out_dir / 'checkpoint'}")
@@ -405,13 +452,14 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
                 (out_dir / name).unlink(missing_ok=True)
         (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
         counters = trainer.run(progress=progress)
+        finished = True
         finish = getattr(trainer.label_source, "finish", None)
         if finish is not None:
             finish()
     finally:
         close = getattr(trainer.label_source, "close", None)
-        if close is not None:
-            close()
+        if close is not None:  # a run cut short (stopped, failed) does not wait for its uploads
+            close(wait=finished)
     summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending)}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters

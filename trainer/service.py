@@ -8,7 +8,9 @@ is read by cursor). A 4xx is a `ServiceError` naming the call and the service's 
 `RenderWorker` is a separate process (spawned, so it shares no torch or GL state with the
 trainer): it re-renders each chosen pair from its simulator states, encodes both videos and
 uploads them, so that rendering never runs inside the env-step loop. It keeps one renderer
-alive (the GL context costs most of a second) and uses one llvmpipe thread.
+alive (the GL context costs most of a second) and uses one llvmpipe thread. It ends when the
+trainer does, however the trainer ends (a thread waits on the parent's sentinel, a pipe that
+closes when the trainer dies, SIGKILL or the OOM killer included).
 
 `ServiceLabelSource` is the loop's label source when a service is used. `submit` posts the
 session's batch (segments, true rewards, selection records, video metadata, the reference
@@ -26,6 +28,12 @@ answered or `timeout_s` passes, then trains on; otherwise the loop keeps trainin
 labels in at every episode's end. The source's state (run id, cursor, query ids, skips) goes
 into the trainer's checkpoint, so a resumed trainer reads on from where its checkpoint was,
 and no label is lost or used twice.
+
+Pacing, for people (the loop applies it, `max_unanswered`): the source says how far training
+has come (`progress`, at most once a second, never retried: it only dates answers), and each
+batch says at which env step and SAC update its pairs were selected, so that the service can
+record every answer's age. With `withdraw_superseded` each batch also withdraws the run's
+earlier queries that nobody has been handed yet; the loop gives their budget back.
 """
 
 from __future__ import annotations
@@ -35,6 +43,8 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -63,8 +73,10 @@ class ServiceClient:
     def close(self) -> None:
         self._http.close()
 
-    def request(self, method: str, path: str, **kwargs) -> httpx.Response:
-        deadline, delay = time.monotonic() + self.retry_for_s, 0.25
+    def request(self, method: str, path: str, *, retry_for_s: float | None = None, **kwargs) -> httpx.Response:
+        """The call, retried while the service is unreachable for `retry_for_s` (default: the client's)."""
+        retry_for_s = self.retry_for_s if retry_for_s is None else retry_for_s
+        deadline, delay = time.monotonic() + retry_for_s, 0.25
         while True:
             problem: str
             try:
@@ -83,7 +95,7 @@ class ServiceClient:
                 problem = f"HTTP {response.status_code}"
             if time.monotonic() + delay > deadline:
                 raise ServiceError(f"{method} {path}: the service at {self.url} did not answer for "
-                                   f"{self.retry_for_s:.0f} s ({problem})")
+                                   f"{retry_for_s:.0f} s ({problem})")
             log.warning("%s %s: %s; retrying in %.1f s", method, path, problem, delay)
             time.sleep(delay)
             delay = min(delay * 2, 10.0)
@@ -102,9 +114,17 @@ class ServiceClient:
     def get_run(self, run_id: int) -> dict:
         return self.request("GET", f"/api/v1/runs/{run_id}").json()
 
-    def post_batch(self, run_id: int, queries: list[dict], key: str) -> dict:
-        return self.request("POST", f"/api/v1/runs/{run_id}/batches", json={"queries": queries},
-                            headers={"Idempotency-Key": key}).json()
+    def post_batch(self, run_id: int, queries: list[dict], key: str, *, step: int | None = None,
+                   updates: int | None = None, withdraw_superseded: bool = False) -> dict:
+        body: dict = {"queries": queries}
+        body |= {"step": step, "updates": updates} if step is not None else {}
+        body |= {"withdraw_superseded": True} if withdraw_superseded else {}
+        return self.request("POST", f"/api/v1/runs/{run_id}/batches", json=body, headers={"Idempotency-Key": key}).json()
+
+    def put_progress(self, run_id: int, step: int, updates: int) -> None:
+        """One try, briefly: progress only dates answers, and the next one is a second away."""
+        self.request("PUT", f"/api/v1/runs/{run_id}/progress", json={"step": step, "updates": updates},
+                     retry_for_s=0, timeout=2.0)
 
     def put_video(self, query_id: int, side: str, data: bytes) -> bool:
         """Upload one video; False when the query's videos were already fixed (a re-upload)."""
@@ -153,13 +173,35 @@ class RenderDone:
     upload_s: float = 0.0
 
 
-def _render_worker(env_name: str, width: int, height: int, url: str, token: str, jobs, results) -> None:
+def _end_with_parent() -> None:
+    """End this process when its parent ends, however it ends: the parent's sentinel is a pipe
+    that closes with it."""
+    parent = mp.parent_process()
+
+    def watch() -> None:
+        parent.join()
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _render_worker(env_name: str, width: int, height: int, url: str, token: str, jobs, results, cancelled) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches it too: the trainer ends it
+    _end_with_parent()
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one llvmpipe thread: training holds the other core
     from .render import SegmentRenderer, VideoSpec, encode_mp4
 
     client = ServiceClient(url, token)
+    withdrawn: set[int] = set()
     with SegmentRenderer(env_name, VideoSpec(width, height)) as renderer:
         while (job := jobs.get()) is not None:
+            while True:
+                try:
+                    withdrawn.update(cancelled.get_nowait())
+                except queue.Empty:
+                    break
+            if job.query_id in withdrawn:
+                continue
             try:
                 started = time.perf_counter()
                 frames = [renderer.frames(job.first_states), renderer.frames(job.second_states)]
@@ -180,8 +222,10 @@ class RenderWorker:
         context = mp.get_context("spawn")
         self._jobs = context.Queue()
         self._results = context.Queue()
+        self._cancelled = context.Queue()
         self._process = context.Process(
-            target=_render_worker, args=(env_name, width, height, url, token, self._jobs, self._results),
+            target=_render_worker,
+            args=(env_name, width, height, url, token, self._jobs, self._results, self._cancelled),
             name="rlhf-render", daemon=True,
         )
         self._process.start()
@@ -191,6 +235,11 @@ class RenderWorker:
     def submit(self, job: RenderJob) -> None:
         self.outstanding.add(job.query_id)
         self._jobs.put(job)
+
+    def cancel(self, query_ids: list[int]) -> None:
+        """Pairs not to render after all (withdrawn): skipped if the worker has not begun them."""
+        self.outstanding.difference_update(query_ids)
+        self._cancelled.put(list(query_ids))
 
     def poll(self, timeout_s: float = 0.0) -> list[RenderDone]:
         finished = []
@@ -218,12 +267,20 @@ class RenderWorker:
             self.poll(timeout_s=min(0.5, max(0.0, deadline - time.monotonic())))
         return not self.outstanding
 
-    def close(self) -> None:
-        if self._process.is_alive():
+    def close(self, wait: bool = True) -> None:
+        """Let the worker finish what it was given (`wait`, up to 30 s), or end it now."""
+        if wait and self._process.is_alive():
             self._jobs.put(None)
             self._process.join(timeout=30)
         if self._process.is_alive():
             self._process.terminate()
+            self._process.join(timeout=5)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=5)
+        for channel in (self._jobs, self._results, self._cancelled):
+            channel.cancel_join_thread()  # jobs the worker never read must not hold this process at exit
+            channel.close()
 
 
 # the label source
@@ -256,6 +313,9 @@ class ServiceLabelSource:
         send_true_rewards: bool = True,
         video: dict | None = None,
         status_every_s: float = 15.0,
+        max_unanswered: int | None = None,
+        withdraw_superseded: bool = False,
+        progress_every_s: float = 1.0,
     ) -> None:
         self.client = client
         self.state = SourceState(run_id)
@@ -271,6 +331,11 @@ class ServiceLabelSource:
         self._status_checked = -math.inf
         self.progress_from = 10  # batches of this many pairs or more show a rendering progress bar
         self.pending_queries: dict[int, PendingQuery] = {}  # by service id, for re-rendering on resume
+        self.max_unanswered = max_unanswered  # the loop's cap (None: none)
+        self.withdraw_superseded = withdraw_superseded
+        self.progress_every_s = progress_every_s
+        self._next_progress = -math.inf
+        self._withdrawn: list[int] = []  # trainer keys the service withdrew, until the loop takes them
 
     @property
     def asynchronous(self) -> bool:
@@ -285,7 +350,8 @@ class ServiceLabelSource:
             return []
         body = [self._query_body(q, context) for q in queries]
         key = f"session-{self.state.batches_posted}"
-        batch = self.client.post_batch(self.run_id, body, key=key)
+        batch = self.client.post_batch(self.run_id, body, key=key, step=context.step, updates=context.updates,
+                                       withdraw_superseded=self.withdraw_superseded)
         stored = [[s["start_step"] for s in q["segments"]] for q in batch["queries"]]
         if stored != [[s["start_step"] for s in q["segments"]] for q in body]:
             # a repeated session (after a resume) must be the same session, or labels would be misplaced
@@ -297,7 +363,36 @@ class ServiceLabelSource:
             self.state.query_batch[query_id] = batch["id"]
             self.pending_queries[query_id] = query
             self._render(query_id, query)
+        self._forget_withdrawn(batch.get("withdrew", []))
         return ids
+
+    def _forget_withdrawn(self, query_ids: list[int]) -> None:
+        """Earlier queries this batch withdrew (nobody had been handed them: they have no answer)."""
+        gone = [q for q in query_ids if q in self.state.keys]
+        for query_id in gone:
+            self._withdrawn.append(self.state.keys.pop(query_id))
+            for table in (self.state.skips, self.state.targets, self.state.query_batch, self.pending_queries):
+                table.pop(query_id, None)
+        if gone and self.renderer is not None:
+            self.renderer.cancel(gone)
+
+    def withdrawn(self) -> list[int]:
+        """Trainer keys of the queries withdrawn since the last call."""
+        taken, self._withdrawn = self._withdrawn, []
+        return taken
+
+    def progress(self, step: int, updates: int) -> None:
+        """Where training is, for the age of each answer; sent at most every `progress_every_s`,
+        and after a failure not again for 30 s (called every step: it must never hold training up)."""
+        now = time.monotonic()
+        if now < self._next_progress:
+            return
+        self._next_progress = now + self.progress_every_s
+        try:
+            self.client.put_progress(self.run_id, step, updates)
+        except ServiceError as exc:
+            self._next_progress = now + 30.0
+            log.warning("progress at step %d not sent: %s", step, exc)
 
     def _query_body(self, query: PendingQuery, context: SessionContext) -> dict:
         segments = []
@@ -422,9 +517,10 @@ class ServiceLabelSource:
         for query_id, query in self.pending_queries.items():  # uploads lost in the crash; a repeat is harmless
             self._render(query_id, query)
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
+        """`wait`: let the render worker finish its uploads (up to 30 s); else end it now."""
         if self.renderer is not None:
-            self.renderer.close()
+            self.renderer.close(wait)
         self.client.close()
 
 

@@ -255,3 +255,32 @@ def test_two_teachers_per_query_and_the_trainer_trains_on_both(system, tmp_path)
     for batch in system.get(f"/api/v1/runs/{run_id}/batches"):
         for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
             assert sorted(label["annotator"] for label in query["labels"]) == ["oracle", "second-opinion"]
+
+
+def test_with_a_paced_teacher_the_run_never_has_more_than_the_cap_unanswered(system, tmp_path):
+    cap, out = 5, tmp_path / "run"
+    trainer = system.trainer(out, "--no-wait", "--max-unanswered", str(cap), "--max-skips", "1", "--steps", "5000")
+    deadline = time.monotonic() + 300
+    while "session deferred" not in system.log("trainer.log"):  # nobody answers yet: the cap is reached
+        assert trainer.poll() is None and time.monotonic() < deadline, system.log("trainer.log")
+        time.sleep(0.2)
+    system.teacher("--pace", "1")  # then a person's pace, slower than the trainer asks
+    wait_for(trainer, 420, system)
+    summary = json.loads((out / "summary.json").read_text())
+    run_id = json.loads((out / "service-run.json").read_text())["run_id"]
+    run = system.get(f"/api/v1/runs/{run_id}")
+    batches = system.get(f"/api/v1/runs/{run_id}/batches")
+    labels = system.get(f"/api/v1/runs/{run_id}/labels", after=0)["labels"]
+    assert summary["sessions_deferred"] >= 1 and len(batches) == summary["sessions"] >= 2
+    assert run["n_queries"] == summary["queries"] < 30  # the budget counts only what was asked
+    assert [b["n_queries"] for b in batches][0] == cap  # the first session asked no more than the cap
+    # right after each batch was posted (the most the run ever had waiting): at most the cap unanswered
+    for batch in batches:
+        posted = sum(b["n_queries"] for b in batches if b["created_at"] <= batch["created_at"])
+        answered = sum(label["created_at"] < batch["created_at"] for label in labels)
+        assert posted - answered <= cap, (batch, posted, answered)
+    # each answer's age is recorded; the first batch waited through the deferral, an episode or more
+    assert labels and all(label["age_s"] > 0 and label["age_steps"] is not None for label in labels)
+    assert max(label["age_steps"] for label in labels if label["batch_id"] == batches[0]["id"]) >= 1000
+    pace = system.get(f"/api/v1/runs/{run_id}/pace")
+    assert pace["asked"] == summary["queries"] and pace["labels"] == len(labels) >= summary["labels"]

@@ -224,3 +224,55 @@ def test_a_batch_closed_in_the_service_is_answered_with_what_it_got(app, api, da
     resumed.load_state_dict(checkpoint)  # a trainer resumed from before the close sees the same
     again = dict(resumed.collect())
     assert again.keys() == answers.keys() and again[1] == 1.0 and again[2] == 0.0 and math.isnan(again[3])
+
+
+def test_answers_are_dated_by_the_sessions_step_and_the_trainers_progress(app, api):
+    client = ServiceClient("http://testserver", api.trainer, http=TestClient(app))
+    run = client.create_run("walker_walk", "duo", None, {})
+    source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], wait=False, progress_every_s=3600)
+    ids = source.submit([pending(1, 0), pending(2, 1000)], SessionContext(0.0, 5, step=4000, updates=3500))
+    upload_all(api, ids)
+    source.progress(4700, 4150)  # sent: the first report
+    source.progress(4900, 4350)  # not sent: within progress_every_s of the last
+    assert client.get_run(run["id"])["progress_step"] == 4700
+    answer(api, api.labeler, 0)
+    (label,) = client.labels(run["id"], 0)[0]
+    assert (label["age_steps"], label["age_updates"]) == (700, 650)
+
+
+def test_a_withdrawing_session_hands_the_loop_back_the_queries_nobody_had(app, api):
+    client = ServiceClient("http://testserver", api.trainer, http=TestClient(app))
+    run = client.create_run("walker_walk", "duo", None, {})
+    source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], wait=False, withdraw_superseded=True)
+    first = source.submit([pending(1, 0), pending(2, 1000), pending(3, 2000)], SessionContext(0.0, 5, 100, 100))
+    upload_all(api, first)
+    answer(api, api.labeler, 0)  # query 1 answered; query 2 handed out and held
+    held = api.next(api.labeler).json()["id"]
+    assert source.withdrawn() == []
+    source.submit([pending(4, 3000)], SessionContext(0.0, 5, 400, 400))
+    assert source.withdrawn() == [3] and source.withdrawn() == []  # handed over once
+    assert source.collect() == [(1, 0.0)] and sorted(source.state.keys.values()) == [2, 4]
+    assert held == first[1] and first[2] not in source.state.keys and first[2] not in source.pending_queries
+
+
+def test_a_paced_teacher_answers_as_slowly_as_told_and_as_an_unpaced_one_would(app, api):
+    from trainer.rest_teacher import Pace, RestTeacher
+
+    answers = {}
+    for pace in (None, Pace(0.4)):
+        client = ServiceClient("http://testserver", api.trainer, http=TestClient(app))
+        run = client.create_run("walker_walk", "duo", None, {})
+        source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], wait=False)
+        upload_all(api, source.submit([pending(i, 1000 * i) for i in range(3)], SessionContext(1.0, 5)))
+        teacher = ServiceClient("http://testserver", api.teacher, http=TestClient(app))
+        started = time.monotonic()
+        RestTeacher(teacher, "noisy", run_id=run["id"], seed=7, pace=pace).run(max_labels=3)
+        took = time.monotonic() - started
+        labels = client.labels(run["id"], 0)[0]
+        answers[pace] = sorted(source.collect())
+        assert len(labels) == 3
+        if pace is None:
+            assert took < 1.2
+        else:
+            assert took >= 1.2 and all(label["response_ms"] >= 400 for label in labels)
+    assert answers[None] == answers[Pace(0.4)]  # the delays have a generator of their own
