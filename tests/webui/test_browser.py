@@ -637,3 +637,44 @@ def test_an_admin_closes_a_batch_that_waits_on_pairs_nobody_will_answer(world, p
         assert stored["status"] == "closed" and stored["n_labeled"] == 1
     with world.http(world.labeler) as http:  # the expired pair is offered to nobody
         assert http.get("/api/v1/queries/next", params={"run_id": run["id"]}).status_code == 204
+
+
+def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the_answers_are(world, page, clips):
+    with world.http(world.trainer) as trainer, world.http(world.labeler) as labeler:
+        run = trainer.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "paced-run", "config": {
+            "budget": 40, "wait": False, "max_unanswered": 4}}).json()
+        pairs = [{"segments": [{"start_step": 1000 * i, "length": LENGTH}, {"start_step": 1000 * i + 500, "length": LENGTH}]}
+                 for i in range(4)]
+        batch = trainer.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": pairs, "step": 1000, "updates": 900}).json()
+        for q, (first, second) in zip(batch["queries"], zip(clips[::2], clips[1::2])):
+            for side, data in (("left", first), ("right", second)):
+                trainer.put(f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+        for step in (1300, 1600):  # two answers, 300 and 600 env steps after the pairs were selected
+            assert trainer.put(f"/api/v1/runs/{run['id']}/progress", json={"step": step, "updates": step - 100}).status_code == 200
+            query = labeler.get("/api/v1/queries/next", params={"run_id": run["id"]}).json()
+            assert labeler.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"}).status_code == 201
+        # a newer session withdraws the two pairs nobody was handed: the budget gets them back
+        later = trainer.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": pairs[:2], "step": 2000, "updates": 1900,
+                                                                        "withdraw_superseded": True}).json()
+        assert len(later["withdrew"]) == 2
+    log_in(page, f"{world.service.url}/admin", world.admin)
+    page.wait_for_selector("text=paced-run")
+    row = page.locator("tr", has_text="paced-run").inner_text()
+    assert "4 / 40" in row  # asked: six posted, two withdrawn
+    page.goto(f"{world.service.url}/admin#run/{run['id']}")
+    page.wait_for_selector("#pace-summary:has-text('asked')")
+    assert page.inner_text("#pace-summary") == ("4 asked, 2 answered, 2 unanswered now (at most 4 unanswered at once); "
+                                                "2 withdrawn unseen (budget given back)")
+    rates = page.locator("table[aria-label='Pace'] tbody tr")
+    assert rates.nth(0).inner_text().split("\t")[:2] == ["queries asked", "0.4 / min"]  # 4 in the last 10 minutes
+    assert rates.nth(1).inner_text().split("\t")[:2] == ["answers", "0.2 / min"]
+    ages = page.locator("#pace-ages tr")
+    assert ages.nth(0).inner_text().split("\t") == ["environment steps", "450", "450", "570"]  # median, mean, p90
+    assert ages.nth(1).inner_text().split("\t") == ["policy updates", "450", "450", "570"]
+    assert ages.nth(2).inner_text().startswith("seconds")
+    assert page.evaluate("Chart.getChart('chart-age').data.datasets[0].data") == [{"x": 1300, "y": 300}, {"x": 1600, "y": 600}]
+    timeline = page.evaluate("Chart.getChart('chart-pace').data.datasets.map(d => [d.label, d.data.map(p => p.y)])")
+    assert timeline == [["queries asked", [4, 4, 4, 4]], ["labels given", [0, 1, 2, 2]]]
+    assert "(2 withdrawn)" in page.inner_text("#batch-rows")
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "dashboard-pace.png"), full_page=True)

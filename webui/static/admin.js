@@ -10,6 +10,9 @@ let refreshTimer = null;
 
 // the service's times are UTC; some carry their offset already
 const when = (iso) => new Date(/[zZ]|[+-]\d\d:\d\d$/.test(iso) ? iso : iso + "Z");
+// queries withdrawn by a later batch gave their budget back: they do not count as asked
+const asked = (r) => r.n_queries - (r.n_withdrawn ?? 0);
+const withdrawnNote = (n) => n ? ` <span class="muted withdrawn">(${n} withdrawn)</span>` : "";
 // a query skipped by everyone it went to (up to the run's max_skips) is final but has no answer
 const skippedOut = (n) => n ? ` <span class="muted skipped-out">(${n} skipped by all)</span>` : "";
 const esc = (value) => String(value ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
@@ -46,8 +49,8 @@ async function runsView(_id, _first, live = () => true) {
     const budget = Number.isFinite(r.config?.budget) ? r.config.budget : null;  // config is the trainer's JSON
     return `<tr class="clickable" tabindex="0" data-href="#run/${r.id}">
       <td>${r.id}</td><td><a href="#run/${r.id}">${esc(r.name)}</a></td><td>${esc(r.env)}</td><td>${esc(r.method)}</td>
-      <td>${esc(r.status)}</td><td>${r.n_queries}${budget ? ` / ${budget}` : ""}
-        ${budget ? `<progress max="${budget}" value="${r.n_queries}" aria-label="budget used"></progress>` : ""}</td>
+      <td>${esc(r.status)}</td><td>${asked(r)}${budget ? ` / ${budget}` : ""}
+        ${budget ? `<progress max="${budget}" value="${asked(r)}" aria-label="budget used"></progress>` : ""}</td>
       <td>${r.n_labeled} / ${r.n_queries}${skippedOut(r.n_skipped_out)}</td><td>${r.n_labels}</td></tr>`;
   }).join("");
   view.innerHTML = `<div class="card"><h2>Runs</h2>
@@ -64,9 +67,10 @@ async function runsView(_id, _first, live = () => true) {
 // --- one run -------------------------------------------------------------------------------
 
 async function runView(runId, first, live = () => true) {
-  const [run, batches, metrics, stats] = await Promise.all([
+  const [run, batches, metrics, stats, pace] = await Promise.all([
     api("GET", `/api/v1/runs/${runId}`), api("GET", `/api/v1/runs/${runId}/batches`),
     api("GET", `/api/v1/runs/${runId}/metrics`), api("GET", `/api/v1/runs/${runId}/stats`),
+    api("GET", `/api/v1/runs/${runId}/pace`),
   ]);
   if (!live()) return;
   const series = Object.create(null);  // metric names are the trainer's: `constructor` is one too
@@ -75,7 +79,7 @@ async function runView(runId, first, live = () => true) {
   const batchRows = batches.map((b) => `<tr class="clickable" tabindex="0" data-href="#batch/${b.id}">
       <td><a href="#batch/${b.id}">${b.index}</a></td><td>${esc(b.status)}</td>
       <td><progress max="${b.n_queries}" value="${b.n_labeled}" aria-label="batch ${b.index} labelled"></progress>
-        <span class="batch-progress">${b.n_labeled} / ${b.n_queries}</span>${skippedOut(b.n_skipped_out)}</td>
+        <span class="batch-progress">${b.n_labeled} / ${b.n_queries}</span>${skippedOut(b.n_skipped_out)}${withdrawnNote(b.n_withdrawn)}</td>
       <td>${when(b.created_at).toLocaleString()}</td></tr>`).join("");
   const people = stats.annotators.map((a) => `<tr><td>${esc(a.name)}</td><td>${esc(a.source)}</td><td>${a.labels}</td>
       <td>${a.median_response_ms === null ? "–" : (a.median_response_ms / 1000).toFixed(1) + " s"}</td>
@@ -91,6 +95,15 @@ async function runView(runId, first, live = () => true) {
         <div class="chart"><canvas id="chart-accuracy" aria-label="reward model accuracy on fresh on-policy pairs and on its training labels, against environment steps" role="img"></canvas></div>
         <div class="chart"><canvas id="chart-choices" aria-label="label distribution" role="img"></canvas></div>
         <div class="chart"><canvas id="chart-sessions" aria-label="queries asked in each feedback session" role="img"></canvas></div></div></div>
+      <div class="card"><h3>Pace: queries asked, answered, and how old they were when answered</h3>
+        <p id="pace-summary"></p>
+        <table aria-label="Pace"><thead><tr><th></th><th>last ${Math.round(pace.window_s / 60)} minutes</th><th>whole run</th></tr></thead>
+          <tbody id="pace-rates"></tbody></table>
+        <table aria-label="Age at answer"><thead><tr><th>age at answer</th><th>median</th><th>mean</th><th>90th percentile</th></tr></thead>
+          <tbody id="pace-ages"></tbody></table>
+        <div class="charts">
+          <div class="chart"><canvas id="chart-pace" aria-label="queries asked and labels given against minutes since the first batch" role="img"></canvas></div>
+          <div class="chart"><canvas id="chart-age" aria-label="age at answer in environment steps against the step of the answer" role="img"></canvas></div></div></div>
       <div class="card"><h3>Batches</h3><table aria-label="Batches"><thead><tr><th>batch</th><th>status</th><th>labelled</th><th>created</th></tr></thead>
         <tbody id="batch-rows"></tbody></table></div>
       <div class="card"><h3>Annotators</h3><table aria-label="Annotators"><thead><tr><th>name</th><th>source</th><th>labels</th>
@@ -121,13 +134,29 @@ async function runView(runId, first, live = () => true) {
                    title: { display: true, text: perSession ? `queries per session (batch size ${perSession})` : "queries per session" } },
       },
     }));
+    // asked against answered over time: the gap between the two is the queue a person faces
+    const paceChart = lineChart($("chart-pace"), "queries asked and labels given", [], "#1f6feb");
+    Object.assign(paceChart.data.datasets[0], { label: "queries asked", stepped: "after", pointRadius: 0 });
+    paceChart.data.datasets.push({ label: "labels given", data: [], borderColor: "#1a7f37", backgroundColor: "#1a7f37",
+      pointRadius: 0, stepped: "after" });
+    paceChart.options.scales.x.title.text = "minutes since the first batch";
+    paceChart.options.scales.y.title.text = "so far";
+    paceChart.options.plugins.legend.display = true;
+    const ageChart = lineChart($("chart-age"), "age at answer (env steps)", [], "#9a6700");
+    Object.assign(ageChart.data.datasets[0], { showLine: false, pointRadius: 3 });
   }
   $("run-title").textContent = `Run ${run.id}: ${run.name}`;
-  $("run-summary").textContent = `${run.env} · ${run.method} · ${run.status} · ${run.n_queries} queries asked` +
+  $("run-summary").textContent = `${run.env} · ${run.method} · ${run.status} · ${asked(run)} queries asked` +
     (run.config?.budget ? ` of a budget of ${run.config.budget}` : "") + ` · ${run.n_labels} labels`;
   $("batch-rows").innerHTML = batchRows || `<tr><td colspan="4" class="muted">No batches yet.</td></tr>`;
   $("people").innerHTML = people || `<tr><td colspan="6" class="muted">No labels yet.</td></tr>`;
-  const [returns, accuracy, choices, sessions] = charts;
+  showPace(run, pace);
+  const [returns, accuracy, choices, sessions, paceChart, ageChart] = charts;
+  const start = pace.timeline.length ? when(pace.timeline[0].at) : null;
+  const minutes = (p) => (when(p.at) - start) / 60000;
+  paceChart.data.datasets[0].data = pace.timeline.map((p) => ({ x: minutes(p), y: p.asked }));
+  paceChart.data.datasets[1].data = pace.timeline.map((p) => ({ x: minutes(p), y: p.labels }));
+  ageChart.data.datasets[0].data = pace.ages.filter((a) => a.step !== null).map((a) => ({ x: a.step, y: a.age_steps }));
   sessions.data.labels = batches.map((b) => b.index);
   sessions.data.datasets[0].data = batches.map((b) => b.n_queries);
   returns.data.datasets[0].data = series[success ? "eval_success" : "eval_return"] ?? [];
@@ -143,6 +172,24 @@ async function runView(runId, first, live = () => true) {
     row.onclick = () => { location.hash = row.dataset.href; };
     row.onkeydown = (e) => { if (e.key === "Enter") location.hash = row.dataset.href; };
   }
+}
+
+// How fast the run asks and is answered, and the age of the answers (GET /runs/{id}/pace).
+function showPace(run, pace) {
+  const rate = (v) => v === null ? "–" : `${v.toFixed(1)} / min`;
+  $("pace-rates").innerHTML = `<tr><th scope="row">queries asked</th><td>${rate(pace.recent_ask_per_min)}</td><td>${rate(pace.ask_per_min)}</td></tr>
+    <tr><th scope="row">answers</th><td>${rate(pace.recent_answer_per_min)}</td><td>${rate(pace.answer_per_min)}</td></tr>`;
+  const row = (name, summary, unit, digits) => `<tr><th scope="row">${name}</th>${["median", "mean", "p90"].map((k) =>
+    `<td>${summary[k] === null || summary[k] === undefined ? "–" : summary[k].toFixed(digits) + unit}</td>`).join("")}</tr>`;
+  $("pace-ages").innerHTML = pace.age_s.labels
+    ? row("environment steps", pace.age_steps, "", 0) + row("policy updates", pace.age_updates, "", 0) + row("seconds", pace.age_s, " s", 1)
+    : `<tr><td colspan="4" class="muted">No answers yet.</td></tr>`;
+  // the trainer's pacing settings are in its configuration (rlhf train --wait, --max-unanswered)
+  const cap = run.config?.max_unanswered;
+  const pacing = run.config?.wait === true ? "the trainer waits for each batch"
+    : Number.isFinite(cap) ? `at most ${cap} unanswered at once` : run.config?.wait === false ? "no cap on unanswered queries" : "";
+  $("pace-summary").textContent = `${pace.asked} asked, ${pace.answered} answered, ${pace.unanswered} unanswered now` +
+    (pacing ? ` (${pacing})` : "") + (pace.withdrawn ? `; ${pace.withdrawn} withdrawn unseen (budget given back)` : "");
 }
 
 // --- one batch -----------------------------------------------------------------------------
@@ -201,7 +248,7 @@ async function batchView(batchId, first, live = () => true) {
     video.addEventListener("error", () => explainBrokenVideo(video), { once: true });
   }
   $("close-batch").hidden = batch.status !== "open";
-  $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled${skippedOut(batch.n_skipped_out)}`;
+  $("batch-summary").innerHTML = `${esc(batch.status)} · <progress max="${batch.n_queries}" value="${batch.n_labeled}"></progress> ${batch.n_labeled} / ${batch.n_queries} labelled${skippedOut(batch.n_skipped_out)}${withdrawnNote(batch.n_withdrawn)}`;
 }
 
 // A video that does not load (pruned by `rlhf media prune`: 410; an expired link: 403) is
