@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-render bench-webui bench-stats clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats clean
 
 setup:
 	@scripts/setup.sh
@@ -30,6 +30,9 @@ bench-selection: setup
 
 bench-queries: setup
 	.venv/bin/python benchmarks/bench_queries.py $(ARGS)
+
+bench-pace: setup
+	.venv/bin/python benchmarks/bench_pace.py $(ARGS)
 
 bench-render: setup
 	.venv/bin/python benchmarks/bench_render.py
