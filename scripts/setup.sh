@@ -5,18 +5,35 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Debian packages the project needs: MuJoCo's off-screen rendering through EGL (Mesa's software
-# driver where there is no GPU).
+# driver where there is no GPU), Chromium for the web UI tests, PostgreSQL's server for the
+# service tests (below).
 APT_PACKAGES=(libegl1 libopengl0 libgl1-mesa-dri chromium python3-venv)  # EGL for MuJoCo; Chromium for the web UI tests; venv for a stock Debian python3
 
 missing=()
 for package in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" || missing+=("$package")
 done
+# PostgreSQL's server binaries, for the test suite's throwaway cluster (tests/pgcluster.py);
+# any installed version will do
+postgres=0
+if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 && ! command -v initdb >/dev/null 2>&1; then
+  missing+=(postgresql)
+  postgres=1
+fi
 if ((${#missing[@]})); then
   echo "setup: installing Debian packages: ${missing[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+  guard=""
+  if ((postgres)) && [ ! -e /usr/sbin/policy-rc.d ]; then
+    # the package would start a cluster of its own; the suite needs only the binaries
+    guard=/usr/sbin/policy-rc.d
+    printf '#!/bin/sh\nexit 101\n' | $SUDO tee "$guard" >/dev/null
+    $SUDO chmod +x "$guard"
+  fi
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" || {
+    [ -z "$guard" ] || $SUDO rm -f "$guard"; exit 1; }
+  [ -z "$guard" ] || $SUDO rm -f "$guard"
 fi
 
 PYTHON="${PYTHON:-python3}"

@@ -1,7 +1,9 @@
 """Shared fixtures: every service test runs against a SQLite file and against PostgreSQL.
 
-PostgreSQL comes from RLHF_TEST_POSTGRES_URL (default: the local server, database `test`,
-user postgres, trust auth). Each test session makes a database of its own and drops it after.
+PostgreSQL: a throwaway cluster of the session's own (tests/pgcluster.py: initdb into a
+temporary directory, a free port on 127.0.0.1, trust auth; stopped and deleted at the end),
+or the server RLHF_TEST_POSTGRES_URL names. Each test session makes a database of its own
+there and drops it after.
 
 The suite leaves no process behind (`no_process_left_behind`).
 """
@@ -29,9 +31,38 @@ from server import migrate
 from server.db import Database, make_engine
 from server.models import Base
 
-POSTGRES_URL = os.environ.get("RLHF_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+POSTGRES_URL = os.environ.get("RLHF_TEST_POSTGRES_URL")  # None: the session's own cluster, set at configure
 ROOT = Path(__file__).resolve().parent.parent
 PR_SET_CHILD_SUBREAPER = 36  # linux/prctl.h
+
+
+# --- PostgreSQL --------------------------------------------------------------------------------
+
+
+def pytest_configure(config) -> None:
+    """Start the session's own PostgreSQL cluster unless RLHF_TEST_POSTGRES_URL names a server.
+    It runs before any test module is imported, so `from tests.conftest import POSTGRES_URL`
+    sees its address."""
+    global POSTGRES_URL
+    if POSTGRES_URL is not None or hasattr(config, "workerinput"):
+        return
+    from tests.pgcluster import Cluster
+
+    try:
+        cluster = Cluster.start()
+    except RuntimeError as exc:
+        raise pytest.UsageError(f"the test PostgreSQL cluster did not start: {exc}") from exc
+    config.stash[_CLUSTER] = cluster
+    POSTGRES_URL = cluster.url
+
+
+def pytest_unconfigure(config) -> None:
+    cluster = config.stash.get(_CLUSTER, None)
+    if cluster is not None:
+        cluster.stop()
+
+
+_CLUSTER = pytest.StashKey()
 
 
 # --- processes ----------------------------------------------------------------------------------
@@ -126,7 +157,8 @@ def postgres_database() -> Iterator[str]:
     except Exception as exc:  # say plainly what is missing
         pytest.fail(
             f"PostgreSQL is not reachable at {POSTGRES_URL} ({exc.__class__.__name__}). The service suite runs "
-            "against PostgreSQL too: start the server or set RLHF_TEST_POSTGRES_URL.",
+            "against PostgreSQL too: check the server RLHF_TEST_POSTGRES_URL names, or unset it to use a "
+            "throwaway cluster of the suite's own.",
             pytrace=False,
         )
     name = f"rlhf_test_{uuid.uuid4().hex[:10]}"
