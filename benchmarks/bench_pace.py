@@ -43,6 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import bench_queries  # noqa: E402  (this folder is on the path when run as a script)
 from launcher.processes import Child, admin_token, make_token, spawn, stop, wait_healthy  # noqa: E402
 from trainer.stopping import Stopped, stop_on_signals  # noqa: E402
 
@@ -168,15 +169,7 @@ def record(run: Run, out: Path, pace: dict, minutes: float) -> None:
 
 
 def progress(train_csv: Path) -> str:
-    try:
-        with open(train_csv) as handle:
-            rows = list(csv.DictReader(handle))
-    except FileNotFoundError:
-        rows = []
-    if not rows:
-        return "starting"
-    last = rows[-1]
-    return f"step {int(last['step']):,}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} asked, {last['labels']} answered"
+    return bench_queries.progress(train_csv, total=None)
 
 
 def aggregate(runs: list[Run], results: Path) -> list[dict]:
@@ -220,11 +213,7 @@ README_END = "<!-- end of bench-pace table -->"
 
 
 def write_readme(table: str) -> None:
-    path = ROOT / "README.md"
-    text = path.read_text()
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    path.write_text(f"{head}{README_START}\n{table}\n{README_END}{tail}")
+    bench_queries.write_readme(table, README_START, README_END)
 
 
 def main() -> None:

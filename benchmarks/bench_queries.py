@@ -190,7 +190,7 @@ def record_answers(out: Path, run: Run) -> None:
     answers_path(run).write_text(json.dumps(counts) + "\n")
 
 
-def progress(train_csv: Path) -> str:
+def progress(train_csv: Path, total: int | None = TOTAL_STEPS) -> str:
     """Where a running run stands, from the last row of its train.csv."""
     try:
         with open(train_csv) as handle:
@@ -200,7 +200,9 @@ def progress(train_csv: Path) -> str:
     if not rows:
         return "starting"
     last = rows[-1]
-    return f"step {int(last['step']):,} of {TOTAL_STEPS:,}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} queries"
+    of = f" of {total:,}" if total else ""
+    return (f"step {int(last['step']):,}{of}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} asked, "
+            f"{last['labels']} answered")
 
 
 def _float(value: str | None) -> float:
@@ -386,12 +388,13 @@ README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.p
 README_END = "<!-- end of bench-queries table -->"
 
 
-def write_readme(table: str) -> None:
+def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
+    """Put `table` between the README's two marker lines (bench-pace writes its own this way)."""
     path = ROOT / "README.md"
     text = path.read_text()
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    path.write_text(f"{head}{README_START}\n{table}\n{README_END}{tail}")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{start}\n{table}\n{end}{tail}")
 
 
 def main() -> None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import ctypes
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ from sqlalchemy.engine import make_url
 from server import migrate
 from server.db import Database, make_engine
 from server.models import Base
+from tests.pgcluster import free_port  # noqa: F401  (the tests take it from here)
 
 POSTGRES_URL = os.environ.get("RLHF_TEST_POSTGRES_URL")  # None: the session's own cluster, set at configure
 ROOT = Path(__file__).resolve().parent.parent
@@ -210,12 +210,6 @@ def database(database_url) -> Iterator[Database]:
     db = Database(make_engine(database_url, pool_size=4))
     yield db
     db.dispose()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass

@@ -33,7 +33,8 @@ def server_binaries() -> Path:
     return Path(found[-1]).parent
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on now."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
@@ -70,7 +71,7 @@ class Cluster:
                 raise RuntimeError("running as root, and no unprivileged user (postgres, nobody) to run PostgreSQL as")
             entry = pwd.getpwnam(user)
             os.chown(directory, entry.pw_uid, entry.pw_gid)
-        cluster = cls(directory, _free_port(), server_binaries(), user)
+        cluster = cls(directory, free_port(), server_binaries(), user)
         try:
             cluster._run("initdb", "-D", str(cluster.data), "-U", "postgres", "--auth=trust", "-E", "UTF8",
                          "--no-instructions")
