@@ -273,7 +273,8 @@ def aggregate(runs: list[Run]) -> list[dict]:
         iqm, iqm_low, iqm_high = interval(finals, "iqm")
         asked = [c[-1]["queries"] for c in curves]
         scheme = members[0].scheme
-        accuracy = [np.nanmean([p["onpolicy_accuracy"] for p in c if p["queries"] > 0] or [math.nan]) for c in curves]
+        accuracy = [float(np.mean(a)) if (a := [p["onpolicy_accuracy"] for p in c if p["queries"] > 0
+                                                 and np.isfinite(p["onpolicy_accuracy"])]) else math.nan for c in curves]
         row = {
             "part": part, "env": env, "label": label, "scheme": scheme, "teacher": members[0].teacher,
             "budget": 0 if scheme == "sac" else members[0].budget,
@@ -376,7 +377,9 @@ def markdown(summary: list[dict]) -> str:
         asked = "-" if s["scheme"] == "sac" else (
             f"{s['queries_asked_min']}" if s["queries_asked_min"] == s["queries_asked_max"]
             else f"{s['queries_asked_min']}-{s['queries_asked_max']}")
-        p = "" if s["duo_p_improvement"] == "" else f"{s['duo_p_improvement']:.2f} [{s['duo_p_low']:.2f}, {s['duo_p_high']:.2f}]"
+        p = "" if s["duo_p_improvement"] == "" else (
+            "-" if math.isnan(s["duo_p_improvement"]) else
+            f"{s['duo_p_improvement']:.2f} [{s['duo_p_low']:.2f}, {s['duo_p_high']:.2f}]")
         accuracy = "" if s["onpolicy_accuracy_mean"] == "" else f"{s['onpolicy_accuracy_mean']:.3f}"
         lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | {fmt(s['final_mean'])} "
                      f"[{fmt(s['final_ci_low'])}, {fmt(s['final_ci_high'])}] | {fmt(s['final_iqm'])} "
