@@ -9,17 +9,22 @@ writer (WAL). PostgreSQL: read committed, with explicit row locks in the reposit
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import asyncio
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
-from sqlalchemy import Engine, create_engine, event
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings
 
 WRITE_OPTION = "rlhf_write"
+T = TypeVar("T")
 
 
 def normalize_url(url: str | URL) -> URL:
@@ -91,6 +96,10 @@ class Database:
         self.engine = engine
         self.is_sqlite = is_sqlite(engine)
         write_engine = engine
+        # SQLite's writes are one at a time anyway: the hot path's run on one thread of their
+        # own, so they queue in order there instead of as 30 pool threads woken in turn for the
+        # single write connection (a lock hand-off and a GIL switch each)
+        self._writer: ThreadPoolExecutor | None = None  # made at the first write, ended by dispose()
         if self.is_sqlite:
             write_engine = create_engine(
                 engine.url,
@@ -101,8 +110,9 @@ class Database:
             )
             _configure_sqlite(write_engine, sqlite_synchronous)
         self.write_engine = write_engine
+        self._write_options = write_engine.execution_options(**{WRITE_OPTION: True})
         self._read = sessionmaker(engine, expire_on_commit=False)
-        self._write = sessionmaker(write_engine.execution_options(**{WRITE_OPTION: True}), expire_on_commit=False)
+        self._write = sessionmaker(self._write_options, expire_on_commit=False)
 
     @contextmanager
     def session(self, *, write: bool) -> Iterator[Session]:
@@ -112,11 +122,29 @@ class Database:
         finally:
             session.close()
 
+    @contextmanager
+    def connection(self, *, write: bool) -> Iterator[Connection]:
+        """A Core connection (no ORM session) for the hot path: commit it, or it rolls back on close."""
+        with (self._write_options if write else self.engine).connect() as connection:
+            connection.begin()  # now, so that statements run on its driver cursor (prepared.py) are inside it
+            yield connection
+
+    async def run_write(self, work: Callable[..., T], *args) -> T:
+        """`work(*args)`, which writes, off the event loop: on SQLite's writer thread, else in the thread pool."""
+        if not self.is_sqlite:
+            return await run_in_threadpool(work, *args)
+        if self._writer is None:  # (on the event loop's thread: no race)
+            self._writer = ThreadPoolExecutor(1, thread_name_prefix="sqlite-writer")
+        return await asyncio.get_running_loop().run_in_executor(self._writer, work, *args)
+
     @classmethod
     def from_settings(cls, settings: Settings) -> Database:
         return cls(engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous)
 
     def dispose(self) -> None:
+        if self._writer is not None:
+            self._writer.shutdown(wait=True)
+            self._writer = None
         self.engine.dispose()
         if self.write_engine is not self.engine:
             self.write_engine.dispose()

@@ -14,20 +14,22 @@ Locking. On SQLite every write transaction already holds the database's write lo
 
 from __future__ import annotations
 
+import functools
 import secrets
 import statistics
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import Select, and_, case, exists, func, or_, select, update
+from sqlalchemy import Connection, Integer, Select, and_, bindparam, case, exists, func, insert, or_, select, update
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, aliased, selectinload
 
 from . import schemas
 from .auth import Principal, hash_token, new_token
-from .models import Annotator, Assignment, Batch, Label, Metric, Query, Run, Segment, Video, utcnow
+from .prepared import Prepared
+from .models import Annotator, Assignment, Batch, Label, Metric, Query, Run, Segment, UTCDateTime, Video, utcnow
 
 FINAL_STATUSES = ("labeled", "expired", "withdrawn")
 LEASABLE = ("ready", "assigned")
@@ -307,14 +309,16 @@ def set_run_status(session: Session, run: Run, status: str) -> None:
             close_batch(session, batch)
 
 
-def _finish_batch_if_done(session: Session, batch_id: int, now: datetime) -> None:
-    still_open = exists().where(Query.batch_id == batch_id, Query.status.not_in(FINAL_STATUSES))
-    session.execute(
-        update(Batch)
-        .where(Batch.id == batch_id, Batch.status == "open", ~still_open)
-        .values(status="complete", closed_at=now)
-        .execution_options(synchronize_session=False)
-    )
+@functools.cache
+def _finish_batch_statement() -> Prepared:
+    q, b = _queries.c, _batches.c
+    still_open = exists().where(q.batch_id == b.id, ~_one_of(q.status, FINAL_STATUSES))
+    return Prepared(update(_batches).where(b.id == bindparam("batch_id"), b.status == "open", ~still_open)
+                    .values(status="complete", closed_at=bindparam("now", type_=UTCDateTime())))
+
+
+def _finish_batch_if_done(db: Session | Connection, batch_id: int, now: datetime) -> None:
+    _finish_batch_statement().run(_connection(db), {"batch_id": batch_id, "now": now})
 
 
 def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int, int, int, int]]:
@@ -389,32 +393,6 @@ def effective_status(query: Query, now: datetime) -> str:
     return query.status
 
 
-def _live_leases(session: Session, query_id: int, now: datetime, *, except_annotator: int | None = None):
-    stmt = select(func.count(), func.min(Assignment.expires_at)).where(
-        Assignment.query_id == query_id, Assignment.finished_at.is_(None), Assignment.expires_at > now
-    )
-    if except_annotator is not None:
-        stmt = stmt.where(Assignment.annotator_id != except_annotator)
-    return session.execute(stmt).one()
-
-
-def _refresh_capacity(session: Session, query: Query, now: datetime) -> None:
-    """Set `ready`/`assigned` and `lease_expires_at` from the query's live leases (row is locked)."""
-    count, earliest = _live_leases(session, query.id, now)
-    if query.n_labels + count >= query.labels_wanted:
-        query.status = "assigned"
-        query.lease_expires_at = earliest
-    else:
-        query.status = "ready"
-        query.lease_expires_at = None
-
-
-@dataclass
-class Lease:
-    query: Query
-    assignment: Assignment
-
-
 def _available(caller: Principal, now: datetime, run_id: int | None, exclude: Sequence[int] = ()):
     """Queries this annotator could be leased now: free (or their leases ran out), not yet labelled by them."""
     condition = and_(
@@ -439,51 +417,166 @@ def waiting_count(session: Session, caller: Principal, run_id: int | None) -> tu
     return total, [(run, per_run.get(run.id, 0)) for run in runs]
 
 
-def next_query(session: Session, caller: Principal, run_id: int | None, lease_s: float,
-               exclude: Sequence[int] = ()) -> Lease | None:
+# the hot path: `next` and `label` as a few Core statements each (statements built once, so
+# SQLAlchemy compiles each once per dialect and its cache key is memoised)
+
+_queries, _assignments, _labels = Query.__table__, Assignment.__table__, Label.__table__
+_segments, _batches, _runs = Segment.__table__, Batch.__table__, Run.__table__
+
+
+def _connection(db: Session | Connection) -> Connection:
+    return db.connection() if isinstance(db, Session) else db
+
+
+def _insert_for(dialect: str):
+    return postgresql_insert if dialect == "postgresql" else sqlite_insert
+
+
+@dataclass(frozen=True)
+class SegmentRow:
+    start_step: int
+    length: int
+    episode: int | None
+    true_rewards: list[float] | None
+
+
+@dataclass(frozen=True)
+class Lease:
+    """A query leased to one annotator, with what `next` shows of it."""
+
+    query_id: int
+    batch_id: int
+    run_id: int
+    status: str
+    video_first: str | None
+    video_second: str | None
+    video: dict | None
+    reference_step_reward: float | None
+    segments: list[SegmentRow]  # as posted: [0] is the first segment
+    assignment_id: int
+    swapped: bool
+    expires_at: datetime
+
+
+_LEASE_COLUMNS = (_queries.c.id, _queries.c.batch_id, _queries.c.run_id, _queries.c.status, _queries.c.video_first,
+                  _queries.c.video_second, _queries.c.video, _queries.c.reference_step_reward)
+
+
+def _one_of(column, values: tuple[str, ...]):
+    """`column IN values` as plain comparisons: a literal IN list is an expanding parameter,
+    which SQLAlchemy renders anew at every execution."""
+    return or_(*(column == value for value in values))
+
+
+@functools.cache
+def _held_statement(by_run: bool, excluding: bool) -> Prepared:
+    """The caller's live lease, if any (the oldest)."""
+    q, a = _queries.c, _assignments.c
+    stmt = (
+        select(*_LEASE_COLUMNS, q.lease_expires_at, a.id.label("assignment_id"), a.swapped, a.expires_at)
+        .select_from(_assignments.join(_queries, q.id == a.query_id))
+        .where(a.annotator_id == bindparam("caller"), a.finished_at.is_(None), a.expires_at > bindparam("now"),
+               _one_of(q.status, LEASABLE))
+        .order_by(a.id)
+        .limit(1)
+    )
+    if by_run:
+        stmt = stmt.where(q.run_id == bindparam("of_run"))
+    if excluding:
+        stmt = stmt.where(q.id.not_in(bindparam("exclude", expanding=True)))
+    return Prepared(stmt)
+
+
+@functools.cache
+def _lease_statement(by_run: bool, excluding: bool) -> Prepared:
+    """Take the oldest query the caller may label and set its capacity, counting the new lease.
+
+    One statement: the candidate is picked by a subquery (`FOR UPDATE SKIP LOCKED` on
+    PostgreSQL; SQLite's writer already holds the database lock) and updated in place. The
+    query is `assigned` once its labels plus live leases fill `labels_wanted`, and its
+    `lease_expires_at` is then the earliest live lease's end."""
+    q, a, lab = _queries.c, _assignments.c, _labels.c
+    now, caller, expires = bindparam("now", type_=UTCDateTime()), bindparam("caller"), bindparam("expires", type_=UTCDateTime())
+    pick = _queries.alias("candidate")  # its own FROM: not correlated with the row being updated
+    c = pick.c
+    available = and_(or_(c.status == "ready", and_(c.status == "assigned", c.lease_expires_at <= now)),
+                     ~exists().where(lab.query_id == c.id, lab.annotator_id == caller))
+    if by_run:
+        available = and_(available, c.run_id == bindparam("of_run"))
+    if excluding:
+        available = and_(available, c.id.not_in(bindparam("exclude", expanding=True)))
+    candidate = (select(c.id).where(available).order_by(c.id).limit(1)
+                 .with_for_update(skip_locked=True).scalar_subquery())
+    others = and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now, a.annotator_id != caller)
+    full = q.n_labels + 1 + select(func.count()).where(others).scalar_subquery() >= q.labels_wanted
+    earliest_other = select(func.min(a.expires_at)).where(others).scalar_subquery()
+    return Prepared(
+        update(_queries)
+        .where(q.id == candidate)
+        .values(status=case((full, "assigned"), else_="ready"),
+                lease_expires_at=case((full, case((earliest_other < expires, earliest_other), else_=expires)),
+                                      else_=None))
+        .returning(*_LEASE_COLUMNS)
+    )
+
+
+@functools.cache
+def _assignment_statement(dialect: str) -> Prepared:
+    """The caller's lease of a query: new, or renewed (an earlier one ran out) and then shown
+    the same way round, so that a page still open on the old lease answers in the order it shows."""
+    a = _assignments.c
+    # (a bindparam may not take a column's name in VALUES)
+    stmt = _insert_for(dialect)(_assignments).values(
+        query_id=bindparam("leased"), annotator_id=bindparam("caller"), swapped=bindparam("swap"),
+        created_at=bindparam("now"), expires_at=bindparam("expires"))
+    return Prepared(stmt.on_conflict_do_update(
+        index_elements=["query_id", "annotator_id"],
+        set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
+    ).returning(a.id, a.swapped, a.expires_at))
+
+
+@functools.cache
+def _segments_statement(with_truth: bool) -> Prepared:
+    s = _segments.c
+    columns = (s.start_step, s.length, s.episode) + ((s.true_rewards,) if with_truth else ())
+    return Prepared(select(*columns).where(s.query_id == bindparam("query_id")).order_by(s.position))
+
+
+_run_exists = Prepared(select(_runs.c.id).where(_runs.c.id == bindparam("run_id")))
+
+
+def next_query(db: Session | Connection, caller: Principal, run_id: int | None, lease_s: float,
+               exclude: Sequence[int] = (), *, with_truth: bool = True) -> Lease | None:
     """Lease the oldest query this annotator may label; the same one again while its lease holds.
 
     `exclude`: queries the caller holds but does not want back yet (the web UI's answer that
-    is still within its undo window)."""
+    is still within its undo window). `with_truth=False` leaves the segments' true rewards out
+    (callers who may not see them). Three statements for a new lease, two for a held one."""
+    conn = _connection(db)
     now = utcnow()
-    held = (
-        select(Assignment, Query)
-        .join(Query, Query.id == Assignment.query_id)
-        .where(
-            Assignment.annotator_id == caller.id,
-            Assignment.finished_at.is_(None),
-            Assignment.expires_at > now,
-            Query.status.in_(LEASABLE),
-        )
-        .order_by(Assignment.id)
-        .limit(1)
-    )
-    if run_id is not None:
-        held = held.where(Query.run_id == run_id)
-    if exclude:
-        held = held.where(Query.id.notin_(list(exclude)))
-    row = session.execute(held).first()
+    by_run, excluding = run_id is not None, bool(exclude)
+    # (parameter names differ from the columns': an UPDATE would take a column's name as a value to SET)
+    params = {"caller": caller.id, "now": now, "of_run": run_id, "exclude": list(exclude)}
+    row = _held_statement(by_run, excluding).first(conn, params)
     if row is not None:
-        return Lease(query=row.Query, assignment=row.Assignment)
-
-    candidate = select(Query).where(_available(caller, now, run_id, exclude)).order_by(Query.id).limit(1)
-    query = session.scalars(_for_update(session, candidate, skip_locked=True, of=Query)).first()
-    if query is None:
-        return None
-    expires = now + timedelta(seconds=lease_s)
-    swapped = secrets.randbelow(2) == 1
-    assignment = session.scalars(
-        select(Assignment).where(Assignment.query_id == query.id, Assignment.annotator_id == caller.id)
-    ).first()
-    if assignment is None:
-        assignment = Assignment(query_id=query.id, annotator_id=caller.id, swapped=swapped, expires_at=expires)
-        session.add(assignment)
-    else:  # this annotator's earlier lease ran out: lease it anew, shown the same way round (a page
-        # still open on the old lease then answers in the order it shows)
-        assignment.created_at, assignment.expires_at = now, expires
-    session.flush()
-    _refresh_capacity(session, query, now)
-    return Lease(query=query, assignment=assignment)
+        query, assignment_id, swapped, expires_at = row, row.assignment_id, row.swapped, row.expires_at
+    else:
+        expires = now + timedelta(seconds=lease_s)
+        query = _lease_statement(by_run, excluding).first(conn, {**params, "expires": expires})
+        if query is None:
+            if run_id is not None and _run_exists.first(conn, {"run_id": run_id}) is None:
+                raise NotFound(f"run {run_id} does not exist")
+            return None
+        assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
+            conn, {"leased": query.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now,
+                   "expires": expires})
+    segments = [SegmentRow(*s, *(() if with_truth else (None,)))
+                for s in _segments_statement(with_truth).rows(conn, {"query_id": query.id})]
+    status = query.status
+    if status == "assigned" and row is not None and row.lease_expires_at is not None and row.lease_expires_at <= now:
+        status = "ready"  # effective_status of a held lease's query whose earliest lease ran out
+    return Lease(query.id, query.batch_id, query.run_id, status, query.video_first, query.video_second, query.video,
+                 query.reference_step_reward, segments, assignment_id, swapped, expires_at)
 
 
 OUTCOME_OF = {
@@ -501,78 +594,127 @@ def canonical_outcome(choice: str, swapped: bool) -> str:
     return OUTCOME_OF[(swapped, choice)]
 
 
-def submit_label(session: Session, caller: Principal, query_id: int, data: schemas.LabelIn) -> Label:
-    query = get_query(session, caller, query_id, lock=True)
+@dataclass(frozen=True)
+class LabelRow:
+    """A stored label, as `label` answers it."""
+
+    id: int
+    query_id: int
+    batch_id: int
+    run_id: int
+    annotator_id: int
+    source: str
+    choice: str
+    outcome: str
+    swapped: bool
+    response_ms: int | None
+    created_at: datetime
+    age_steps: int | None
+    age_updates: int | None
+    age_s: float
+
+
+@functools.cache
+def _label_read_statement() -> Prepared:
+    """The query (row-locked on PostgreSQL), the caller's open lease of it, whether the caller
+    labelled it already, its batch's selection point, and (for SQLite, whose writer holds the
+    database) the run's last reported position."""
+    q, a, lab, b, r = _queries.c, _assignments.c, _labels.c, _batches.c, _runs.c
+    caller = bindparam("caller")
+    return Prepared(
+        select(q.status, q.run_id, q.batch_id, q.n_labels, q.n_skips, q.labels_wanted, q.max_skips,
+               a.id.label("assignment_id"), a.swapped, a.expires_at,
+               exists().where(lab.query_id == q.id, lab.annotator_id == caller).label("labeled"),
+               b.step, b.updates, b.created_at.label("batch_created_at"), r.progress_step, r.progress_updates)
+        .select_from(_queries.join(_batches, b.id == q.batch_id).join(_runs, r.id == q.run_id).outerjoin(
+            _assignments, and_(a.query_id == q.id, a.annotator_id == caller, a.finished_at.is_(None))))
+        .where(q.id == bindparam("query_id"))
+        .with_for_update(of=_queries)
+    )
+
+
+def _live(now):
+    a, q = _assignments.c, _queries.c
+    return and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now)
+
+
+@functools.cache
+def _label_update_statements():
+    """The query after a label: final (`labeled`), or its capacity from the live leases left."""
+    q, a = _queries.c, _assignments.c
+    now = bindparam("now", type_=UTCDateTime())
+    labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
+    final = update(_queries).where(q.id == bindparam("query_id")).values(
+        n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
+    full = labels_now + select(func.count()).where(_live(now)).scalar_subquery() >= q.labels_wanted
+    earliest = select(func.min(a.expires_at)).where(_live(now)).scalar_subquery()
+    open_ = update(_queries).where(q.id == bindparam("query_id")).values(
+        n_labels=labels_now, n_skips=skips_now,
+        status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    finish_assignment = update(_assignments).where(a.id == bindparam("assignment_id")).values(finished_at=now)
+    # the run's row lock (FOR NO KEY UPDATE on PostgreSQL; SQLite's writer holds the database)
+    # serialises label inserts within a run, and gives the trainer's last reported position
+    lock_run = (select(_runs.c.progress_step, _runs.c.progress_updates).where(_runs.c.id == bindparam("run_id"))
+                .with_for_update(key_share=True))
+    others_live = select(func.count()).select_from(_assignments).where(
+        a.query_id == bindparam("query_id"), a.finished_at.is_(None), a.expires_at > now,
+        a.annotator_id != bindparam("caller"))
+    insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
+        _labels.c.id)
+    return tuple(map(Prepared, (final, open_, finish_assignment, lock_run, others_live, insert_label)))
+
+
+_LABEL_FIELDS = ("query_id", "run_id", "batch_id", "annotator_id", "assignment_id", "choice", "outcome", "source",
+                 "swapped", "response_ms", "created_at", "age_steps", "age_updates", "age_s")
+
+
+def submit_label(db: Session | Connection, caller: Principal, query_id: int, data: schemas.LabelIn) -> LabelRow:
+    conn = _connection(db)
     now = utcnow()
-    if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == caller.id)):
+    final_update, open_update, finish_assignment, lock_run, others_live, insert_label = _label_update_statements()
+    row = _label_read_statement().first(conn, {"query_id": query_id, "caller": caller.id})
+    if row is None:
+        raise NotFound(f"query {query_id} does not exist")
+    if row.labeled:
         raise Conflict(f"you have already labeled query {query_id}")
-    if query.status not in LEASABLE:
-        raise Conflict(f"query {query_id} is {query.status}: it takes no labels")
-    assignment = session.scalars(
-        select(Assignment).where(
-            Assignment.query_id == query_id, Assignment.annotator_id == caller.id, Assignment.finished_at.is_(None)
-        )
-    ).first()
-    if assignment is None:
+    if row.status not in LEASABLE:
+        raise Conflict(f"query {query_id} is {row.status}: it takes no labels")
+    if row.assignment_id is None:
         raise Conflict(f"query {query_id} is not assigned to you: get it from /api/v1/queries/next first")
-    if assignment.expires_at <= now:
-        others, _ = _live_leases(session, query_id, now, except_annotator=caller.id)
-        if query.n_labels + others >= query.labels_wanted:
+    if row.expires_at <= now:
+        (others,) = others_live.first(conn, {"query_id": query_id, "now": now, "caller": caller.id})
+        if row.n_labels + others >= row.labels_wanted:
             raise Conflict(f"your lease on query {query_id} expired and someone else holds it now")
-    assignment.finished_at = now
-    if data.choice == "skip":
-        query.n_skips += 1
-    else:
-        query.n_labels += 1
-    final = query.n_labels >= query.labels_wanted or query.n_skips >= query.max_skips
-    if final:
-        query.status, query.finished_at, query.lease_expires_at = "labeled", now, None
-        session.flush()
-    else:
-        session.flush()
-        _refresh_capacity(session, query, now)
+    n_labels, n_skips = row.n_labels + (data.choice != "skip"), row.n_skips + (data.choice == "skip")
+    final = n_labels >= row.labels_wanted or n_skips >= row.max_skips
+    finish_assignment.run(conn, {"assignment_id": row.assignment_id, "now": now})
+    (final_update if final else open_update).run(
+        conn, {"query_id": query_id, "labels_now": n_labels, "skips_now": n_skips, "now": now})
     # Last, under the run's lock: the batch's completion and the insert that takes the label id,
     # then the caller commits. The completion check must come after the lock: two labels that
     # finish a batch's last two queries at once would each see the other's query still open
     # (PostgreSQL reads what was committed when each statement starts) and leave the batch open.
-    _lock_run(session, query.run_id)
+    progress_step, progress_updates = row.progress_step, row.progress_updates
+    if conn.dialect.name == "postgresql":
+        progress_step, progress_updates = lock_run.first(conn, {"run_id": row.run_id})
     if final:
-        _finish_batch_if_done(session, query.batch_id, now)
-    age_steps, age_updates, age_s = _answer_age(session, query, now)
-    label = Label(
-        query_id=query_id,
-        run_id=query.run_id,
-        batch_id=query.batch_id,
-        annotator_id=caller.id,
-        assignment_id=assignment.id,
-        choice=data.choice,
-        outcome=canonical_outcome(data.choice, assignment.swapped),
-        source=caller.label_source,
-        swapped=assignment.swapped,
-        response_ms=data.response_ms,
-        created_at=now,
-        age_steps=age_steps,
-        age_updates=age_updates,
-        age_s=age_s,
-    )
-    session.add(label)
-    session.flush()
-    return label
-
-
-def _answer_age(session: Session, query: Query, now: datetime) -> tuple[int | None, int | None, float]:
-    """How old `query` is now: env steps and SAC updates since its pairs were selected, by the
-    run's last progress report (read under the run's lock), and seconds since its batch's post."""
-    row = session.execute(
-        select(Batch.step, Batch.updates, Batch.created_at, Run.progress_step, Run.progress_updates)
-        .join(Run, Run.id == Batch.run_id).where(Batch.id == query.batch_id)
-    ).one()
+        _finish_batch_if_done(conn, row.batch_id, now)
 
     def since(selected: int | None, latest: int | None) -> int | None:
         return None if selected is None or latest is None else max(0, latest - selected)
 
-    return (since(row.step, row.progress_step), since(row.updates, row.progress_updates),
-            max(0.0, (now - row.created_at).total_seconds()))
+    label = dict(
+        query_id=query_id, run_id=row.run_id, batch_id=row.batch_id, annotator_id=caller.id,
+        assignment_id=row.assignment_id, choice=data.choice, outcome=canonical_outcome(data.choice, row.swapped),
+        source=caller.label_source, swapped=row.swapped, response_ms=data.response_ms, created_at=now,
+        # how old the query is now: env steps and SAC updates since its pairs were selected, by
+        # the run's last progress report (read under the run's lock), and seconds since its post
+        age_steps=since(row.step, progress_step), age_updates=since(row.updates, progress_updates),
+        age_s=max(0.0, (now - row.batch_created_at).total_seconds()),
+    )
+    (label_id,) = insert_label.first(conn, {f"new_{name}": value for name, value in label.items()})
+    del label["assignment_id"]
+    return LabelRow(id=label_id, **label)
 
 
 def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label]:

@@ -8,7 +8,7 @@ from . import schemas
 from .auth import Principal
 from .media import MediaStore
 from .models import Batch, Label, Query, Segment
-from .repository import Lease, effective_status
+from .repository import LabelRow, Lease, effective_status
 
 SEES_TRUE_REWARDS = ("admin", "teacher")
 
@@ -22,7 +22,7 @@ def segment_public(segment: Segment, caller: Principal) -> schemas.SegmentPublic
     )
 
 
-def label_public(label: Label, annotator_name: str | None = None) -> schemas.LabelPublic:
+def label_public(label: Label | LabelRow, annotator_name: str | None = None) -> schemas.LabelPublic:
     return schemas.LabelPublic(
         id=label.id,
         query_id=label.query_id,
@@ -71,25 +71,25 @@ def query_public(
     )
 
 
-def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: int, now: datetime) -> schemas.AssignedQuery:
+def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: int) -> schemas.AssignedQuery:
     """A leased query in the order this annotator is shown it (swapped or not)."""
-    query, assignment = lease.query, lease.assignment
-    segments = [segment_public(s, caller) for s in query.segments]
-    videos = [query.video_first, query.video_second]
-    if assignment.swapped:
+    segments = [schemas.SegmentPublic(start_step=s.start_step, length=s.length, episode=s.episode,
+                                      true_rewards=_truth(s.true_rewards, caller)) for s in lease.segments]
+    videos = [lease.video_first, lease.video_second]
+    if lease.swapped:
         segments.reverse()
         videos.reverse()
     return schemas.AssignedQuery(
-        id=query.id,
-        batch_id=query.batch_id,
-        run_id=query.run_id,
-        status=effective_status(query, now),
+        id=lease.query_id,
+        batch_id=lease.batch_id,
+        run_id=lease.run_id,
+        status=lease.status,
         segments=segments,
         videos=schemas.Videos(left=_url(media, videos[0], ttl_s), right=_url(media, videos[1], ttl_s)),
-        video=query.video,
-        reference_step_reward=_truth(query.reference_step_reward, caller),
-        lease_expires_at=assignment.expires_at,
-        assignment_id=assignment.id,
+        video=lease.video,
+        reference_step_reward=_truth(lease.reference_step_reward, caller),
+        lease_expires_at=lease.expires_at,
+        assignment_id=lease.assignment_id,
     )
 
 

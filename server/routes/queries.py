@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from .. import repository as repo
 from .. import schemas, views
 from ..auth import Principal
-from ..deps import Id, LabelerDep, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
+from ..deps import Id, LabelerDep, MediaDep, ReadSession, SettingsDep, TrainerDep
 from ..media import MediaError, check_video
 from ..models import utcnow
 from ..schemas import error_responses
@@ -24,25 +24,31 @@ router = APIRouter(prefix="/api/v1/queries", tags=["queries"])
     response_model=schemas.AssignedQuery,
     responses={204: {"description": "No query is ready for this annotator."}, **error_responses(401, 403, 404, 422, 503)},
 )
-def next_query(
+async def next_query(
+    request: Request,
     caller: LabelerDep,
-    session: WriteSession,
-    media: MediaDep,
-    settings: SettingsDep,
     run_id: Annotated[int | None, Query(ge=1, le=schemas.DB_INT_MAX, description="Only queries of this run.")] = None,
     exclude: Annotated[list[schemas.DbId], Query(max_length=20, description="Query ids not to hand back now.")] = [],  # noqa: B006
 ):
     """Lease the next query to the caller, in the order they are shown it."""
-    if run_id is not None:
-        repo.get_run(session, caller, run_id)
-    lease = repo.next_query(session, caller, run_id, settings.lease_s, exclude)
-    if lease is None:
-        session.rollback()
+    # One hand-off to a thread for the whole request, and the answer serialised once
+    # (returned as a Response, so FastAPI does not validate it again against response_model).
+    body = await request.app.state.db.run_write(_lease, request.app.state, caller, run_id, exclude)
+    if body is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    # built before the commit: a lazy load afterwards would open a second write transaction
-    answer = views.assigned_public(lease, caller, media, settings.media_url_ttl_s, utcnow())
-    session.commit()
-    return answer
+    return Response(body, media_type="application/json")
+
+
+def _lease(state, caller: Principal, run_id: int | None, exclude: list[int]) -> bytes | None:
+    settings = state.settings
+    with state.db.connection(write=True) as connection:
+        lease = repo.next_query(connection, caller, run_id, settings.lease_s, exclude,
+                                with_truth=caller.role in views.SEES_TRUE_REWARDS)
+        if lease is None:
+            return None
+        body = views.assigned_public(lease, caller, state.media, settings.media_url_ttl_s).model_dump_json()
+        connection.commit()
+    return body.encode()
 
 
 @router.get("/waiting", response_model=schemas.Waiting, responses=error_responses(401, 403, 422, 503))
@@ -59,11 +65,17 @@ def waiting(
 
 @router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic,
              responses=error_responses(401, 403, 404, 409, 422, 503))
-def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, session: WriteSession):
+async def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, request: Request):
     """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
-    label = repo.submit_label(session, caller, query_id, data)
-    session.commit()
-    return views.label_public(label, caller.name)
+    body = await request.app.state.db.run_write(_label, request.app.state.db, caller, query_id, data)
+    return Response(body, status_code=status.HTTP_201_CREATED, media_type="application/json")
+
+
+def _label(db, caller: Principal, query_id: int, data: schemas.LabelIn) -> bytes:
+    with db.connection(write=True) as connection:
+        label = repo.submit_label(connection, caller, query_id, data)
+        connection.commit()  # the answer is acknowledged only once it is durable
+    return views.label_public(label, caller.name).model_dump_json().encode()
 
 
 @router.put(
