@@ -8,7 +8,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
 
 from .models import Annotator
@@ -37,7 +37,7 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def lookup(session: Session, token: str) -> Principal | None:
+def lookup(session: Session | Connection, token: str) -> Principal | None:
     row = session.execute(
         select(Annotator.id, Annotator.name, Annotator.role).where(
             Annotator.token_hash == hash_token(token), Annotator.revoked_at.is_(None)
@@ -46,7 +46,7 @@ def lookup(session: Session, token: str) -> Principal | None:
     return None if row is None else Principal(row.id, row.name, row.role)
 
 
-def lookup_session(session: Session, cookie: tuple[int, int]) -> Principal | None:
+def lookup_session(session: Session | Connection, cookie: tuple[int, int]) -> Principal | None:
     """The caller of a session cookie `(annotator id, epoch)`: not revoked, and not logged out since."""
     annotator_id, epoch = cookie
     row = session.execute(

@@ -16,7 +16,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeVar
 
-from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
@@ -96,9 +95,13 @@ class Database:
         self.engine = engine
         self.is_sqlite = is_sqlite(engine)
         write_engine = engine
-        # SQLite's writes are one at a time anyway: the hot path's run on one thread of their
-        # own, so they queue in order there instead of as 30 pool threads woken in turn for the
-        # single write connection (a lock hand-off and a GIL switch each)
+        # The hot path's writes run on threads of their own, as many as there are connections to
+        # write on. SQLite's writes are one at a time anyway: they queue in order on one thread
+        # instead of as 30 pool threads woken in turn for the single write connection (a lock
+        # hand-off and a GIL switch each). A plain executor also costs less per call than the
+        # thread pool FastAPI uses for sync endpoints.
+        size = getattr(engine.pool, "size", None)  # a QueuePool's connections (others: a few threads)
+        self._writers = 1 if self.is_sqlite else size() if callable(size) else 8
         self._writer: ThreadPoolExecutor | None = None  # made at the first write, ended by dispose()
         if self.is_sqlite:
             write_engine = create_engine(
@@ -130,11 +133,9 @@ class Database:
             yield connection
 
     async def run_write(self, work: Callable[..., T], *args) -> T:
-        """`work(*args)`, which writes, off the event loop: on SQLite's writer thread, else in the thread pool."""
-        if not self.is_sqlite:
-            return await run_in_threadpool(work, *args)
+        """`work(*args)`, which writes, off the event loop, on the writer threads."""
         if self._writer is None:  # (on the event loop's thread: no race)
-            self._writer = ThreadPoolExecutor(1, thread_name_prefix="sqlite-writer")
+            self._writer = ThreadPoolExecutor(self._writers, thread_name_prefix="db-writer")
         return await asyncio.get_running_loop().run_in_executor(self._writer, work, *args)
 
     @classmethod

@@ -92,15 +92,18 @@ async def _cached_principal(request: Request, key: str, find, value,
 
 
 def _find(request: Request, find, value) -> Principal | None:
-    with request.app.state.db.session(write=False) as session:
-        return find(session, value)
+    with request.app.state.db.connection(write=False) as connection:
+        return find(connection, value)
 
 
 def require(*roles: str):
     """A dependency that admits the given roles, and admins always."""
     allowed = set(roles) | {"admin"}
 
-    async def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+    async def check(request: Request) -> Principal:
+        # current_principal called here rather than as a sub-dependency: one level fewer for
+        # FastAPI to resolve on every request
+        principal = await current_principal(request)
         if principal.role not in allowed:
             raise HTTPException(403, f"role {principal.role!r} may not do this; needs one of: {', '.join(sorted(allowed))}")
         return principal
