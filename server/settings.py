@@ -29,6 +29,9 @@ class Settings(BaseSettings):
         "FULL", description="SQLite's synchronous pragma. FULL: a 201 survives power loss; NORMAL: survives a process crash."
     )
     db_pool_size: int = Field(20, ge=1, description="Connections per worker process (PostgreSQL).")
+    telemetry: bool = Field(
+        False, description="FastAPI's OpenTelemetry spans, metrics and logs, for a configured provider. Off: no "
+        "per-request check for one (it cost a few percent of the service's CPU per request).")
     auth_cache_s: float = Field(
         2.0, ge=0, description="How long a worker trusts a token lookup; a revoked token stops working within this time."
     )
