@@ -163,10 +163,11 @@ def media_prune(
 
 def _register_trainer_commands() -> None:
     from launcher.demo import demo
-    from trainer.cli import teacher, train
+    from trainer.cli import render_policy, teacher, train
 
     app.command("train")(train)
     app.command("teacher")(teacher)
+    app.command("render-policy")(render_policy)
     app.command("demo")(demo)
 
 

@@ -222,3 +222,27 @@ def teacher(
             client.close()
     typer.echo(f"labelled {stats.labels} queries ({', '.join(f'{k} {v}' for k, v in stats.by_choice.items())}); "
                f"{stats.conflicts} lost to expired leases")
+
+
+def render_policy(
+    run: Annotated[Path, typer.Argument(help="A run folder (its checkpoint/ holds the policy).")],
+    out: Annotated[Path, typer.Argument(help="The MP4 file to write.")],
+    episodes: Annotated[int, typer.Option(min=1, max=100, help="Deterministic episodes, one after the other.")] = 1,
+    seed: Annotated[int, typer.Option(help="Seed of the first episode's environment (then +1 per episode).")] = 0,
+    max_steps: Annotated[Optional[int], typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
+    size: Annotated[int, typer.Option(min=16, max=1024, help="Width and height of the video, a multiple of 16.")] = 224,
+) -> None:
+    """Render a run's policy (its last checkpoint) to a video file, with each episode's return."""
+    from .result import load_run
+    from .result import render_policy as render
+
+    if size % 16:
+        raise typer.BadParameter(f"{size} is not a multiple of 16", param_hint="--size")
+    try:
+        result = load_run(run)
+    except FileNotFoundError as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN") from None
+    for episode in render(result, out, episodes=episodes, seed=seed, max_steps=max_steps, size=size):
+        typer.echo(f"episode {episode['episode']} (seed {episode['seed']}): {episode['steps']} steps, "
+                   f"return {episode['return']:.1f}, learned reward's return {episode['learned_return']:.1f}")
+    typer.echo(f"wrote {out} (step {result.step} of the run, {result.queries} queries asked)")
