@@ -18,7 +18,7 @@ import re
 from starlette.routing import get_route_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-VIDEO_UPLOAD = re.compile(r"^/api/v1/queries/[^/]+/videos/[^/]+/?$")
+VIDEO_UPLOAD = re.compile(r"^/api/v1/(queries/[^/]+/videos/[^/]+|runs/[^/]+/evaluations/[^/]+/video)/?$")
 
 
 class BodyLimit:

@@ -106,3 +106,23 @@ class MediaStore:
     def verify(self, sha256: str, expires: int, signature: str) -> bool:
         # compared as bytes: compare_digest refuses a str with characters beyond ASCII
         return expires >= time.time() and hmac.compare_digest(self.sign(sha256, expires).encode(), signature.encode())
+
+
+async def read_video(request, limit: int) -> tuple[bytes, str]:
+    """An uploaded video's bytes and content type, read as a stream up to `limit` bytes (413
+    beyond it), refused when empty or not an MP4 or WebM."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise MediaError(413, f"video of {int(declared)} bytes exceeds the limit of {limit} bytes")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise MediaError(413, f"video exceeds the limit of {limit} bytes")
+        chunks.append(chunk)
+    data = b"".join(chunks)
+    if not data:
+        raise MediaError(422, "empty body: send the video's bytes")
+    check_video(data, content_type)
+    return data, content_type

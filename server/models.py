@@ -254,3 +254,19 @@ class Label(Base):
     age_s: Mapped[float | None] = mapped_column(Float)
 
     annotator: Mapped[Annotator] = relationship(lazy="joined")
+
+
+class Evaluation(Base):
+    """A video of the run's policy at one of its evaluations: one deterministic episode, rendered
+    by the trainer's render worker and uploaded with the step and the queries asked by then."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (UniqueConstraint("run_id", "step", name="uq_evaluations_run_step"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    step: Mapped[int] = mapped_column(Integer)
+    queries: Mapped[int] = mapped_column(Integer)
+    labels: Mapped[int] = mapped_column(Integer)
+    video: Mapped[str] = mapped_column(ForeignKey("videos.sha256"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)

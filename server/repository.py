@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session, aliased, selectinload
 from . import schemas
 from .auth import Principal, hash_token, new_token
 from .prepared import Prepared
-from .models import Annotator, Assignment, Batch, Label, Metric, Query, Run, Segment, UTCDateTime, Video, utcnow
+from .models import Annotator, Assignment, Batch, Evaluation, Label, Metric, Query, Run, Segment, UTCDateTime, Video, utcnow
 
 FINAL_STATUSES = ("labeled", "expired", "withdrawn")
 LEASABLE = ("ready", "assigned")
@@ -371,8 +371,18 @@ def attach_video(session: Session, query: Query, side: str, sha256: str, content
     if not check_video_change(query, side, sha256):
         return False
     column = _video_column(side)
-    # two uploads of the same new file may race: the second insert changes nothing; a file that
-    # was pruned and now uploaded again (MediaStore.save wrote it anew) is no longer pruned
+    store_video_row(session, sha256, content_type, size)
+    setattr(query, column, sha256)
+    if query.video_first and query.video_second:
+        query.status = "ready"
+        return True
+    return False
+
+
+def store_video_row(session: Session, sha256: str, content_type: str, size: int) -> None:
+    """The row of a stored video file. Two uploads of the same new file may race: the second
+    insert changes nothing; a file that was pruned and now uploaded again (MediaStore.save wrote
+    it anew) is no longer pruned."""
     dialect = session.get_bind().dialect.name
     insert = postgresql_insert if dialect == "postgresql" else sqlite_insert
     session.execute(
@@ -380,11 +390,24 @@ def attach_video(session: Session, query: Query, side: str, sha256: str, content
         .values(sha256=sha256, content_type=content_type, size_bytes=size, created_at=utcnow())
         .on_conflict_do_update(index_elements=["sha256"], set_={"pruned_at": None})
     )
-    setattr(query, column, sha256)
-    if query.video_first and query.video_second:
-        query.status = "ready"
-        return True
-    return False
+
+
+def put_evaluation(session: Session, run: Run, step: int, queries: int, labels: int, sha256: str) -> Evaluation:
+    """The run's evaluation video at `step`: new, or replaced (a resumed run renders it again)."""
+    evaluation = session.scalars(
+        _for_update(session, select(Evaluation).where(Evaluation.run_id == run.id, Evaluation.step == step))).first()
+    if evaluation is None:
+        evaluation = Evaluation(run_id=run.id, step=step, queries=queries, labels=labels, video=sha256)
+        session.add(evaluation)
+    else:
+        evaluation.queries, evaluation.labels, evaluation.video = queries, labels, sha256
+    session.flush()
+    return evaluation
+
+
+def list_evaluations(session: Session, run: Run) -> list[Evaluation]:
+    """Latest first."""
+    return list(session.scalars(select(Evaluation).where(Evaluation.run_id == run.id).order_by(Evaluation.step.desc())))
 
 
 def effective_status(query: Query, now: datetime) -> str:
@@ -881,7 +904,9 @@ def prunable_videos(session: Session, before: datetime, *, lock: bool = False,
         or_(Query.video_first == Video.sha256, Query.video_second == Video.sha256),
         or_(Query.status.notin_(FINAL_STATUSES), Query.finished_at.is_(None), Query.finished_at >= before),
     )
-    stmt = select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use).order_by(Video.created_at)
+    policy_video = exists().where(Evaluation.video == Video.sha256)  # kept for as long as its run
+    stmt = (select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use, ~policy_video)
+            .order_by(Video.created_at))
     if among is not None:
         stmt = stmt.where(Video.sha256.in_(among))
     return list(session.scalars(stmt.with_for_update() if lock else stmt))

@@ -139,6 +139,18 @@ class ProgressPublic(BaseModel):
     at: datetime
 
 
+class EvaluationPublic(BaseModel):
+    """A video of the run's policy at one evaluation (one deterministic episode)."""
+
+    id: int
+    run_id: int
+    step: int = Field(description="Env steps the run had taken.")
+    queries: int = Field(description="Queries asked by then.")
+    labels: int = Field(description="Labels the reward had been trained on by then.")
+    video: str = Field(description="Signed URL of the MP4 or WebM.")
+    created_at: datetime
+
+
 class MetricsIn(Input):
     step: int = Field(ge=0, le=DB_INT_MAX)
     values: dict[MetricName, FiniteFloat] = Field(min_length=1, max_length=200)

@@ -7,7 +7,7 @@ from datetime import datetime
 from . import schemas
 from .auth import Principal
 from .media import MediaStore
-from .models import Batch, Label, Query, Segment
+from .models import Batch, Evaluation, Label, Query, Segment
 from .repository import LabelRow, Lease, effective_status
 
 SEES_TRUE_REWARDS = ("admin", "teacher")
@@ -113,3 +113,9 @@ def batch_public(
         withdrew=list(withdrew),
         queries=queries or [],
     )
+
+
+def evaluation_public(evaluation: Evaluation, media: MediaStore, ttl_s: int) -> schemas.EvaluationPublic:
+    return schemas.EvaluationPublic(id=evaluation.id, run_id=evaluation.run_id, step=evaluation.step,
+                                    queries=evaluation.queries, labels=evaluation.labels,
+                                    video=media.signed_url(evaluation.video, ttl_s), created_at=evaluation.created_at)

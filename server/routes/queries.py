@@ -12,7 +12,7 @@ from .. import repository as repo
 from .. import schemas, views
 from ..auth import Principal
 from ..deps import Id, LabelerDep, MediaDep, ReadSession, SettingsDep, TrainerDep
-from ..media import MediaError, check_video
+from ..media import read_video
 from ..models import utcnow
 from ..schemas import error_responses
 
@@ -98,21 +98,7 @@ async def put_video(
     settings: SettingsDep,
 ):
     """Upload one side's video (left: the first segment). The query is `ready` once both are there."""
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    limit = settings.max_video_bytes
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise MediaError(413, f"video of {int(declared)} bytes exceeds the limit of {limit} bytes")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise MediaError(413, f"video exceeds the limit of {limit} bytes")
-        chunks.append(chunk)
-    data = b"".join(chunks)
-    if not data:
-        raise MediaError(422, "empty body: send the video's bytes")
-    check_video(data, content_type)
+    data, content_type = await read_video(request, settings.max_video_bytes)
     return await run_in_threadpool(_store_video, request, caller, query_id, side, data, content_type, media, settings)
 
 

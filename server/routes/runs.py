@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query, Request, Response, status
+from fastapi import APIRouter, Header, Path, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
 from .. import repository as repo
 from .. import schemas, views
-from ..deps import AdminDep, Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
+from ..deps import AdminDep, AnyRoleDep, Id, MediaDep, ReadSession, SettingsDep, TrainerDep, WriteSession
+from ..media import read_video
 from ..models import utcnow
 from ..schemas import error_responses
 
@@ -190,3 +193,57 @@ def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Requ
     return StreamingResponse(
         lines(), media_type="application/x-ndjson", headers={"Content-Disposition": f'attachment; filename="{filename}"'}
     )
+
+
+@router.put(
+    "/{run_id}/evaluations/{step}/video",
+    response_model=schemas.EvaluationPublic,
+    responses=error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")},
+        }
+    },
+)
+async def put_evaluation_video(
+    run_id: Id,
+    step: Annotated[int, Path(ge=0, le=schemas.DB_INT_MAX, description="The env step of the evaluation.")],
+    request: Request,
+    caller: TrainerDep,
+    media: MediaDep,
+    settings: SettingsDep,
+    queries: Annotated[int, Query(ge=0, le=schemas.DB_INT_MAX, description="Queries asked by then.")],
+    labels: Annotated[int, Query(ge=0, le=schemas.DB_INT_MAX, description="Labels trained on by then.")],
+):
+    """A video of the policy at an evaluation (one deterministic episode); again at the same
+    step replaces it."""
+    data, content_type = await read_video(request, settings.max_video_bytes)
+    return await run_in_threadpool(_store_evaluation, request, caller, run_id, step, queries, labels, data,
+                                   content_type, media, settings)
+
+
+def _store_evaluation(request: Request, caller, run_id: int, step: int, queries: int, labels: int, data: bytes,
+                      content_type: str, media, settings) -> schemas.EvaluationPublic:
+    db = request.app.state.db
+    with db.session(write=False) as session:  # refuse before writing a file that would not be used
+        run = repo.get_run(session, caller, run_id)
+        if run.status != "running":
+            raise repo.Conflict(f"run {run_id} is {run.status}: it takes no more evaluations")
+    sha256 = hashlib.sha256(data).hexdigest()
+    media.save(data, content_type)
+    with db.session(write=True) as session:
+        run = repo.get_run(session, caller, run_id)
+        repo.store_video_row(session, sha256, content_type, len(data))
+        evaluation = repo.put_evaluation(session, run, step, queries, labels, sha256)
+        media.save(data, content_type)  # as for a query's video: written again if a prune took it meanwhile
+        answer = views.evaluation_public(evaluation, media, settings.media_url_ttl_s)
+        session.commit()
+        return answer
+
+
+@router.get("/{run_id}/evaluations", response_model=list[schemas.EvaluationPublic], responses=RUN_ERRORS)
+def list_evaluations(run_id: Id, caller: AnyRoleDep, session: ReadSession, media: MediaDep, settings: SettingsDep):
+    """The policy's videos, latest first (for the dashboard, and the labelling page on request)."""
+    run = repo.get_run(session, caller, run_id)
+    return [views.evaluation_public(e, media, settings.media_url_ttl_s) for e in repo.list_evaluations(session, run)]

@@ -93,6 +93,8 @@ CALLERS: dict[str, tuple[str, ...]] = {
     "GET /api/v1/runs/{run_id}/stats": TRAINER,
     "PUT /api/v1/runs/{run_id}/progress": TRAINER,
     "GET /api/v1/runs/{run_id}/pace": TRAINER,
+    "PUT /api/v1/runs/{run_id}/evaluations/{step}/video": TRAINER,
+    "GET /api/v1/runs/{run_id}/evaluations": ("labeler", "trainer"),
     "GET /api/v1/runs/{run_id}/export": (),
     "GET /api/v1/batches/{batch_id}": TRAINER,
     "POST /api/v1/batches/{batch_id}/close": TRAINER,
