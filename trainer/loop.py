@@ -320,12 +320,21 @@ class Trainer:
         config, c = self.config, self.counters
         env = make_env(config.env, config.seed + 100_000 + c.step)
         returns, successes, episodes = [], [], []
-        for _ in range(config.eval_episodes):
+        # the first episode's simulator states, for the service's policy video (rendered by the
+        # render worker, never here)
+        video = getattr(self.label_source, "evaluation_video", None)
+        states: list[np.ndarray] = []
+        for episode in range(config.eval_episodes):
             obs, total, success, done = env.reset(), 0.0, 0.0, False
             inputs, rewards = [], []
+            record = video is not None and episode == 0
+            if record:
+                states.append(env.sim_state())
             while not done:
                 action = self.agent.act(obs, deterministic=True)
                 result = env.step(action)
+                if record:
+                    states.append(env.sim_state())
                 inputs.append(np.concatenate([obs, action]))
                 rewards.append(result.reward)
                 total += result.reward
@@ -349,6 +358,8 @@ class Trainer:
         report = getattr(self.label_source, "report", None)
         if report is not None:  # the dashboard's learning curves
             report(c.step, {k: v for k, v in row.items() if k != "step"})
+        if video is not None:
+            video(c.step, c.queries, c.labels, np.asarray(states))
         return row
 
     def _onpolicy_reward_quality(self, eval_episodes: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:

@@ -121,6 +121,7 @@ class SegmentRenderer:
         else:  # pragma: no cover - make_env only makes the two
             raise TypeError(f"no renderer for {type(self.env).__name__}")
         self.fps = video_fps(self.env, spec.max_fps)
+        self.step_rate = video_fps(self.env, max_fps=10_000)  # env steps per second of simulated time
         self._model.vis.quality.offsamples = 0
         self._model.vis.global_.offwidth = max(self._model.vis.global_.offwidth, spec.width)
         self._model.vis.global_.offheight = max(self._model.vis.global_.offheight, spec.height)

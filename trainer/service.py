@@ -137,6 +137,11 @@ class ServiceClient:
             raise
         return True
 
+    def put_evaluation_video(self, run_id: int, step: int, queries: int, labels: int, data: bytes) -> None:
+        """The policy's video at an evaluation (again at the same step replaces it)."""
+        self.request("PUT", f"/api/v1/runs/{run_id}/evaluations/{step}/video", content=data,
+                     params={"queries": queries, "labels": labels}, headers={"Content-Type": "video/mp4"})
+
     def batches(self, run_id: int) -> list[dict]:
         return self.request("GET", f"/api/v1/runs/{run_id}/batches").json()
 
@@ -161,6 +166,25 @@ class RenderJob:
     query_id: int
     first_states: np.ndarray  # [H, sim_state_dim]
     second_states: np.ndarray
+
+
+@dataclass(frozen=True)
+class PolicyJob:
+    """One deterministic evaluation episode of the policy, to render and upload as the run's
+    evaluation video at `step`."""
+
+    run_id: int
+    step: int
+    queries: int
+    labels: int
+    states: np.ndarray  # [T + 1, sim_state_dim]: before each step and after the last
+
+
+@dataclass(frozen=True)
+class PolicyDone:
+    step: int
+    ok: bool
+    error: str = ""
 
 
 @dataclass(frozen=True)
@@ -200,6 +224,9 @@ def _render_worker(env_name: str, width: int, height: int, url: str, token: str,
                     withdrawn.update(cancelled.get_nowait())
                 except queue.Empty:
                     break
+            if isinstance(job, PolicyJob):
+                results.put(_render_policy(job, renderer, client, encode_mp4))
+                continue
             if job.query_id in withdrawn:
                 continue
             try:
@@ -217,6 +244,18 @@ def _render_worker(env_name: str, width: int, height: int, url: str, token: str,
     client.close()
 
 
+def _render_policy(job: PolicyJob, renderer, client: ServiceClient, encode_mp4) -> PolicyDone:
+    """The episode in real time at the renderer's frame rate (at most 30 fps): every k-th state."""
+    try:
+        stride = max(1, math.ceil(renderer.step_rate / renderer.fps))
+        frames = renderer.frames(job.states[::stride])
+        client.put_evaluation_video(job.run_id, job.step, job.queries, job.labels,
+                                    encode_mp4(frames, max(1, round(renderer.step_rate / stride))))
+        return PolicyDone(job.step, True)
+    except Exception as exc:  # reported to the trainer, which logs it; the worker goes on
+        return PolicyDone(job.step, False, f"{type(exc).__name__}: {exc}")
+
+
 class RenderWorker:
     def __init__(self, env_name: str, url: str, token: str, width: int = 224, height: int = 224) -> None:
         context = mp.get_context("spawn")
@@ -230,10 +269,16 @@ class RenderWorker:
         )
         self._process.start()
         self.outstanding: set[int] = set()
+        self.policy_outstanding: set[int] = set()  # steps of evaluation videos not uploaded yet
         self.done: list[RenderDone] = []
 
     def submit(self, job: RenderJob) -> None:
         self.outstanding.add(job.query_id)
+        self._jobs.put(job)
+
+    def submit_policy(self, job: PolicyJob) -> None:
+        """An evaluation episode to render and upload, after the pairs submitted before it."""
+        self.policy_outstanding.add(job.step)
         self._jobs.put(job)
 
     def cancel(self, query_ids: list[int]) -> None:
@@ -250,6 +295,11 @@ class RenderWorker:
                 result = self._results.get(timeout=remaining) if remaining > 0 else self._results.get_nowait()
             except queue.Empty:
                 break
+            if isinstance(result, PolicyDone):
+                self.policy_outstanding.discard(result.step)
+                if not result.ok:
+                    log.error("the policy video at step %d was not uploaded: %s", result.step, result.error)
+                continue
             self.outstanding.discard(result.query_id)
             if not result.ok:
                 log.error("rendering query %d failed: %s", result.query_id, result.error)
@@ -260,12 +310,16 @@ class RenderWorker:
                                f"{len(self.outstanding)} pair(s) not uploaded")
         return finished
 
-    def wait(self, timeout_s: float) -> bool:
-        """Block until every submitted pair is uploaded (True) or `timeout_s` passes."""
+    def wait(self, timeout_s: float, *, policy: bool = False) -> bool:
+        """Block until every submitted pair (with `policy`, and evaluation video) is uploaded
+        (True) or `timeout_s` passes."""
         deadline = time.monotonic() + timeout_s
-        while self.outstanding and time.monotonic() < deadline:
+        # (a worker that died with pairs outstanding is an error poll() raises; with only videos
+        # of the policy outstanding it is not worth waiting for)
+        left = lambda: self.outstanding or (policy and self.policy_outstanding and self._process.is_alive())  # noqa: E731
+        while left() and time.monotonic() < deadline:
             self.poll(timeout_s=min(0.5, max(0.0, deadline - time.monotonic())))
-        return not self.outstanding
+        return not left()
 
     def close(self, wait: bool = True) -> None:
         """Let the worker finish what it was given (`wait`, up to 30 s), or end it now."""
@@ -407,6 +461,11 @@ class ServiceLabelSource:
             body["video"] = {**self.video, "frames": int(len(query.first_true_rewards))}
         return body
 
+    def evaluation_video(self, step: int, queries: int, labels: int, states: np.ndarray) -> None:
+        """Have the render worker draw an evaluation episode and upload it as the run's policy video."""
+        if self.renderer is not None:
+            self.renderer.submit_policy(PolicyJob(self.run_id, step, queries, labels, states))
+
     def _render(self, query_id: int, query: PendingQuery) -> None:
         if self.renderer is not None and query.first_sim_states is not None:
             self.renderer.submit(RenderJob(query_id, query.first_sim_states, query.second_sim_states))
@@ -488,7 +547,10 @@ class ServiceLabelSource:
                 self._answer(query_id)
 
     def finish(self, status: str = "finished") -> None:
-        """Mark the service run finished (it stays `running` if the trainer stops early, to resume)."""
+        """Mark the service run finished (it stays `running` if the trainer stops early, to resume),
+        once the last evaluation's video is uploaded: a finished run takes no more."""
+        if self.renderer is not None and not self.renderer.wait(120, policy=True):
+            log.warning("the render worker had not uploaded everything after 120 s; marking the run %s anyway", status)
         try:
             self.client.request("PATCH", f"/api/v1/runs/{self.run_id}", json={"status": status})
         except ServiceError as exc:

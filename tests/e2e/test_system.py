@@ -7,6 +7,7 @@ the service's, and every uploaded video is decoded.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -137,6 +138,15 @@ def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
             assert label["source"] == "scripted" and label["outcome"] == ("second" if second > first else "first")
             decoded += 1
     assert decoded == summary["queries"]
+    # one policy video per evaluation, listed latest first with the step and queries of eval.csv
+    with open(tmp_path / "run" / "eval.csv") as handle:
+        evals = list(csv.DictReader(handle))
+    videos = system.get(f"/api/v1/runs/{run_id}/evaluations")
+    assert [(v["step"], v["queries"]) for v in videos] == [(int(e["step"]), int(e["queries"])) for e in reversed(evals)]
+    for video in videos:  # a whole episode, in real time at up to 30 fps (walker: 1000 steps at 40 per s)
+        frames = decode_frames(httpx.get(f"{system.service.url}{video['video']}", timeout=30).content)
+        assert frames.shape == (501, 96, 96, 3) and frames.std() > 10
+        assert np.abs(np.diff(frames.astype(np.int16), axis=0)).mean() > 0.1
 
 
 def test_service_restart_while_the_trainer_waits_loses_and_doubles_nothing(system, tmp_path):
