@@ -678,3 +678,36 @@ def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the
     assert "(2 withdrawn)" in page.inner_text("#batch-rows")
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard-pace.png"), full_page=True)
+
+
+def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page, clips):
+    """Policy videos uploaded at three evaluations: a timeline latest first, the latest playing
+    on the left (its time advances), an earlier one compared on the right; a new evaluation
+    appears on the next refresh without stopping the one being compared."""
+    with world.http(world.trainer) as http:
+        for step, queries in ((0, 0), (5000, 8)):
+            response = http.put(f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video", content=clips[step // 5000],
+                                params={"queries": queries, "labels": queries}, headers={"Content-Type": "video/mp4"})
+            assert response.status_code == 200, response.text
+    log_in(page, f"{world.service.url}/admin#run/{world.run['id']}", world.admin)
+    page.wait_for_selector("#policy-timeline li[data-step]")
+    assert page.locator("#policy-timeline li").all_inner_texts()[0].startswith("step 5,000")
+    playing = """(id) => { const v = document.getElementById(id);
+      return v.readyState >= 2 && v.videoWidth === %d && !v.paused && v.currentTime > 0.1; }""" % SIZE
+    page.wait_for_function(playing, arg="policy-left", timeout=15_000)
+    assert page.get_attribute("#policy-left", "data-step") == "5000"
+    t0 = page.evaluate("document.getElementById('policy-left').currentTime")
+    page.wait_for_timeout(400)
+    assert page.evaluate("document.getElementById('policy-left').currentTime") != t0  # it plays
+    page.click("button[aria-label='compare step 0']")
+    page.wait_for_function(playing, arg="policy-right", timeout=15_000)
+    assert page.get_attribute("#policy-right", "data-step") == "0"
+    assert "step 0 · 0 queries asked" in page.inner_text("#policy-right-caption")
+    with world.http(world.trainer) as http:  # a third evaluation arrives while the page is open
+        http.put(f"/api/v1/runs/{world.run['id']}/evaluations/10000/video", content=clips[2],
+                 params={"queries": 16, "labels": 16}, headers={"Content-Type": "video/mp4"})
+    page.wait_for_function("() => document.querySelectorAll('#policy-timeline li').length === 3", timeout=20_000)
+    page.wait_for_function("() => document.getElementById('policy-left').dataset.step === '10000'")  # follows the latest
+    assert page.get_attribute("#policy-right", "data-step") == "0"  # the comparison stays
+    page.wait_for_function(playing, arg="policy-left", timeout=15_000)
+    page.screenshot(path=str(ARTIFACTS / "dashboard-policy-videos.png"), full_page=True)

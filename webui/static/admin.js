@@ -67,10 +67,10 @@ async function runsView(_id, _first, live = () => true) {
 // --- one run -------------------------------------------------------------------------------
 
 async function runView(runId, first, live = () => true) {
-  const [run, batches, metrics, stats, pace] = await Promise.all([
+  const [run, batches, metrics, stats, pace, evaluations] = await Promise.all([
     api("GET", `/api/v1/runs/${runId}`), api("GET", `/api/v1/runs/${runId}/batches`),
     api("GET", `/api/v1/runs/${runId}/metrics`), api("GET", `/api/v1/runs/${runId}/stats`),
-    api("GET", `/api/v1/runs/${runId}/pace`),
+    api("GET", `/api/v1/runs/${runId}/pace`), api("GET", `/api/v1/runs/${runId}/evaluations`),
   ]);
   if (!live()) return;
   const series = Object.create(null);  // metric names are the trainer's: `constructor` is one too
@@ -90,6 +90,14 @@ async function runView(runId, first, live = () => true) {
     view.innerHTML = `<p><a href="#runs">← Runs</a></p>
       <div class="card"><h2 id="run-title"></h2><p id="run-summary" class="muted"></p>
         <p><a href="/api/v1/runs/${run.id}/export" download>Export queries and labels (JSON Lines)</a></p></div>
+      <div class="card"><h3>What the policy does</h3>
+        <p class="muted">One deterministic episode at each evaluation, latest first. Pick one to play it on the left, or
+          “compare” to play it on the right beside it.</p>
+        <div class="policy-players"><figure><video id="policy-left" controls muted loop playsinline aria-label="policy video"></video>
+          <figcaption id="policy-left-caption" class="muted"></figcaption></figure>
+          <figure><video id="policy-right" controls muted loop playsinline aria-label="policy video to compare"></video>
+          <figcaption id="policy-right-caption" class="muted">Pick “compare” on an earlier evaluation.</figcaption></figure></div>
+        <ol id="policy-timeline" class="policy-timeline" aria-label="Evaluations"></ol></div>
       <div class="card"><h3>Learning curves</h3><div class="charts">
         <div class="chart"><canvas id="chart-return" aria-label="true return or success rate against environment steps" role="img"></canvas></div>
         <div class="chart"><canvas id="chart-accuracy" aria-label="reward model accuracy on fresh on-policy pairs and on its training labels, against environment steps" role="img"></canvas></div>
@@ -151,6 +159,7 @@ async function runView(runId, first, live = () => true) {
   $("batch-rows").innerHTML = batchRows || `<tr><td colspan="4" class="muted">No batches yet.</td></tr>`;
   $("people").innerHTML = people || `<tr><td colspan="6" class="muted">No labels yet.</td></tr>`;
   showPace(run, pace);
+  showPolicyVideos(evaluations, first);
   const [returns, accuracy, choices, sessions, paceChart, ageChart] = charts;
   const start = pace.timeline.length ? when(pace.timeline[0].at) : null;
   const minutes = (p) => (when(p.at) - start) / 60000;
@@ -171,6 +180,46 @@ async function runView(runId, first, live = () => true) {
   for (const row of view.querySelectorAll("tr[data-href]")) {
     row.onclick = () => { location.hash = row.dataset.href; };
     row.onkeydown = (e) => { if (e.key === "Enter") location.hash = row.dataset.href; };
+  }
+}
+
+// The policy's videos (GET /runs/{id}/evaluations): a timeline, latest first; the newest plays
+// on the left until another is picked; "compare" plays one on the right.
+const policyView = { left: null, right: null, steps: "" };
+function showPolicyVideos(evaluations, first) {
+  if (first) Object.assign(policyView, { left: null, right: null, steps: "" });
+  const steps = evaluations.map((e) => `${e.step}:${e.video.split("?")[0]}`).join(",");
+  if (steps === policyView.steps) return;  // nothing new: leave the players alone
+  const followLatest = policyView.left === null || policyView.left === policyView.latest;
+  policyView.steps = steps;
+  policyView.latest = evaluations.length ? evaluations[0].step : null;
+  const list = $("policy-timeline");
+  if (!evaluations.length) {
+    list.innerHTML = `<li class="muted">No evaluation videos yet: the trainer uploads one at each evaluation.</li>`;
+    return;
+  }
+  list.innerHTML = evaluations.map((e) => `<li data-step="${e.step}"><button type="button" class="play-left">step ${e.step.toLocaleString()}</button>
+      <span class="muted">${e.queries} queries, ${e.labels} labels</span>
+      <button type="button" class="play-right" aria-label="compare step ${e.step}">compare</button></li>`).join("");
+  const byStep = new Map(evaluations.map((e) => [e.step, e]));
+  const play = (side, e) => {
+    policyView[side] = e.step;
+    const video = $(`policy-${side}`);
+    video.src = e.video;
+    video.dataset.step = e.step;
+    video.play().catch(() => {});  // a browser that blocks autoplay leaves the controls to the person
+    $(`policy-${side}-caption`).textContent = `step ${e.step.toLocaleString()} · ${e.queries} queries asked`;
+    for (const item of list.children) item.classList.toggle(`on-${side}`, Number(item.dataset.step) === e.step);
+  };
+  for (const item of list.children) {
+    const e = byStep.get(Number(item.dataset.step));
+    item.querySelector(".play-left").onclick = () => play("left", e);
+    item.querySelector(".play-right").onclick = () => play("right", e);
+  }
+  if (followLatest) play("left", evaluations[0]);
+  else if (byStep.has(policyView.left)) list.querySelector(`li[data-step="${policyView.left}"]`).classList.add("on-left");
+  if (policyView.right !== null && byStep.has(policyView.right)) {
+    list.querySelector(`li[data-step="${policyView.right}"]`).classList.add("on-right");
   }
 }
 
