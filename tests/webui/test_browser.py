@@ -711,3 +711,26 @@ def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page,
     assert page.get_attribute("#policy-right", "data-step") == "0"  # the comparison stays
     page.wait_for_function(playing, arg="policy-left", timeout=15_000)
     page.screenshot(path=str(ARTIFACTS / "dashboard-policy-videos.png"), full_page=True)
+
+
+def test_the_labelling_page_shows_the_latest_policy_video_on_request(world, page, clips):
+    with world.http(world.trainer) as http:
+        for step in (0, 5000):
+            http.put(f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video", content=clips[step // 5000],
+                     params={"queries": step // 1000, "labels": step // 1000}, headers={"Content-Type": "video/mp4"})
+    asked: list[str] = []
+    page.on("request", lambda r: asked.append(r.url) if "/evaluations" in r.url else None)
+    log_in(page, world.service.url, world.labeler)
+    shown(page)
+    page.wait_for_function(BOTH_PLAY)
+    assert asked == []  # nothing is fetched for it until the person asks
+    page.click("#policy summary")
+    page.wait_for_function("""() => { const v = document.getElementById('policy-video');
+      return !v.hidden && v.readyState >= 2 && !v.paused && v.currentTime > 0.1; }""", timeout=15_000)
+    assert page.get_attribute("#policy-video", "data-step") == "5000"
+    assert "at step 5,000, after 5 queries" in page.inner_text("#policy-caption")
+    assert len(asked) == 1
+    page.click("#policy summary")  # closed: it stops
+    page.wait_for_function("() => document.getElementById('policy-video').paused")
+    page.keyboard.press("ArrowLeft")  # the keys still answer the pair
+    page.wait_for_function("() => document.getElementById('undo').disabled === false")

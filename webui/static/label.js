@@ -311,6 +311,7 @@ function wire() {
     button.addEventListener("click", (event) => { if (event.detail <= 1) answer(button.dataset.choice); });
   }
   $("undo").addEventListener("click", undo);
+  $("policy").addEventListener("toggle", showPolicy);
   $("notice-close").addEventListener("click", () => show($("notice"), false));
   $("play").addEventListener("click", () => setPlaying(!playing()));
   $("restart").addEventListener("click", restart);
@@ -344,6 +345,30 @@ function wire() {
   addEventListener("online", () => flush());
   setInterval(refreshStatus, 5000);
   setInterval(() => { if (outbox().length) flush(); }, 10000);
+}
+
+// The run's latest policy video, fetched only when the person opens the panel (and again when
+// they reopen it), so that it never competes with the next pair's videos.
+async function showPolicy() {
+  const panel = $("policy"), video = $("policy-video"), caption = $("policy-caption");
+  if (!panel.open) { video.pause(); return; }
+  const run = current?.run_id ?? (RUN_ID || null);
+  if (!run) { caption.textContent = "Pick a run, or wait for a pair: the video is of the pair's run."; return; }
+  try {
+    const [latest] = await api("GET", `/api/v1/runs/${run}/evaluations`);
+    if (!latest) {
+      caption.textContent = "No evaluation video yet: the trainer uploads one at each evaluation.";
+      show(video, false);
+      return;
+    }
+    caption.textContent = `Run ${run} at step ${latest.step.toLocaleString()}, after ${latest.queries} queries.`;
+    if (video.dataset.src !== latest.video) { video.src = latest.video; video.dataset.src = latest.video; }
+    video.dataset.step = latest.step;
+    show(video, true);
+    video.play().catch(() => {});
+  } catch (e) {
+    caption.textContent = `The video could not be loaded: ${e.message}`;
+  }
 }
 
 function sendBeforeLeaving() {
