@@ -18,6 +18,7 @@ from sqlalchemy import (
     String,
     TypeDecorator,
     UniqueConstraint,
+    true,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
 
@@ -99,6 +100,9 @@ class Run(Base):
     progress_step: Mapped[int | None] = mapped_column(Integer)
     progress_updates: Mapped[int | None] = mapped_column(Integer)
     progress_at: Mapped[datetime | None]
+    # False: a behaviour taught with no reward (issue 19). Only people label it; no true rewards
+    # are stored for it, and scripted teachers (which judge by them) are refused.
+    task_reward: Mapped[bool] = mapped_column(Boolean, default=True, server_default=true())
 
     owner: Mapped[Annotator] = relationship()
 

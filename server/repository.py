@@ -55,6 +55,10 @@ class Conflict(ServiceError):
     status_code = 409
 
 
+class Unprocessable(ServiceError):
+    status_code = 422
+
+
 def _for_update(session: Session, stmt: Select, **kwargs) -> Select:
     if session.get_bind().dialect.name == "postgresql":
         return stmt.with_for_update(**kwargs)
@@ -109,6 +113,7 @@ def create_run(session: Session, owner: Principal, data: schemas.RunCreate, defa
         config=data.config,
         labels_per_query=data.labels_per_query,
         max_skips=data.max_skips or default_max_skips,
+        task_reward=data.task_reward,
         owner_id=owner.id,
     )
     session.add(run)
@@ -199,6 +204,11 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
 
     With a `client_key` a retried request returns the batch made the first time (created=False)."""
     _lock_run(session, run.id)
+    if not run.task_reward and any(
+            q.reference_step_reward is not None or any(seg.true_rewards is not None for seg in q.segments)
+            for q in data.queries):
+        raise Unprocessable(f"run {run.id} has no task reward: its queries take no true_rewards and no "
+                            "reference_step_reward")
     if client_key is not None:
         existing = session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.client_key == client_key)).first()
         if existing is not None:
@@ -426,6 +436,8 @@ def _available(caller: Principal, now: datetime, run_id: int | None, exclude: Se
         condition = and_(condition, Query.run_id == run_id)
     if exclude:
         condition = and_(condition, Query.id.notin_(list(exclude)))
+    if caller.role == "teacher":  # never a run taught with no reward (as `next`)
+        condition = and_(condition, exists().where(Run.id == Query.run_id, Run.task_reward.is_(True)))
     return condition
 
 
@@ -511,7 +523,7 @@ def _held_statement(by_run: bool, excluding: bool) -> Prepared:
 
 
 @functools.cache
-def _lease_statement(by_run: bool, excluding: bool) -> Prepared:
+def _lease_statement(by_run: bool, excluding: bool, scripted: bool = False) -> Prepared:
     """Take the oldest query the caller may label and set its capacity, counting the new lease.
 
     One statement: the candidate is picked by a subquery (`FOR UPDATE SKIP LOCKED` on
@@ -528,6 +540,8 @@ def _lease_statement(by_run: bool, excluding: bool) -> Prepared:
         available = and_(available, c.run_id == bindparam("of_run"))
     if excluding:
         available = and_(available, c.id.not_in(bindparam("exclude", expanding=True)))
+    if scripted:  # a scripted teacher judges by true rewards: never a run taught with no reward
+        available = and_(available, exists().where(_runs.c.id == c.run_id, _runs.c.task_reward.is_(True)))
     candidate = (select(c.id).where(available).order_by(c.id).limit(1)
                  .with_for_update(skip_locked=True).scalar_subquery())
     others = and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now, a.annotator_id != caller)
@@ -565,7 +579,12 @@ def _segments_statement(with_truth: bool) -> Prepared:
     return Prepared(select(*columns).where(s.query_id == bindparam("query_id")).order_by(s.position))
 
 
-_run_exists = Prepared(select(_runs.c.id).where(_runs.c.id == bindparam("run_id")))
+_run_exists = Prepared(select(_runs.c.id, _runs.c.task_reward).where(_runs.c.id == bindparam("run_id")))
+
+
+def _refuse_scripted(caller: Principal, run_id: int, task_reward: bool) -> None:
+    if caller.role == "teacher" and not task_reward:
+        raise Forbidden(f"run {run_id} has no task reward: only people label it, scripted teachers are refused")
 
 
 def next_query(db: Session | Connection, caller: Principal, run_id: int | None, lease_s: float,
@@ -585,10 +604,13 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
         query, assignment_id, swapped, expires_at = row, row.assignment_id, row.swapped, row.expires_at
     else:
         expires = now + timedelta(seconds=lease_s)
-        query = _lease_statement(by_run, excluding).first(conn, {**params, "expires": expires})
+        query = _lease_statement(by_run, excluding, caller.role == "teacher").first(conn, {**params, "expires": expires})
         if query is None:
-            if run_id is not None and _run_exists.first(conn, {"run_id": run_id}) is None:
-                raise NotFound(f"run {run_id} does not exist")
+            if run_id is not None:
+                run = _run_exists.first(conn, {"run_id": run_id})
+                if run is None:
+                    raise NotFound(f"run {run_id} does not exist")
+                _refuse_scripted(caller, run_id, run.task_reward)
             return None
         assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
             conn, {"leased": query.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now,
@@ -648,7 +670,8 @@ def _label_read_statement() -> Prepared:
         select(q.status, q.run_id, q.batch_id, q.n_labels, q.n_skips, q.labels_wanted, q.max_skips,
                a.id.label("assignment_id"), a.swapped, a.expires_at,
                exists().where(lab.query_id == q.id, lab.annotator_id == caller).label("labeled"),
-               b.step, b.updates, b.created_at.label("batch_created_at"), r.progress_step, r.progress_updates)
+               b.step, b.updates, b.created_at.label("batch_created_at"), r.progress_step, r.progress_updates,
+               r.task_reward)
         .select_from(_queries.join(_batches, b.id == q.batch_id).join(_runs, r.id == q.run_id).outerjoin(
             _assignments, and_(a.query_id == q.id, a.annotator_id == caller, a.finished_at.is_(None))))
         .where(q.id == bindparam("query_id"))
@@ -698,6 +721,7 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
     row = _label_read_statement().first(conn, {"query_id": query_id, "caller": caller.id})
     if row is None:
         raise NotFound(f"query {query_id} does not exist")
+    _refuse_scripted(caller, row.run_id, row.task_reward)
     if row.labeled:
         raise Conflict(f"you have already labeled query {query_id}")
     if row.status not in LEASABLE:

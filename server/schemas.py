@@ -99,6 +99,8 @@ class RunCreate(Input):
     config: JsonObject = Field(default_factory=dict)
     labels_per_query: int = Field(1, ge=1, le=20, description="How many annotators label each query.")
     max_skips: int | None = Field(None, ge=1, le=100, description="Skips after which a query is final.")
+    task_reward: bool = Field(True, description="False: a behaviour taught with no reward. Only people label it "
+                              "(scripted teachers are refused) and no true rewards are taken for it.")
 
 
 class RunUpdate(Input):
@@ -114,6 +116,7 @@ class RunPublic(Output):
     config: dict[str, Any]
     labels_per_query: int
     max_skips: int
+    task_reward: bool = True
     created_at: datetime
     n_batches: int = 0
     n_queries: int = 0

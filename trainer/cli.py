@@ -62,6 +62,7 @@ def train(
     labels_per_query: Annotated[int, typer.Option(min=1, max=20, help="With --server: how many annotators label each query; the trainer trains on the mean of their answers.")] = 1,
     max_skips: Annotated[Optional[int], typer.Option(min=1, max=100, help="With --server: skips after which a query is final (default: the service's, 3). A skipped query goes to someone else, so with one annotator use 1, or a waiting session waits for --label-timeout.")] = None,
     max_unanswered: Annotated[Optional[int], typer.Option(min=0, help="With --server --no-wait: the cap on unanswered queries. A session that falls due with this many unanswered is deferred (training goes on, no budget is spent) until answers come; one that falls due with fewer asks at most the difference (default: one session's worth, --queries-per-session; 0: no cap).")] = None,
+    task_reward: Annotated[bool, typer.Option("--task-reward/--no-task-reward", help="--no-task-reward: teach a behaviour the task has no reward for (needs --server and people): no true rewards reach the service, scripted teachers are refused there, and evaluation is by the policy's videos and the learned reward's return.")] = True,
     withdraw_superseded: Annotated[bool, typer.Option("--withdraw-superseded", help="With --server --no-wait: each session withdraws the run's earlier queries that nobody has been handed yet (they are off-policy by then); the budget gets them back.")] = False,
 ) -> None:
     """Train PEBBLE with a query scheme and scripted or human labels (or SAC on the true reward)."""
@@ -71,6 +72,12 @@ def train(
 
     _log_progress_notes()
 
+    if not task_reward and server is None:
+        raise typer.BadParameter("a behaviour taught with no task reward needs people to label it: give --server "
+                                 "(an in-process teacher judges by the task's reward)", param_hint="--no-task-reward")
+    if not task_reward and scheme == "sac":
+        raise typer.BadParameter("scheme sac trains on the task's reward; --no-task-reward needs a query scheme",
+                                 param_hint="--scheme")
     if teacher not in TEACHERS:
         raise typer.BadParameter(f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher")
     if resume and not (out / "checkpoint" / "state.pt").exists():
@@ -89,6 +96,8 @@ def train(
             pretrain_steps=pretrain_steps, eval_every_steps=eval_every_steps,
             checkpoint_every_steps=checkpoint_every_steps, device=device, threads=threads,
         )
+        if not task_reward:
+            config = dataclasses.replace(config, task_reward=False)
         sac_overrides = {k: v for k, v in {"bf16": bf16, "fused_adam": fused_adam}.items() if v is not None}
         if sac_overrides:
             config = dataclasses.replace(config, sac=dataclasses.replace(config.sac, **sac_overrides))
@@ -162,7 +171,8 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
             # the pacing settings go with the configuration, for the dashboard
             pacing = {"wait": wait, "max_unanswered": max_unanswered, "withdraw_superseded": withdraw_superseded}
             run = client.create_run(config.env, config.scheme, run_name, {**asdict(config), **pacing},
-                                    labels_per_query=labels_per_query, max_skips=max_skips)
+                                    labels_per_query=labels_per_query, max_skips=max_skips,
+                                    task_reward=config.task_reward)
             Path(out).mkdir(parents=True, exist_ok=True)
             marker.write_text(json.dumps({"run_id": run["id"], "server": server}))
     except ServiceError as exc:
@@ -175,7 +185,7 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
     return ServiceLabelSource(
         client, run["id"], max_skips=run["max_skips"], labels_per_query=run["labels_per_query"], renderer=renderer,
         wait=wait, timeout_s=timeout_s, max_unanswered=max_unanswered, withdraw_superseded=withdraw_superseded,
-        video={"width": spec.width, "height": spec.height, "fps": fps},
+        video={"width": spec.width, "height": spec.height, "fps": fps}, send_true_rewards=config.task_reward,
     )
 
 

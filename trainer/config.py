@@ -51,6 +51,10 @@ class TrainConfig:
     checkpoint_every_steps: int = 10_000
     device: str = "auto"
     threads: int | None = None
+    # False: a behaviour taught with no reward (the paper's user study): people label through the
+    # service, and the task's reward goes nowhere they would not have it (no true rewards sent,
+    # no true-return or on-policy-accuracy figures); evaluation is by video and the learned return
+    task_reward: bool = True
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
 
@@ -69,6 +73,8 @@ class TrainConfig:
             raise ValueError("budget must be >= 0, queries_per_session and session_every_steps >= 1")
         if self.steps < 1 or self.random_steps < 0 or self.pretrain_steps < 0:
             raise ValueError("steps must be >= 1; random_steps and pretrain_steps >= 0")
+        if not self.task_reward and not self.uses_feedback:
+            raise ValueError("scheme sac trains on the task's reward: a run with no task reward needs a query scheme")
         if not 0.0 <= self.hybrid_replay_fraction <= 1.0 or self.hybrid_replay_episodes < 1:
             raise ValueError("hybrid_replay_fraction must be in [0, 1] and hybrid_replay_episodes >= 1")
         return self

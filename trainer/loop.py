@@ -49,7 +49,7 @@ log = logging.getLogger("rlhf.trainer.loop")
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
 EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
-               "onpolicy_accuracy", "onpolicy_rank_corr"]
+               "onpolicy_accuracy", "onpolicy_rank_corr", "learned_return"]
 ONPOLICY_PAIRS = 1000  # fresh pairs per evaluation for the on-policy reward diagnostic
 
 
@@ -79,6 +79,9 @@ def resolve_device(name: str) -> torch.device:
 class Trainer:
     def __init__(self, config: TrainConfig, out_dir: Path, label_source: LabelSource | None = None) -> None:
         self.config = config.validate()
+        if not config.task_reward and label_source is None:
+            raise ValueError("a run with no task reward needs people's labels (a service label source): "
+                             "the in-process teacher judges by the task's reward")
         self.out_dir = Path(out_dir)
         self.device = resolve_device(config.device)
         if config.threads:
@@ -352,7 +355,14 @@ class Trainer:
             "reward_accuracy": c.reward_accuracy,
             "sessions": c.sessions,
             **self._onpolicy_reward_quality(episodes),
+            # the return under the learned reward (its own scale, not the task's): what a run
+            # taught with no reward can show besides its videos
+            "learned_return": (float(np.mean([self.ensemble.predict(inputs).sum() for inputs, _ in episodes]))
+                               if config.uses_feedback else math.nan),
         }
+        if not config.task_reward:  # figures from the task's reward mean nothing for the behaviour taught
+            row.update(eval_return=math.nan, eval_success=math.nan, onpolicy_accuracy=math.nan,
+                       onpolicy_rank_corr=math.nan)
         self.eval_rows.append(row)
         _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
         report = getattr(self.label_source, "report", None)
@@ -424,7 +434,7 @@ class Trainer:
         if not (path / "state.pt").exists():
             return False
         state = torch.load(path / "state.pt", weights_only=False)
-        if state["config"] != asdict(self.config):
+        if config_differences(state["config"], asdict(self.config)):
             differences = "; ".join(config_differences(state["config"], asdict(self.config)))
             raise ValueError(f"{path} was written by a run with another configuration ({differences}); "
                              "resume it with the options it was started with")
@@ -477,9 +487,13 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
 
 
 def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """What differs between a checkpoint's configuration and this run's, field by field."""
+    """What differs between a checkpoint's configuration and this run's, field by field (a field
+    newer than the checkpoint, at its default, is no difference)."""
     out = []
+    defaults = asdict(TrainConfig()) if not prefix else {}
     for key in sorted(set(saved) | set(current)):
+        if key not in saved and not prefix and key in defaults and current.get(key) == defaults[key]:
+            continue
         a, b = saved.get(key, "(absent)"), current.get(key, "(absent)")
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, f"{prefix}{key}.")

@@ -104,9 +104,10 @@ class ServiceClient:
         return self.request("GET", "/api/v1/me").json()
 
     def create_run(self, env: str, method: str, name: str | None, config: dict, *, labels_per_query: int = 1,
-                   max_skips: int | None = None) -> dict:
+                   max_skips: int | None = None, task_reward: bool = True) -> dict:
         """A new service run; `max_skips` None takes the service's default."""
-        body = {"env": env, "method": method, "config": config, "labels_per_query": labels_per_query}
+        body = {"env": env, "method": method, "config": config, "labels_per_query": labels_per_query,
+                "task_reward": task_reward}
         body |= {"name": name} if name else {}
         body |= {"max_skips": max_skips} if max_skips is not None else {}
         return self.request("POST", "/api/v1/runs", json=body).json()
@@ -455,8 +456,9 @@ class ServiceLabelSource:
             if self.send_true_rewards:
                 segment["true_rewards"] = [float(r) for r in rewards]
             segments.append(segment)
-        body = {"segments": segments, "selection": _jsonable(query.selection),
-                "reference_step_reward": float(context.mean_step_reward)}
+        body = {"segments": segments, "selection": _jsonable(query.selection)}
+        if self.send_true_rewards:  # the scripted teachers' threshold scale, from the true reward
+            body["reference_step_reward"] = float(context.mean_step_reward)
         if self.video is not None:
             body["video"] = {**self.video, "frames": int(len(query.first_true_rewards))}
         return body

@@ -1,4 +1,4 @@
-"""evaluations: a video of the run's policy at each evaluation
+"""evaluations: a video of the run's policy at each evaluation; runs with no task reward
 
 Revision ID: 0007
 Revises: 0006
@@ -16,6 +16,8 @@ depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
+    with op.batch_alter_table("runs") as batch:
+        batch.add_column(sa.Column("task_reward", sa.Boolean(), server_default=sa.true(), nullable=False))
     op.create_table(
         "evaluations",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -34,3 +36,5 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     op.drop_table("evaluations")
+    with op.batch_alter_table("runs") as batch:
+        batch.drop_column("task_reward")

@@ -294,3 +294,56 @@ def test_with_a_paced_teacher_the_run_never_has_more_than_the_cap_unanswered(sys
     assert max(label["age_steps"] for label in labels if label["batch_id"] == batches[0]["id"]) >= 1000
     pace = system.get(f"/api/v1/runs/{run_id}/pace")
     assert pace["asked"] == summary["queries"] and pace["labels"] == len(labels) >= summary["labels"]
+
+
+def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
+    """`--no-task-reward`: a person stand-in labels through the REST API (a labeler token, as the
+    browser does); no true reward reaches the service, scripted teachers are refused with a clear
+    message, and the run is evaluated by its policy videos and the learned reward's return."""
+    person = token(system.database_url, "labeler", "person")
+    trainer = system.trainer(tmp_path / "run", "--no-task-reward", "--budget", "12",
+                             "--run-name", "wave the right hind leg")
+    run_id = None
+    with httpx.Client(base_url=system.service.url, headers={"Authorization": f"Bearer {person}"}, timeout=30) as http:
+        deadline = time.monotonic() + 400
+        while trainer.poll() is None and time.monotonic() < deadline:
+            marker = tmp_path / "run" / "service-run.json"
+            if run_id is None and marker.exists():
+                run_id = json.loads(marker.read_text())["run_id"]
+            response = http.get("/api/v1/queries/next")
+            if response.status_code == 204:
+                time.sleep(0.2)
+                continue
+            query = response.json()
+            assert all(s["true_rewards"] is None for s in query["segments"]) and query["reference_step_reward"] is None
+            if run_id is not None and query["run_id"] == run_id:
+                # a scripted teacher is refused, by run and by label, and is never handed the run's pairs
+                with httpx.Client(base_url=system.service.url, timeout=30,
+                                  headers={"Authorization": f"Bearer {system.teacher_token}"}) as teacher:
+                    refused = teacher.get("/api/v1/queries/next", params={"run_id": run_id})
+                    assert refused.status_code == 403 and "no task reward" in refused.json()["detail"]
+                    assert teacher.get("/api/v1/queries/next").status_code == 204  # although this one is open
+                    label = teacher.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"})
+                    assert label.status_code == 403 and "scripted teachers are refused" in label.json()["detail"]
+            answer = http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left", "response_ms": 900})
+            assert answer.status_code == 201, answer.text
+    wait_for(trainer, 60, system)
+    run = system.get(f"/api/v1/runs/{run_id}")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert run["task_reward"] is False and run["config"]["task_reward"] is False
+    assert 0 < run["n_labels"] == run["n_queries"] == summary["labels"] == summary["queries"]
+    for batch in system.get(f"/api/v1/runs/{run_id}/batches"):  # nothing true reached the service
+        for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
+            assert query["reference_step_reward"] is None and all(s["true_rewards"] is None for s in query["segments"])
+    names = {m["name"] for m in system.get(f"/api/v1/runs/{run_id}/metrics")}
+    assert "learned_return" in names and not names & {"eval_return", "eval_success", "onpolicy_accuracy"}
+    stats = system.get(f"/api/v1/runs/{run_id}/stats")
+    assert all(a["agreement"] is None for a in stats["annotators"])
+    assert len(system.get(f"/api/v1/runs/{run_id}/evaluations")) >= 2  # judged by its videos
+    teacher = subprocess.run([sys.executable, "-m", "server", "teacher", "--server", system.service.url, "--token",
+                              system.teacher_token, "--run", str(run_id)], capture_output=True, text=True, timeout=60,
+                             cwd=ROOT)
+    assert teacher.returncode != 0 and "no task reward" in teacher.stderr
+    local = subprocess.run([sys.executable, "-m", "server", "train", "--preset", "tiny", "--no-task-reward",
+                            "--out", str(tmp_path / "local")], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert local.returncode == 2 and "needs people to label it" in local.stderr

@@ -75,3 +75,18 @@ def test_media_prune_keeps_policy_videos(api, database, settings):
     assert removed == 0
     listed = api.client.get(f"/api/v1/runs/{run['id']}/evaluations", headers=auth(api.trainer)).json()
     assert api.client.get(listed[0]["video"]).status_code == 200
+
+
+def test_a_run_with_no_task_reward_takes_no_true_rewards(api):
+    run = api.client.post("/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "task_reward": False},
+                          headers=auth(api.trainer)).json()
+    assert run["task_reward"] is False
+    pair = {"segments": [{"start_step": 0, "length": 5, "true_rewards": [1.0] * 5}, {"start_step": 50, "length": 5}]}
+    for query in (pair, {"segments": [{"start_step": 0, "length": 5}, {"start_step": 50, "length": 5}],
+                         "reference_step_reward": 0.3}):
+        refused = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [query]}, headers=auth(api.trainer))
+        assert refused.status_code == 422 and "no task reward" in refused.json()["detail"]
+    assert api.client.get(f"/api/v1/runs/{run['id']}/batches", headers=auth(api.trainer)).json() == []
+    plain = {"segments": [{"start_step": 0, "length": 5}, {"start_step": 50, "length": 5}]}
+    assert api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [plain]},
+                           headers=auth(api.trainer)).status_code == 201

@@ -76,6 +76,11 @@ async function runView(runId, first, live = () => true) {
   const series = Object.create(null);  // metric names are the trainer's: `constructor` is one too
   for (const m of metrics) (series[m.name] ??= []).push({ x: m.step, y: m.value });
   const success = (series.eval_success ?? []).some((p) => Number.isFinite(p.y));
+  // a behaviour taught with no task reward: no true return exists; its curve is the learned
+  // reward's return (on that reward's own scale), and the videos are what tell
+  const noReward = run.task_reward === false;
+  const returnSeries = noReward ? "learned_return" : success ? "eval_success" : "eval_return";
+  const returnTitle = noReward ? "learned reward's return (its own scale)" : success ? "success rate" : "true return";
   const batchRows = batches.map((b) => `<tr class="clickable" tabindex="0" data-href="#batch/${b.id}">
       <td><a href="#batch/${b.id}">${b.index}</a></td><td>${esc(b.status)}</td>
       <td><progress max="${b.n_queries}" value="${b.n_labeled}" aria-label="batch ${b.index} labelled"></progress>
@@ -116,7 +121,7 @@ async function runView(runId, first, live = () => true) {
         <tbody id="batch-rows"></tbody></table></div>
       <div class="card"><h3>Annotators</h3><table aria-label="Annotators"><thead><tr><th>name</th><th>source</th><th>labels</th>
         <th>median response</th><th>position bias</th><th>agreement with true reward</th></tr></thead><tbody id="people"></tbody></table></div>`;
-    lineChart($("chart-return"), success ? "success rate" : "true return", series[success ? "eval_success" : "eval_return"] ?? [], "#1f6feb");
+    lineChart($("chart-return"), returnTitle, series[returnSeries] ?? [], "#1f6feb");
     // the reward where the policy goes (fresh pairs from its own episodes, judged by the true
     // reward: only where the trainer knows it) beside the accuracy on the labels it was fitted to
     const accuracyChart = lineChart($("chart-accuracy"), "reward model accuracy", series.onpolicy_accuracy ?? [], "#1a7f37");
@@ -155,7 +160,8 @@ async function runView(runId, first, live = () => true) {
   }
   $("run-title").textContent = `Run ${run.id}: ${run.name}`;
   $("run-summary").textContent = `${run.env} · ${run.method} · ${run.status} · ${asked(run)} queries asked` +
-    (run.config?.budget ? ` of a budget of ${run.config.budget}` : "") + ` · ${run.n_labels} labels`;
+    (run.config?.budget ? ` of a budget of ${run.config.budget}` : "") + ` · ${run.n_labels} labels` +
+    (noReward ? " · taught with no task reward: judge it by the policy's videos" : "");
   $("batch-rows").innerHTML = batchRows || `<tr><td colspan="4" class="muted">No batches yet.</td></tr>`;
   $("people").innerHTML = people || `<tr><td colspan="6" class="muted">No labels yet.</td></tr>`;
   showPace(run, pace);
@@ -168,8 +174,7 @@ async function runView(runId, first, live = () => true) {
   ageChart.data.datasets[0].data = pace.ages.filter((a) => a.step !== null).map((a) => ({ x: a.step, y: a.age_steps }));
   sessions.data.labels = batches.map((b) => b.index);
   sessions.data.datasets[0].data = batches.map((b) => b.n_queries);
-  returns.data.datasets[0].data = series[success ? "eval_success" : "eval_return"] ?? [];
-  const returnTitle = success ? "success rate" : "true return";  // a success rate can appear after the first draw
+  returns.data.datasets[0].data = series[returnSeries] ?? [];  // a success rate can appear after the first draw
   returns.data.datasets[0].label = returnTitle;
   returns.options.plugins.title.text = returnTitle;
   returns.options.scales.y.title.text = returnTitle;
