@@ -734,3 +734,18 @@ def test_the_labelling_page_shows_the_latest_policy_video_on_request(world, page
     page.wait_for_function("() => document.getElementById('policy-video').paused")
     page.keyboard.press("ArrowLeft")  # the keys still answer the pair
     page.wait_for_function("() => document.getElementById('undo').disabled === false")
+
+
+def test_the_dashboard_of_a_run_with_no_task_reward_shows_no_true_return(world, page):
+    with world.http(world.trainer) as http:
+        run = http.post("/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "name": "wave",
+                                              "task_reward": False}).json()
+        for step, value in ((0, -40.0), (5000, 12.5)):
+            http.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": step, "values": {"learned_return": value,
+                                                                                           "reward_accuracy": 0.9}})
+    log_in(page, f"{world.service.url}/admin#run/{run['id']}", world.admin)
+    page.wait_for_function("() => Chart.getChart('chart-return')?.data.datasets[0].data.length === 2")
+    assert page.evaluate("Chart.getChart('chart-return').options.plugins.title.text") == "learned reward's return (its own scale)"
+    assert page.evaluate("Chart.getChart('chart-return').data.datasets[0].data.map(p => p.y)") == [-40.0, 12.5]
+    assert "taught with no task reward: judge it by the policy's videos" in page.inner_text("#run-summary")
+    assert "true return" not in page.inner_text("#view")
