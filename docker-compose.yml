@@ -45,6 +45,7 @@ services:
       RLHF_SESSION_S: ${RLHF_SESSION_S:-604800}
       RLHF_DB_POOL_SIZE: ${RLHF_DB_POOL_SIZE:-20}
       RLHF_AUTH_CACHE_S: ${RLHF_AUTH_CACHE_S:-2}
+      RLHF_TELEMETRY: ${RLHF_TELEMETRY:-false}
     volumes:
       - media:/data/media
     ports:

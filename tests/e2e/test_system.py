@@ -198,7 +198,8 @@ def test_demo_runs_the_loop_with_nobody_at_the_keyboard(tmp_path):
         database.dispose()
     assert run.n_queries > 0 and run.n_labels == run.n_queries and run.status == "finished"
     assert run.max_skips == 1  # the teacher is the only annotator: a skip it gives is final
-    assert counts["videos"] == 2 * run.n_queries  # every pair rendered and stored
+    # every pair rendered and stored, and one video of the policy per evaluation
+    assert counts["evaluations"] >= 2 and counts["videos"] == 2 * run.n_queries + counts["evaluations"]
 
 
 def test_a_trainer_killed_mid_batch_resumes_and_uses_each_label_once(system, tmp_path):
