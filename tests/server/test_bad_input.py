@@ -298,6 +298,9 @@ def every_endpoint(w: World) -> Iterator[dict]:
     yield w.req("GET", f"/api/v1/runs/{w.run}/stats", None)
     yield w.req("PUT", f"/api/v1/runs/{w.run}/progress", None, json={"step": 10, "updates": 9})
     yield w.req("GET", f"/api/v1/runs/{w.run}/pace", None)
+    yield w.req("PUT", f"/api/v1/runs/{w.run}/evaluations/5000/video?queries=10&labels=10", None,
+                content=fake_mp4("policy"), headers={"Content-Type": "video/mp4"})
+    yield w.req("GET", f"/api/v1/runs/{w.run}/evaluations", None)
     yield w.req("GET", "/api/v1/queries/next", None)
     yield w.req("GET", "/api/v1/queries/waiting", None)
     yield w.req("POST", f"/api/v1/queries/{w.leased}/labels", None, json={"choice": "left"})
