@@ -422,3 +422,9 @@ def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         code: {"model": ValidationFailed if code == 422 else Error, "description": ERROR_DESCRIPTIONS[code]}
         for code in codes
     }
+
+
+# the OpenAPI description of a video upload's body (MP4 or WebM bytes) and its error answers
+VIDEO_UPLOAD_BODY = {"requestBody": {"required": True, "content": {
+    t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")}}}
+VIDEO_UPLOAD_ERRORS = error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507)

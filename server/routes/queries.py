@@ -81,13 +81,8 @@ def _label(db, caller: Principal, query_id: int, data: schemas.LabelIn) -> bytes
 @router.put(
     "/{query_id}/videos/{side}",
     response_model=schemas.QueryPublic,
-    responses=error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507),
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")},
-        }
-    },
+    responses=schemas.VIDEO_UPLOAD_ERRORS,
+    openapi_extra=schemas.VIDEO_UPLOAD_BODY,
 )
 async def put_video(
     query_id: Id,

@@ -198,13 +198,8 @@ def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Requ
 @router.put(
     "/{run_id}/evaluations/{step}/video",
     response_model=schemas.EvaluationPublic,
-    responses=error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507),
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")},
-        }
-    },
+    responses=schemas.VIDEO_UPLOAD_ERRORS,
+    openapi_extra=schemas.VIDEO_UPLOAD_BODY,
 )
 async def put_evaluation_video(
     run_id: Id,
