@@ -1,11 +1,17 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats test-deploy clean
 
 setup:
 	@scripts/setup.sh
 
 test: setup
 	.venv/bin/pytest
+
+# The Docker stack, built and run (tests/deploy/test_stack.py): the engine is started if none runs
+# and stopped again afterwards, the stack is taken down with its volumes.
+test-deploy: setup
+	scripts/deploy-env.sh up
+	RLHF_TEST_DEPLOY=1 .venv/bin/pytest tests/deploy/test_stack.py -s; rc=$$?; scripts/deploy-env.sh down; exit $$rc
 
 run: setup
 	.venv/bin/rlhf demo $(ARGS)

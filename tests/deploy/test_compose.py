@@ -46,6 +46,7 @@ COMPOSE_FILE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 DEPLOY_DOC = ROOT / "docs" / "deploy.md"
+TEST_OVERRIDE = ROOT / "deploy" / "compose.test.yml"
 SCHEMA_FILE = HERE / "compose-spec.json"
 # The vendored schema says draft 2019-09 (its $schema URI is spelt the old way, which jsonschema does not know).
 SCHEMA_VALIDATOR = jsonschema.Draft201909Validator
@@ -510,7 +511,9 @@ def test_trainer_and_teacher_get_their_own_tokens_as_rlhf_token(monkeypatch):
 
 def test_dockerfile_base_packages_user_and_environment():
     instructions = dockerfile_instructions()
-    assert instructions[0][0] == "FROM" and instruction_args("FROM") == ["python:3.11-slim"]
+    # python:3.11-slim unless the BASE_IMAGE build argument names another (make test-deploy's Debian base)
+    assert instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
+    assert instruction_args("FROM") == ["${BASE_IMAGE}"]
 
     runs = instruction_args("RUN")
     apt = [cmd for run in runs for cmd in shell_commands(run) if cmd[:1] == ["apt-get"] and "install" in cmd]
@@ -547,7 +550,15 @@ def test_dockerfile_installs_torch_cpu_then_the_project():
     assert torch_runs and project_runs and torch_runs[0] < project_runs[0], "torch's CPU build first, then '.[trainer]'"
     torch_run = runs[torch_runs[0]]
     assert "--index-url https://download.pytorch.org/whl/cpu" in torch_run
-    pinned = re.search(r"\btorch==([\w.+]+)", torch_run)[1]
+    # ... or, given the WHEELS build argument (declared after FROM, so that the build steps see it),
+    # the same pin from that directory alone
+    from_at = next(i for i, (kw, _) in enumerate(dockerfile_instructions()) if kw == "FROM")
+    assert ("ARG", "WHEELS=") in dockerfile_instructions()[from_at:]
+    assert '--no-index --find-links "$WHEELS"' in torch_run
+    pins = set(re.findall(r"\btorch==([\w.+]+)", torch_run))
+    assert len(pins) == 1, f"the two ways to install torch pin different versions: {pins}"
+    assert 'PIP_NO_INDEX=1 PIP_FIND_LINKS="$WHEELS"' in runs[project_runs[0]]
+    pinned = pins.pop()
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     wanted = [Requirement(r) for r in pyproject["project"]["optional-dependencies"]["trainer"]]
     torch_req = next(r for r in wanted if r.name == "torch")
@@ -592,7 +603,8 @@ def test_dockerignore_keeps_local_state_out_and_the_sources_in():
     patterns = dockerignore_patterns()
     for path in (".venv/bin/python", "data/rlhf.sqlite3", "runs/walker/train.csv", ".git/HEAD",
                  "server/__pycache__/app.cpython-311.pyc", "__pycache__/x.pyc", "benchmarks/results/tmp/run.json",
-                 "test-artifacts/log.txt"):
+                 "test-artifacts/log.txt", "tests/conftest.py", "benchmarks/results/queries/summary.csv", "docs/deploy.md",
+                 ".env", "trainer/rlhf_duo.egg-info/PKG-INFO"):
         assert dockerignored(path, patterns), f".dockerignore does not exclude {path}"
     for path in ("pyproject.toml", "README.md", "server/app.py", "trainer/cli.py", "migrations/alembic.ini",
                  "migrations/versions", "webui/__init__.py"):
@@ -617,6 +629,37 @@ def test_every_rlhf_command_is_a_real_subcommand_with_real_options():
     assert any(str(train["out"]).startswith(t) for t in named_volume_mounts(doc["services"]["trainer"], doc["volumes"]))
     teacher = parse_rlhf(commands["service teacher"][1:])
     assert teacher["server"] == "http://api:8000"
+
+
+class ResetLoader(yaml.SafeLoader):
+    """YAML with Compose v2's `!reset` tag (an override's way to drop what the base file set)."""
+
+
+ResetLoader.add_constructor("!reset", lambda loader, node: {"!reset": loader.construct_sequence(node)})
+
+
+def test_the_test_override_puts_every_service_on_the_host_network_on_ports_of_its_own():
+    """deploy/compose.test.yml (make test-deploy's): what it changes is what this machine needs."""
+    override = yaml.load(TEST_OVERRIDE.read_text(), Loader=ResetLoader)
+    base = compose()["services"]
+    assert set(override["services"]) == set(base), "every service, and only those of docker-compose.yml"
+    ports = {"RLHF_DEPLOY_API_PORT": "18000", "RLHF_DEPLOY_DB_PORT": "15432"}
+    services = interpolate(override, ports)["services"]
+    for name, svc in services.items():
+        assert svc["network_mode"] == "host", f"{name} is not on the host network"
+    assert services["api"]["ports"] == {"!reset": []}, "api's published port must go: it conflicts with the host network"
+    assert services["db"]["environment"]["PGPORT"] == "15432"
+    assert "@127.0.0.1:15432/" in services["api"]["environment"]["RLHF_DATABASE_URL"]
+    assert "5432" not in ports.values()
+    api = parse_rlhf(command(services["api"])[1:])
+    assert (api["host"], api["port"]) == ("127.0.0.1", 18000)
+    train = parse_rlhf(command(services["trainer"])[1:])
+    assert train["preset"] == "tiny" and train["wait"] is True and train["server"] == "http://127.0.0.1:18000"
+    assert parse_rlhf(command(services["teacher"])[1:])["server"] == "http://127.0.0.1:18000"
+    assert "http://127.0.0.1:18000/healthz" in " ".join(services["api"]["healthcheck"]["test"])
+    assert "15432" in services["db"]["healthcheck"]["test"]
+    with pytest.raises(KeyError, match="RLHF_DEPLOY_API_PORT"):  # the ports are required, not guessed
+        interpolate(override, {"RLHF_DEPLOY_DB_PORT": "15432"})
 
 
 def test_the_compose_defaults_are_values_the_trainer_accepts():
