@@ -38,6 +38,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -49,6 +50,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from launcher.processes import ends_with_parent  # noqa: E402
+
 RESULTS = ROOT / "benchmarks" / "results" / "queries"
 BUDGET = 100
 QUERIES_PER_SESSION = 20
@@ -149,7 +154,10 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     print(f"[{tag}] start {run.env} {run.name}{' (resume)' if resumed else ''}", flush=True)
     started = time.monotonic()
     with open(out / "log.txt", "a") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        # The trainer gets SIGTERM (it checkpoints and stops) when this script ends, however it ends:
+        # a stopped benchmark leaves no run going on alone.
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None)
         while True:
             try:
                 code = proc.wait(timeout=PROGRESS_EVERY_S)

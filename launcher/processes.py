@@ -39,7 +39,7 @@ class Child:
         return self.proc.poll() is None
 
 
-def _ends_with_parent(parent_pid: int):
+def ends_with_parent(parent_pid: int):
     """A preexec_fn: the child gets SIGTERM when its parent dies, and does not start if it has.
     prctl is looked up here, before the fork: the child between fork and exec should do no more
     than call it (another thread of the parent may hold a loader lock at the fork)."""
@@ -60,7 +60,7 @@ def spawn(name: str, args: list[str], logs: Path) -> Child:
         proc = subprocess.Popen(
             [sys.executable, "-m", "server", *args], stdout=log, stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=_ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
+            preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
         )
     return Child(name, proc, path)
 
