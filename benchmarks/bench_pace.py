@@ -117,9 +117,11 @@ def execute(run: Run, runs_dir: Path) -> bool:
                  "--threads", "1", "--no-progress", "--server", url, "--token", tokens["trainer"], "--out", str(out),
                  "--no-wait", "--max-skips", "1", *ARMS[run.arm], *(["--steps", str(run.steps)] if run.steps else []),
                  *(["--resume"] if resumed else [])]
+        marker = out / "service-run.json"  # the service run the trainer posts to, written once it has one
+        if not resumed:  # a start afresh makes a new service run: an earlier attempt's marker names another
+            marker.unlink(missing_ok=True)
         trainer = spawn("trainer", train, logs)
         children.append(trainer)
-        marker = out / "service-run.json"
         while not marker.exists() and trainer.running and not STOPPING.is_set():
             time.sleep(0.5)
         if STOPPING.is_set():

@@ -15,6 +15,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from . import checkpoint
+
 
 def _stops_on_signals(command):
     """`command` under trainer/stopping.py: on SIGTERM or SIGINT it unwinds (its render worker
@@ -80,7 +82,7 @@ def train(
                                  param_hint="--scheme")
     if teacher not in TEACHERS:
         raise typer.BadParameter(f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher")
-    if resume and not (out / "checkpoint" / "state.pt").exists():
+    if resume and not checkpoint.state_path(out).exists():
         raise typer.BadParameter(f"nothing to resume: {out} has no checkpoint (leave out --resume to start)",
                                  param_hint="--resume")
     if server is None and (labels_per_query != 1 or video_size != 224 or max_skips is not None):

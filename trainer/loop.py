@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import diagnostics
+from . import checkpoint, diagnostics
 from .buffer import ReplayBuffer
 from .config import TrainConfig
 from .envs import Env, make_env
@@ -404,8 +404,7 @@ class Trainer:
     def _save_checkpoint(self) -> Path:
         # from here on, answers can come outside a session only for queries unanswered now
         self._answers_outstanding = bool(self.pending)
-        final = self.out_dir / "checkpoint"
-        tmp = self.out_dir / "checkpoint.tmp"
+        _, tmp, _ = checkpoint.folders(self.out_dir)
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         self.buffer.save(tmp / "buffer.npz")
@@ -424,21 +423,20 @@ class Trainer:
             "env_rng": self.env.rng_state(),
             "eval_rows": self.eval_rows,
             "train_rows": self.train_rows,
-        }, tmp / "state.pt")
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
-        return final
+        }, tmp / "state.pt.part")
+        os.replace(tmp / "state.pt.part", tmp / checkpoint.STATE)  # the folder is complete from here on
+        return checkpoint.publish(self.out_dir)
 
     def load_checkpoint(self) -> bool:
-        path = self.out_dir / "checkpoint"
-        if not (path / "state.pt").exists():
+        path = checkpoint.state_path(self.out_dir)
+        if not path.exists():
             return False
-        state = torch.load(path / "state.pt", weights_only=False)
+        state = torch.load(path, weights_only=False)
         if config_differences(state["config"], asdict(self.config)):
             differences = "; ".join(config_differences(state["config"], asdict(self.config)))
             raise ValueError(f"{path} was written by a run with another configuration ({differences}); "
                              "resume it with the options it was started with")
-        self.buffer = ReplayBuffer.load(path / "buffer.npz")
+        self.buffer = ReplayBuffer.load(path.parent / "buffer.npz")
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
         self.ensemble.load_state_dict(state["ensemble"])
@@ -504,7 +502,7 @@ def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str
 
 def checkpoint_differences(out_dir: Path, config: TrainConfig) -> list[str]:
     """How `config` differs from the one the run folder's checkpoint was written with."""
-    state = torch.load(Path(out_dir) / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
+    state = torch.load(checkpoint.state_path(out_dir), map_location="cpu", weights_only=False)
     return config_differences(state["config"], asdict(config))
 
 

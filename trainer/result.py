@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import checkpoint
 from .config import TrainConfig
 from .envs import Env, make_env
 from .reward_model import RewardConfig, RewardEnsemble
@@ -82,7 +83,7 @@ class RunResult:
 
 def load_run(run_dir: str | Path, device: str = "cpu") -> RunResult:
     """The learned reward ensemble and policy of a run folder (its `checkpoint/state.pt`)."""
-    path = Path(run_dir) / "checkpoint" / "state.pt"
+    path = checkpoint.state_path(run_dir)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: is {run_dir} a run folder with a checkpoint?")
     state = torch.load(path, map_location=device, weights_only=False)

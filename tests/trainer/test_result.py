@@ -34,7 +34,9 @@ def run_dir(tmp_path_factory) -> tuple[Path, Trainer]:
 def test_load_run_gives_the_runs_reward_and_policy(run_dir):
     out, trainer = run_dir
     run = load_run(out)
-    assert run.config == trainer.config and (run.step, run.queries, run.labels) == (2000, 25, 25)
+    counters = trainer.counters
+    assert run.config == trainer.config and run.step == counters.step == 2000
+    assert (run.queries, run.labels) == (counters.queries, counters.labels) and run.queries > 0
     obs = trainer.buffer.obs[:64]
     actions = trainer.buffer.actions[:64]
     expected = trainer.ensemble.predict(np.concatenate([obs, actions], axis=1))
@@ -66,7 +68,8 @@ def test_readme_snippet_runs(run_dir):
     run = load_run(out)
     obs = run.make_env(seed=0).reset()
     r_hat = float(trainer.ensemble.predict(np.concatenate([obs, run.act(obs)])[None])[0])
-    assert result.stdout.startswith("walker_walk: step 2000, 25 queries; ")
+    # the query count is DUO's (its elbow), which differs with the CPU's numerics (bf16 where it is fast)
+    assert result.stdout.startswith(f"walker_walk: step 2000, {trainer.counters.queries} queries; ")
     assert f"r̂(s, a) = {r_hat:.3f}" in result.stdout
 
 
