@@ -23,7 +23,6 @@ import functools
 import http.server
 import json
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -158,7 +157,7 @@ def make_token(env: dict, role: str, name: str, how: str) -> str:
 def alembic_head() -> str:
     from alembic.script import ScriptDirectory
 
-    from server.migrate import MIGRATIONS_DIR, alembic_config
+    from server.migrate import alembic_config
 
     return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
 
