@@ -147,11 +147,12 @@ def execute(run: Run, runs_dir: Path) -> bool:
                          timeout=60).json()
     finally:
         stop(children)
-    record(run, out, pace, (time.monotonic() - started) / 60)
-    return True
+    return record(run, out, pace, (time.monotonic() - started) / 60)
 
 
-def record(run: Run, out: Path, pace: dict, minutes: float) -> None:
+def record(run: Run, out: Path, pace: dict, minutes: float) -> bool:
+    """Keep the run's result, unless its labels never reached it (a teacher labelling another service
+    run, say): then it is reported as failed and left to be run again."""
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "eval.csv") as handle:
         evals = list(csv.DictReader(handle))
@@ -164,10 +165,15 @@ def record(run: Run, out: Path, pace: dict, minutes: float) -> None:
         "age_steps_median": pace["age_steps"].get("median"), "age_updates_mean": pace["age_updates"].get("mean"),
         "age_s_mean": pace["age_s"].get("mean"), "age_s_median": pace["age_s"].get("median"), "minutes": round(minutes, 1),
     }
+    if result["asked"] and not (result["answered"] and result["labels_in_service"] >= result["answered"]):
+        print(f"[bench-pace] FAILED {run.name}: {result['asked']} asked, {result['answered']} answered, "
+              f"{result['labels_in_service']} labels in the service's run; not kept", flush=True)
+        return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
     run.result.write_text(json.dumps(result, indent=2) + "\n")
     print(f"[bench-pace] done {run.name} in {minutes:.1f} min: {result['asked']} asked, {result['answered']} answered, "
           f"mean age {result['age_steps_mean'] or math.nan:.0f} steps, return {result['final_return']:.0f}", flush=True)
+    return True
 
 
 def progress(train_csv: Path) -> str:
