@@ -180,23 +180,28 @@ def progress(train_csv: Path) -> str:
     return bench_queries.progress(train_csv, total=None)
 
 
-def aggregate(runs: list[Run], results: Path) -> list[dict]:
+def aggregate(results: Path, env: str) -> list[dict]:
+    """A row per pace and arm over every finished run of the task under `results` (so that runs at
+    several paces are reported side by side), slower paces last."""
+    finished = [json.loads(path.read_text()) for path in sorted((results / "runs" / env).glob("*.json"))]
+    paces = sorted({d["pace"] for d in finished}, key=lambda pace: (_pace_seconds(pace), pace))
     rows = []
-    for arm in ARMS:
-        done = [json.loads(r.result.read_text()) for r in runs if r.arm == arm and r.result.exists()]
-        if not done:
-            continue
+    for pace in paces:
+        for arm in ARMS:
+            done = [d for d in finished if d["arm"] == arm and d["pace"] == pace]
+            if not done:
+                continue
 
-        def mean(key: str) -> float:
-            values = [d[key] for d in done if d[key] is not None]
-            return float(np.mean(values)) if values else math.nan
+            def mean(key: str) -> float:
+                values = [d[key] for d in done if d[key] is not None]
+                return float(np.mean(values)) if values else math.nan
 
-        returns = np.array([d["final_return"] for d in done])
-        rows.append({"arm": arm, "seeds": len(done), "pace": done[0]["pace"], "final_step": done[0]["final_step"],
-                     "asked": mean("asked"), "answered": mean("answered"), "withdrawn": mean("withdrawn"),
-                     "sessions_deferred": mean("sessions_deferred"), "age_steps_mean": mean("age_steps_mean"),
-                     "age_updates_mean": mean("age_updates_mean"), "age_s_mean": mean("age_s_mean"),
-                     "return_mean": float(returns.mean()), "return_std": float(returns.std())})
+            returns = np.array([d["final_return"] for d in done])
+            rows.append({"arm": arm, "seeds": len(done), "pace": pace, "final_step": done[0]["final_step"],
+                         "asked": mean("asked"), "answered": mean("answered"), "withdrawn": mean("withdrawn"),
+                         "sessions_deferred": mean("sessions_deferred"), "age_steps_mean": mean("age_steps_mean"),
+                         "age_updates_mean": mean("age_updates_mean"), "age_s_mean": mean("age_s_mean"),
+                         "return_mean": float(returns.mean()), "return_std": float(returns.std())})
     results.mkdir(parents=True, exist_ok=True)
     with open(results / "summary.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["arm"])
@@ -205,12 +210,20 @@ def aggregate(runs: list[Run], results: Path) -> list[dict]:
     return rows
 
 
+def _pace_seconds(pace: str) -> float:
+    """The median seconds of a `--pace` value: "3", or "lognormal:3:0.5"."""
+    try:
+        return float(pace.split(":")[1] if ":" in pace else pace)
+    except (IndexError, ValueError):
+        return math.inf
+
+
 def markdown(rows: list[dict]) -> str:
-    lines = ["| arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
+    lines = ["| pace (s an answer) | arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
              "| policy updates | seconds | final return (mean ± std) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
+        lines.append(f"| {r['pace']} | {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
                      f"{r['sessions_deferred']:.1f} | {r['age_steps_mean']:.0f} | {r['age_updates_mean']:.0f} | "
                      f"{r['age_s_mean']:.1f} | {r['return_mean']:.0f} ± {r['return_std']:.0f} |")
     return "\n".join(lines)
@@ -263,7 +276,7 @@ def main() -> None:
             for future in futures:
                 future.cancel()
             raise SystemExit(f"[bench-pace] stopped by {stopped.name}; run it again to resume") from None
-    rows = aggregate(runs, results)
+    rows = aggregate(results, args.env)
     table = markdown(rows)
     print(table)
     if args.readme:
