@@ -479,7 +479,9 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
         close = getattr(trainer.label_source, "close", None)
         if close is not None:  # a run cut short (stopped, failed) does not wait for its uploads
             close(wait=finished)
-    summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending)}
+    summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending),
+               # which numerics the run had: SAC's bf16 autocast is on only where the CPU has fast bf16
+               "machine": {"cpu": _cpu_model(), "sac_bf16": trainer.agent.bf16}}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters
 
@@ -504,6 +506,19 @@ def checkpoint_differences(out_dir: Path, config: TrainConfig) -> list[str]:
     """How `config` differs from the one the run folder's checkpoint was written with."""
     state = torch.load(checkpoint.state_path(out_dir), map_location="cpu", weights_only=False)
     return config_differences(state["config"], asdict(config))
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), or the platform's word for it."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict], append: bool = False) -> None:

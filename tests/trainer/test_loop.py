@@ -65,7 +65,11 @@ def test_metaworld_task_reports_success(tmp_path):
     assert counters.episode == 3 and counters.queries == 30  # 500-step episodes
     evals = read_csv(tmp_path / "eval.csv")
     assert all(r["eval_success"] in ("0.0", "1.0") for r in evals)
-    assert json.loads((tmp_path / "summary.json").read_text())["final_eval"]["step"] == 1500
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["final_eval"]["step"] == 1500
+    # the summary says which numerics the run had (the tiny preset's SAC is float32), and on what CPU
+    assert summary["machine"]["sac_bf16"] is False and config.sac.bf16 is False
+    assert summary["machine"]["cpu"]
 
 
 def test_unknown_task_is_a_clear_cli_error(tmp_path):
