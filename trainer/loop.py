@@ -423,8 +423,8 @@ class Trainer:
             "env_rng": self.env.rng_state(),
             "eval_rows": self.eval_rows,
             "train_rows": self.train_rows,
-        }, tmp / "state.pt.part")
-        os.replace(tmp / "state.pt.part", tmp / checkpoint.STATE)  # the folder is complete from here on
+        }, tmp / f"{checkpoint.STATE}.part")
+        os.replace(tmp / f"{checkpoint.STATE}.part", tmp / checkpoint.STATE)  # the folder is complete from here on
         return checkpoint.publish(self.out_dir)
 
     def load_checkpoint(self) -> bool:

@@ -650,7 +650,8 @@ def test_the_test_override_puts_every_service_on_the_host_network_on_ports_of_it
     assert services["api"]["ports"] == {"!reset": []}, "api's published port must go: it conflicts with the host network"
     assert services["db"]["environment"]["PGPORT"] == "15432"
     assert "@127.0.0.1:15432/" in services["api"]["environment"]["RLHF_DATABASE_URL"]
-    assert "5432" not in ports.values()
+    used = [text for text in walk_strings(services) if re.search(r"(?<!\d)5432(?!\d)", text)]
+    assert not used, f"the machine's own PostgreSQL listens on 5432: {used}"
     api = parse_rlhf(command(services["api"])[1:])
     assert (api["host"], api["port"]) == ("127.0.0.1", 18000)
     train = parse_rlhf(command(services["trainer"])[1:])
