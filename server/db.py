@@ -10,6 +10,7 @@ writer (WAL). PostgreSQL: read committed, with explicit row locks in the reposit
 from __future__ import annotations
 
 import asyncio
+import select
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -18,6 +19,7 @@ from typing import TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings
@@ -53,7 +55,9 @@ def make_engine(database_url: str | URL, *, sqlite_synchronous: str = "FULL", po
         _configure_sqlite(engine, sqlite_synchronous)
         return engine
     if url.get_backend_name() == "postgresql":
-        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_pre_ping=True)
+        engine = create_engine(url, pool_size=pool_size, max_overflow=pool_size)
+        _check_postgresql_at_checkout(engine)
+        return engine
     raise ValueError(f"unsupported database {url.get_backend_name()!r}: use sqlite:/// or postgresql://")
 
 
@@ -73,6 +77,30 @@ def _configure_sqlite(engine: Engine, synchronous: str) -> None:
     def on_begin(connection) -> None:
         immediate = connection.get_execution_options().get(WRITE_OPTION, False)
         connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+
+def _check_postgresql_at_checkout(engine: Engine) -> None:
+    """Hand out no connection the server has ended, without a round trip per checkout.
+
+    `pool_pre_ping` sends a query at every checkout: two of the round trips of a label's
+    `next` + `label`, which are otherwise four and five (issue 18). Nothing is sent to an idle
+    pooled connection, so its socket has nothing to read; when it has (the server ended the
+    backend: a restart, `pg_terminate_backend`, a proxy that dropped it; or, rarely, a notice),
+    the connection is pinged as `pool_pre_ping` would, and one that fails is replaced by a fresh
+    one (SQLAlchemy's "pessimistic" disconnect handling). A connection that breaks during a
+    request is a 503 (prepared.py and the app's handler)."""
+    dialect = engine.dialect
+
+    @event.listens_for(engine, "checkout")
+    def on_checkout(dbapi_connection, _record, _proxy) -> None:
+        if dbapi_connection.closed or dbapi_connection.broken:
+            raise DisconnectionError("the connection is closed")
+        try:
+            readable, _, _ = select.select([dbapi_connection.pgconn.socket], [], [], 0)
+            if readable:
+                dialect.do_ping(dbapi_connection)
+        except (OSError, dialect.loaded_dbapi.Error) as exc:
+            raise DisconnectionError(str(exc)) from exc
 
 
 def engine_from_settings(settings: Settings) -> Engine:

@@ -9,6 +9,9 @@ it is given: values go in and come out exactly as SQLAlchemy would pass them, in
 the time. It runs inside the transaction that connection began (`Database.connection` begins
 one at once), so on SQLite its statements hold the write lock that `BEGIN IMMEDIATE` took.
 
+A driver error comes out as SQLAlchemy's own wrapper of it (`OperationalError`, `IntegrityError`,
+...), as from `Connection.execute`, and a connection the error shows broken is invalidated.
+
 Statements with expanding parameters (`IN` over a list given at call time) are not compiled
 here; they go through `Connection.execute`, with rows of the same shape.
 """
@@ -22,6 +25,7 @@ from typing import Any
 
 from sqlalchemy import Connection
 from sqlalchemy.engine import Dialect
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.sql import ClauseElement
 
 
@@ -91,6 +95,8 @@ class Prepared:
             if results is None:
                 results = plan.results = tuple(
                     t.result_processor(connection.dialect, d[1]) for t, d in zip(plan.types, cursor.description, strict=True))
+        except connection.dialect.loaded_dbapi.Error as exc:
+            raise _wrapped(connection, plan.sql, arguments, exc, cursor) from exc
         finally:
             cursor.close()
         return [plan.row(*[v if p is None else p(v) for p, v in zip(results, r, strict=True)]) for r in raw]
@@ -101,3 +107,14 @@ class Prepared:
 
     def run(self, connection: Connection, params: Mapping[str, Any] | None = None) -> None:
         self.rows(connection, params)
+
+
+def _wrapped(connection: Connection, sql: str, arguments, exc: Exception, cursor) -> DBAPIError:
+    """The driver's error as SQLAlchemy raises it from its own `execute` (an `OperationalError`
+    is the app's 503), the connection invalidated if the error means it is gone."""
+    dialect = connection.dialect
+    gone = dialect.is_disconnect(exc, connection.connection.dbapi_connection, cursor)
+    if gone:
+        connection.invalidate(exc)
+    return DBAPIError.instance(sql, arguments, exc, dialect.loaded_dbapi.Error, connection_invalidated=gone,
+                               dialect=dialect)

@@ -21,7 +21,9 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import Connection, Integer, Select, and_, bindparam, case, exists, func, insert, or_, select, update
+from sqlalchemy import (JSON, Boolean, Connection, Integer, Select, and_, bindparam, case, exists, func, insert, or_, select,
+                        true, type_coerce, update)
+from sqlalchemy.dialects.postgresql import aggregate_order_by
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, aliased, selectinload
@@ -524,6 +526,10 @@ def _held_statement(by_run: bool, excluding: bool) -> Prepared:
 
 @functools.cache
 def _lease_statement(by_run: bool, excluding: bool, scripted: bool = False) -> Prepared:
+    return Prepared(_lease_update(by_run, excluding, scripted))
+
+
+def _lease_update(by_run: bool, excluding: bool, scripted: bool):
     """Take the oldest query the caller may label and set its capacity, counting the new lease.
 
     One statement: the candidate is picked by a subquery (`FOR UPDATE SKIP LOCKED` on
@@ -547,7 +553,7 @@ def _lease_statement(by_run: bool, excluding: bool, scripted: bool = False) -> P
     others = and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now, a.annotator_id != caller)
     full = q.n_labels + 1 + select(func.count()).where(others).scalar_subquery() >= q.labels_wanted
     earliest_other = select(func.min(a.expires_at)).where(others).scalar_subquery()
-    return Prepared(
+    return (
         update(_queries)
         .where(q.id == candidate)
         .values(status=case((full, "assigned"), else_="ready"),
@@ -574,9 +580,41 @@ def _assignment_statement(dialect: str) -> Prepared:
 
 @functools.cache
 def _segments_statement(with_truth: bool) -> Prepared:
+    return Prepared(select(*_segment_columns(with_truth)).where(_segments.c.query_id == bindparam("query_id"))
+                    .order_by(_segments.c.position))
+
+
+def _segment_columns(with_truth: bool) -> tuple:
     s = _segments.c
-    columns = (s.start_step, s.length, s.episode) + ((s.true_rewards,) if with_truth else ())
-    return Prepared(select(*columns).where(s.query_id == bindparam("query_id")).order_by(s.position))
+    return (s.start_step, s.length, s.episode) + ((s.true_rewards,) if with_truth else ())
+
+
+@functools.cache
+def _lease_assign_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: bool) -> Prepared:
+    """PostgreSQL: the lease, the caller's assignment and the query's segments in one statement.
+
+    `WITH leased AS (UPDATE queries ... RETURNING ...), assigned AS (INSERT INTO assignments
+    SELECT ... FROM leased ON CONFLICT ... RETURNING ...) SELECT leased.*, assigned.*, (the
+    segments as one JSON array)`: one round trip where SQLite's writer runs three statements.
+    Both data-modifying parts run once, to completion, under the statement's own locks."""
+    a = _assignments.c
+    leased = _lease_update(by_run, excluding, scripted).cte("leased")
+    when = UTCDateTime()
+    stmt = postgresql_insert(_assignments).from_select(
+        ["query_id", "annotator_id", "swapped", "created_at", "expires_at"],
+        select(leased.c.id, bindparam("caller", type_=Integer()), bindparam("swap", type_=Boolean()),
+               bindparam("now", type_=when), bindparam("expires", type_=when)))
+    assigned = stmt.on_conflict_do_update(
+        index_elements=["query_id", "annotator_id"],
+        set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
+    ).returning(a.id, a.swapped, a.expires_at).cte("assigned")
+    s = _segments.c
+    segments = (select(func.json_agg(aggregate_order_by(func.json_build_array(*_segment_columns(with_truth)),
+                                                        s.position)))
+                .where(s.query_id == leased.c.id).scalar_subquery())
+    return Prepared(select(*leased.c, assigned.c.id.label("assignment_id"), assigned.c.swapped,
+                           assigned.c.expires_at, type_coerce(segments, JSON).label("segments"))
+                    .select_from(leased).join(assigned, true()))
 
 
 _run_exists = Prepared(select(_runs.c.id, _runs.c.task_reward).where(_runs.c.id == bindparam("run_id")))
@@ -593,7 +631,8 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
 
     `exclude`: queries the caller holds but does not want back yet (the web UI's answer that
     is still within its undo window). `with_truth=False` leaves the segments' true rewards out
-    (callers who may not see them). Three statements for a new lease, two for a held one."""
+    (callers who may not see them). Four statements for a new lease on SQLite, two on PostgreSQL;
+    two for a held one."""
     conn = _connection(db)
     now = utcnow()
     by_run, excluding = run_id is not None, bool(exclude)
@@ -604,7 +643,12 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
         query, assignment_id, swapped, expires_at = row, row.assignment_id, row.swapped, row.expires_at
     else:
         expires = now + timedelta(seconds=lease_s)
-        query = _lease_statement(by_run, excluding, caller.role == "teacher").first(conn, {**params, "expires": expires})
+        scripted, swap = caller.role == "teacher", secrets.randbelow(2) == 1
+        if conn.dialect.name == "postgresql":  # one statement (one round trip) for all three
+            query = _lease_assign_statement(by_run, excluding, scripted, with_truth).first(
+                conn, {**params, "expires": expires, "swap": swap})
+        else:
+            query = _lease_statement(by_run, excluding, scripted).first(conn, {**params, "expires": expires})
         if query is None:
             if run_id is not None:
                 run = _run_exists.first(conn, {"run_id": run_id})
@@ -612,11 +656,15 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
                     raise NotFound(f"run {run_id} does not exist")
                 _refuse_scripted(caller, run_id, run.task_reward)
             return None
-        assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
-            conn, {"leased": query.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now,
-                   "expires": expires})
-    segments = [SegmentRow(*s, *(() if with_truth else (None,)))
-                for s in _segments_statement(with_truth).rows(conn, {"query_id": query.id})]
+        if conn.dialect.name == "postgresql":
+            assignment_id, swapped, expires_at = query.assignment_id, query.swapped, query.expires_at
+            segment_rows = query.segments
+        else:
+            assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
+                conn, {"leased": query.id, "caller": caller.id, "swap": swap, "now": now, "expires": expires})
+    if row is not None or conn.dialect.name != "postgresql":
+        segment_rows = _segments_statement(with_truth).rows(conn, {"query_id": query.id})
+    segments = [SegmentRow(*s, *(() if with_truth else (None,))) for s in segment_rows]
     status = query.status
     if status == "assigned" and row is not None and row.lease_expires_at is not None and row.lease_expires_at <= now:
         status = "ready"  # effective_status of a held lease's query whose earliest lease ran out
@@ -698,16 +746,52 @@ def _label_update_statements():
         n_labels=labels_now, n_skips=skips_now,
         status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
     finish_assignment = update(_assignments).where(a.id == bindparam("assignment_id")).values(finished_at=now)
-    # the run's row lock (FOR NO KEY UPDATE on PostgreSQL; SQLite's writer holds the database)
-    # serialises label inserts within a run, and gives the trainer's last reported position
-    lock_run = (select(_runs.c.progress_step, _runs.c.progress_updates).where(_runs.c.id == bindparam("run_id"))
-                .with_for_update(key_share=True))
     others_live = select(func.count()).select_from(_assignments).where(
         a.query_id == bindparam("query_id"), a.finished_at.is_(None), a.expires_at > now,
         a.annotator_id != bindparam("caller"))
     insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
         _labels.c.id)
-    return tuple(map(Prepared, (final, open_, finish_assignment, lock_run, others_live, insert_label)))
+    return tuple(map(Prepared, (final, open_, finish_assignment, others_live, insert_label)))
+
+
+@functools.cache
+def _label_postgresql_statements():
+    """PostgreSQL: the same writes as `_label_update_statements`, in two statements.
+
+    The first finishes the caller's assignment and updates the query (data-modifying CTEs) and
+    takes the run's row lock (its main SELECT). One statement sees one snapshot, so the query's
+    live-lease count leaves out the caller's assignment by id rather than by its `finished_at`.
+    The second completes the batch if this label was its last open query and inserts the label;
+    it starts after the run's lock is held, so its snapshot sees every label of the run committed
+    before (the reason the completion check follows the lock, see `submit_label`)."""
+    q, a, r = _queries.c, _assignments.c, _runs.c
+    now = bindparam("now", type_=UTCDateTime())
+    # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
+    # label inserts within a run, and gives the trainer's last reported position
+    labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
+    assignment_id = bindparam("assignment_id", type_=Integer())
+    finish_assignment = update(_assignments).where(a.id == assignment_id).values(finished_at=now).returning(a.id)
+    final = update(_queries).where(q.id == bindparam("query_id")).values(
+        n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
+    live = and_(_live(now), a.id != assignment_id)
+    full = labels_now + select(func.count()).where(live).scalar_subquery() >= q.labels_wanted
+    earliest = select(func.min(a.expires_at)).where(live).scalar_subquery()
+    open_ = update(_queries).where(q.id == bindparam("query_id")).values(
+        n_labels=labels_now, n_skips=skips_now,
+        status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    lock_run = (select(r.progress_step, r.progress_updates).where(r.id == bindparam("run_id"))
+                .with_for_update(key_share=True))
+    writes = [lock_run.add_cte(finish_assignment.cte("finished"), update_query.returning(q.id).cte("updated"))
+              for update_query in (final, open_)]
+    insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
+        _labels.c.id)
+    b = _batches.c
+    still_open = exists().where(q.batch_id == b.id, ~_one_of(q.status, FINAL_STATUSES))
+    complete_batch = (update(_batches).where(b.id == bindparam("batch_id", type_=Integer()), b.status == "open",
+                                             ~still_open)
+                      .values(status="complete", closed_at=now).returning(b.id))
+    inserts = [insert_label.add_cte(complete_batch.cte("completed")), insert_label]
+    return tuple(map(Prepared, (*writes, *inserts)))
 
 
 _LABEL_FIELDS = ("query_id", "run_id", "batch_id", "annotator_id", "assignment_id", "choice", "outcome", "source",
@@ -717,7 +801,7 @@ _LABEL_FIELDS = ("query_id", "run_id", "batch_id", "annotator_id", "assignment_i
 def submit_label(db: Session | Connection, caller: Principal, query_id: int, data: schemas.LabelIn) -> LabelRow:
     conn = _connection(db)
     now = utcnow()
-    final_update, open_update, finish_assignment, lock_run, others_live, insert_label = _label_update_statements()
+    final_update, open_update, finish_assignment, others_live, insert_label = _label_update_statements()
     row = _label_read_statement().first(conn, {"query_id": query_id, "caller": caller.id})
     if row is None:
         raise NotFound(f"query {query_id} does not exist")
@@ -734,18 +818,24 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
             raise Conflict(f"your lease on query {query_id} expired and someone else holds it now")
     n_labels, n_skips = row.n_labels + (data.choice != "skip"), row.n_skips + (data.choice == "skip")
     final = n_labels >= row.labels_wanted or n_skips >= row.max_skips
-    finish_assignment.run(conn, {"assignment_id": row.assignment_id, "now": now})
-    (final_update if final else open_update).run(
-        conn, {"query_id": query_id, "labels_now": n_labels, "skips_now": n_skips, "now": now})
+    written = {"assignment_id": row.assignment_id, "query_id": query_id, "labels_now": n_labels,
+               "skips_now": n_skips, "now": now}
     # Last, under the run's lock: the batch's completion and the insert that takes the label id,
     # then the caller commits. The completion check must come after the lock: two labels that
     # finish a batch's last two queries at once would each see the other's query still open
     # (PostgreSQL reads what was committed when each statement starts) and leave the batch open.
-    progress_step, progress_updates = row.progress_step, row.progress_updates
     if conn.dialect.name == "postgresql":
-        progress_step, progress_updates = lock_run.first(conn, {"run_id": row.run_id})
-    if final:
-        _finish_batch_if_done(conn, row.batch_id, now)
+        write_final, write_open, insert_completing, insert_label = _label_postgresql_statements()
+        progress_step, progress_updates = (write_final if final else write_open).first(
+            conn, {**written, "run_id": row.run_id})
+        if final:
+            insert_label = insert_completing
+    else:
+        finish_assignment.run(conn, written)
+        (final_update if final else open_update).run(conn, written)
+        progress_step, progress_updates = row.progress_step, row.progress_updates
+        if final:
+            _finish_batch_if_done(conn, row.batch_id, now)
 
     def since(selected: int | None, latest: int | None) -> int | None:
         return None if selected is None or latest is None else max(0, latest - selected)
@@ -759,7 +849,8 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
         age_steps=since(row.step, progress_step), age_updates=since(row.updates, progress_updates),
         age_s=max(0.0, (now - row.batch_created_at).total_seconds()),
     )
-    (label_id,) = insert_label.first(conn, {f"new_{name}": value for name, value in label.items()})
+    (label_id,) = insert_label.first(conn, {"batch_id": row.batch_id, "now": now,
+                                            **{f"new_{name}": value for name, value in label.items()}})
     del label["assignment_id"]
     return LabelRow(id=label_id, **label)
 

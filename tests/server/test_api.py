@@ -275,6 +275,23 @@ def test_several_labels_per_query(api, database):
     assert query["status"] == "labeled" and query["n_labels"] == 2 and len(query["labels"]) == 2
 
 
+def test_a_label_frees_its_own_place(api, database):
+    """The query's capacity after a label counts the other live leases, not the labeller's own
+    (on PostgreSQL one statement finishes the lease and counts them, in one snapshot)."""
+    from tests.server.conftest import make_token
+
+    run = api.create_run(labels_per_query=2)
+    batch = api.ready_batch(run["id"], 1)
+    query_id = batch["queries"][0]["id"]
+    a, b, c = (make_token(database, "labeler", n) for n in ("a", "b", "c"))
+    assert api.next(a).json()["id"] == query_id
+    assert api.label(a, query_id, "left").status_code == 201
+    query = api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()["queries"][0]
+    assert (query["status"], query["n_labels"]) == ("ready", 1)  # one label and no lease: one place open
+    assert api.next(b).json()["id"] == query_id
+    assert api.next(c).status_code == 204  # one label and b's lease: full
+
+
 def test_label_feed_cursor(api):
     run = api.create_run()
     batch = api.ready_batch(run["id"], 5)

@@ -73,3 +73,49 @@ def test_sqlite_readers_do_not_wait_for_the_writer(sqlite_db):
             assert reader.execute(text("SELECT count(*) FROM runs")).scalar() == 0
         assert time.monotonic() - started < 1.0
         writer.commit()
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)
+def test_postgresql_connections_the_server_ended_are_replaced_at_checkout(database_url):
+    """No ping per checkout: a pooled connection whose backend is gone is seen at checkout (its
+    socket at end of file) and replaced, so the next request does not fail on it."""
+    from sqlalchemy import create_engine
+    from sqlalchemy.exc import OperationalError
+    from sqlalchemy.pool import NullPool
+
+    from server.db import normalize_url
+    from server.prepared import Prepared
+
+    db = Database(make_engine(database_url, pool_size=3))
+    outside = create_engine(normalize_url(database_url), poolclass=NullPool)  # not one of the pool's
+    try:
+        pids = set()
+        held = [db.engine.connect() for _ in range(3)]  # three connections into the pool
+        for connection in held:
+            pids.add(connection.execute(text("SELECT pg_backend_pid()")).scalar())
+            connection.close()
+        with outside.connect() as admin:
+            ended = admin.execute(text("SELECT count(*) FROM (SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                       "WHERE pid = ANY(:pids)) AS t"), {"pids": list(pids)}).scalar()
+        assert ended == len(pids) == 3
+        time.sleep(0.2)
+        backend_pid = Prepared(text("SELECT pg_backend_pid()").columns())
+        for _ in range(3):  # every pooled connection was ended: each checkout gets a fresh one
+            with db.connection(write=True) as connection:
+                pid = connection.execute(text("SELECT pg_backend_pid()")).scalar()
+                assert pid not in pids
+                pids.add(pid)
+        # a connection that breaks during a request: SQLAlchemy's OperationalError, the connection invalidated
+        with db.connection(write=True) as connection:
+            pid = connection.execute(text("SELECT pg_backend_pid()")).scalar()
+            with outside.connect() as admin:
+                admin.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
+            time.sleep(0.2)
+            with pytest.raises(OperationalError) as raised:
+                backend_pid.first(connection)
+            assert raised.value.connection_invalidated and connection.invalidated
+        with db.connection(write=True) as connection:
+            assert connection.execute(text("SELECT 1")).scalar() == 1
+    finally:
+        db.dispose()
+        outside.dispose()
