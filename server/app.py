@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .auth import TokenCache
 from .db import Database
+from .hotpath import HotPath
 from .limits import BodyLimit
 from .media import MediaError, MediaStore
 from .models import Video
@@ -63,6 +64,7 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     app.state.db = database or Database.from_settings(settings)
     app.state.media = MediaStore(settings.media_dir, settings.secret_key)
     app.state.token_cache = TokenCache(settings.auth_cache_s)
+    app.add_middleware(HotPath)  # (the last added runs first: BodyLimit, then HotPath)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
 
     @app.exception_handler(ServiceError)

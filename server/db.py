@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import select
+import sqlite3
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -19,7 +20,7 @@ from typing import TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import DisconnectionError
+from sqlalchemy.exc import DBAPIError, DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings
@@ -75,8 +76,11 @@ def _configure_sqlite(engine: Engine, synchronous: str) -> None:
 
     @event.listens_for(engine, "begin")
     def on_begin(connection) -> None:
-        immediate = connection.get_execution_options().get(WRITE_OPTION, False)
-        connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+        sql = "BEGIN IMMEDIATE" if connection.get_execution_options().get(WRITE_OPTION, False) else "BEGIN"
+        try:  # on the driver's connection: `exec_driver_sql` costs ~0.1 ms of Python more, twice a label
+            connection.connection.driver_connection.execute(sql)
+        except sqlite3.Error as exc:  # "database is locked" past the busy timeout: the app's 503
+            raise DBAPIError.instance(sql, (), exc, sqlite3.Error, dialect=connection.dialect) from exc
 
 
 def _check_postgresql_at_checkout(engine: Engine) -> None:

@@ -113,5 +113,6 @@ def require(*roles: str):
 
 AdminDep = Annotated[Principal, Depends(require("admin"))]
 TrainerDep = Annotated[Principal, Depends(require("trainer"))]
-LabelerDep = Annotated[Principal, Depends(require("labeler", "teacher"))]
+labeler = require("labeler", "teacher")  # (also the hot path's check, hotpath.py)
+LabelerDep = Annotated[Principal, Depends(labeler)]
 AnyRoleDep = Annotated[Principal, Depends(current_principal)]

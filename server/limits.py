@@ -42,7 +42,7 @@ class BodyLimit:
         while True:
             message = await receive()
             if message["type"] != "http.request":  # the client went away
-                await self.app(scope, _replay([message], receive), send)
+                await self.app(scope, replay([message], receive), send)
                 return
             chunks.append(message.get("body", b""))
             size += len(chunks[-1])
@@ -52,7 +52,7 @@ class BodyLimit:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        await self.app(scope, _replay([{"type": "http.request", "body": body, "more_body": False}], receive), send)
+        await self.app(scope, replay([{"type": "http.request", "body": body, "more_body": False}], receive), send)
 
     @staticmethod
     async def _refuse(send: Send, detail: str) -> None:
@@ -63,12 +63,13 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-def _replay(messages: list[Message], receive: Receive) -> Receive:
+def replay(messages: list[Message], receive: Receive) -> Receive:
+    """A `receive` that gives `messages` first, then what `receive` gives."""
     pending = list(messages)
 
-    async def replay() -> Message:
+    async def receive_next() -> Message:
         if pending:
             return pending.pop(0)
         return await receive()
 
-    return replay
+    return receive_next
