@@ -18,6 +18,7 @@ from sqlalchemy import (
     String,
     TypeDecorator,
     UniqueConstraint,
+    text,
     true,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
@@ -32,6 +33,7 @@ NAMING_CONVENTION = {
 
 ROLES = ("admin", "trainer", "labeler", "teacher")
 QUERY_STATUSES = ("pending", "ready", "assigned", "labeled", "expired", "withdrawn")
+_LEASABLE = "status IN ('ready', 'assigned')"  # (repository.LEASABLE, as SQL)
 CHOICES = ("left", "right", "equal", "skip")
 OUTCOMES = ("first", "second", "equal", "skip")
 
@@ -164,6 +166,10 @@ class Query(Base):
         CheckConstraint(_in("status", QUERY_STATUSES), name="status"),
         Index("ix_queries_status_id", "status", "id"),
         Index("ix_queries_run_status_id", "run_id", "status", "id"),
+        # the leasable queries in id order, for `next` (repository._lease_update): without them
+        # its candidate scan walked the primary key past every query already labelled
+        Index("ix_queries_leasable_run_id", "run_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),
+        Index("ix_queries_leasable_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

@@ -21,8 +21,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import (JSON, Boolean, Connection, Integer, Select, and_, bindparam, case, exists, func, insert, or_, select,
-                        true, type_coerce, update)
+from sqlalchemy import (JSON, Boolean, Connection, Integer, Select, and_, bindparam, case, exists, func, insert,
+                        literal_column, or_, select, true, type_coerce, update)
 from sqlalchemy.dialects.postgresql import aggregate_order_by
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
@@ -540,7 +540,10 @@ def _lease_update(by_run: bool, excluding: bool, scripted: bool):
     now, caller, expires = bindparam("now", type_=UTCDateTime()), bindparam("caller"), bindparam("expires", type_=UTCDateTime())
     pick = _queries.alias("candidate")  # its own FROM: not correlated with the row being updated
     c = pick.c
-    available = and_(or_(c.status == "ready", and_(c.status == "assigned", c.lease_expires_at <= now)),
+    # the statuses as constants in the SQL, so that the planner may use the partial indexes over
+    # the leasable queries (models.Query) in a prepared statement's generic plan too
+    ready, assigned = literal_column("'ready'"), literal_column("'assigned'")
+    available = and_(or_(c.status == ready, and_(c.status == assigned, c.lease_expires_at <= now)),
                      ~exists().where(lab.query_id == c.id, lab.annotator_id == caller))
     if by_run:
         available = and_(available, c.run_id == bindparam("of_run"))
