@@ -769,8 +769,6 @@ def _label_postgresql_statements():
     before (the reason the completion check follows the lock, see `submit_label`)."""
     q, a, r = _queries.c, _assignments.c, _runs.c
     now = bindparam("now", type_=UTCDateTime())
-    # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
-    # label inserts within a run, and gives the trainer's last reported position
     labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
     assignment_id = bindparam("assignment_id", type_=Integer())
     finish_assignment = update(_assignments).where(a.id == assignment_id).values(finished_at=now).returning(a.id)
@@ -782,6 +780,8 @@ def _label_postgresql_statements():
     open_ = update(_queries).where(q.id == bindparam("query_id")).values(
         n_labels=labels_now, n_skips=skips_now,
         status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
+    # label inserts within a run, and gives the trainer's last reported position
     lock_run = (select(r.progress_step, r.progress_updates).where(r.id == bindparam("run_id"))
                 .with_for_update(key_share=True))
     writes = [lock_run.add_cte(finish_assignment.cte("finished"), update_query.returning(q.id).cte("updated"))
