@@ -735,19 +735,28 @@ def _live(now):
     return and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now)
 
 
-@functools.cache
-def _label_update_statements():
-    """The query after a label: final (`labeled`), or its capacity from the live leases left."""
+def _query_after_label(live):
+    """The query's UPDATE after a label: final (`labeled`), or open, its capacity from the leases
+    that `live` counts."""
     q, a = _queries.c, _assignments.c
     now = bindparam("now", type_=UTCDateTime())
     labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
     final = update(_queries).where(q.id == bindparam("query_id")).values(
         n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
-    full = labels_now + select(func.count()).where(_live(now)).scalar_subquery() >= q.labels_wanted
-    earliest = select(func.min(a.expires_at)).where(_live(now)).scalar_subquery()
+    full = labels_now + select(func.count()).where(live).scalar_subquery() >= q.labels_wanted
+    earliest = select(func.min(a.expires_at)).where(live).scalar_subquery()
     open_ = update(_queries).where(q.id == bindparam("query_id")).values(
         n_labels=labels_now, n_skips=skips_now,
         status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    return final, open_
+
+
+@functools.cache
+def _label_update_statements():
+    """The query after a label (the caller's lease already finished: the live leases left)."""
+    a = _assignments.c
+    now = bindparam("now", type_=UTCDateTime())
+    final, open_ = _query_after_label(_live(now))
     finish_assignment = update(_assignments).where(a.id == bindparam("assignment_id")).values(finished_at=now)
     others_live = select(func.count()).select_from(_assignments).where(
         a.query_id == bindparam("query_id"), a.finished_at.is_(None), a.expires_at > now,
@@ -769,17 +778,9 @@ def _label_postgresql_statements():
     before (the reason the completion check follows the lock, see `submit_label`)."""
     q, a, r = _queries.c, _assignments.c, _runs.c
     now = bindparam("now", type_=UTCDateTime())
-    labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
     assignment_id = bindparam("assignment_id", type_=Integer())
     finish_assignment = update(_assignments).where(a.id == assignment_id).values(finished_at=now).returning(a.id)
-    final = update(_queries).where(q.id == bindparam("query_id")).values(
-        n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
-    live = and_(_live(now), a.id != assignment_id)
-    full = labels_now + select(func.count()).where(live).scalar_subquery() >= q.labels_wanted
-    earliest = select(func.min(a.expires_at)).where(live).scalar_subquery()
-    open_ = update(_queries).where(q.id == bindparam("query_id")).values(
-        n_labels=labels_now, n_skips=skips_now,
-        status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    final, open_ = _query_after_label(and_(_live(now), a.id != assignment_id))
     # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
     # label inserts within a run, and gives the trainer's last reported position
     lock_run = (select(r.progress_step, r.progress_updates).where(r.id == bindparam("run_id"))
