@@ -146,6 +146,9 @@ class Database:
             _configure_sqlite(write_engine, sqlite_synchronous)
         self.write_engine = write_engine
         self._write_options = write_engine.execution_options(**{WRITE_OPTION: True})
+        # PostgreSQL: a connection for work that is one statement, atomic by itself. psycopg sends
+        # `BEGIN` as a round trip of its own, and `COMMIT` is another: autocommit saves both.
+        self._single = None if self.is_sqlite else engine.execution_options(isolation_level="AUTOCOMMIT")
         self._read = sessionmaker(engine, expire_on_commit=False)
         self._write = sessionmaker(self._write_options, expire_on_commit=False)
 
@@ -158,9 +161,16 @@ class Database:
             session.close()
 
     @contextmanager
-    def connection(self, *, write: bool) -> Iterator[Connection]:
-        """A Core connection (no ORM session) for the hot path: commit it, or it rolls back on close."""
-        with (self._write_options if write else self.engine).connect() as connection:
+    def connection(self, *, write: bool, single: bool = False) -> Iterator[Connection]:
+        """A Core connection (no ORM session) for the hot path: commit it, or it rolls back on close.
+
+        `single`: the work is one statement (or reads after one), so on PostgreSQL it runs in
+        autocommit, each statement its own transaction; on SQLite the writer's lock is taken all the same."""
+        if single and self._single is not None:
+            engine = self._single
+        else:
+            engine = self._write_options if write else self.engine
+        with engine.connect() as connection:
             connection.begin()  # now, so that statements run on its driver cursor (prepared.py) are inside it
             yield connection
 

@@ -21,7 +21,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import (JSON, Boolean, Connection, Integer, Select, and_, bindparam, case, exists, func, insert,
+from sqlalchemy import (JSON, Boolean, Connection, Integer, Select, and_, bindparam, case, exists, false, func, insert,
                         literal_column, or_, select, true, type_coerce, update)
 from sqlalchemy.dialects.postgresql import aggregate_order_by
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
@@ -505,8 +505,7 @@ def _one_of(column, values: tuple[str, ...]):
     return or_(*(column == value for value in values))
 
 
-@functools.cache
-def _held_statement(by_run: bool, excluding: bool) -> Prepared:
+def _held_select(by_run: bool, excluding: bool):
     """The caller's live lease, if any (the oldest)."""
     q, a = _queries.c, _assignments.c
     stmt = (
@@ -521,7 +520,12 @@ def _held_statement(by_run: bool, excluding: bool) -> Prepared:
         stmt = stmt.where(q.run_id == bindparam("of_run"))
     if excluding:
         stmt = stmt.where(q.id.not_in(bindparam("exclude", expanding=True)))
-    return Prepared(stmt)
+    return stmt
+
+
+@functools.cache
+def _held_statement(by_run: bool, excluding: bool) -> Prepared:
+    return Prepared(_held_select(by_run, excluding))
 
 
 @functools.cache
@@ -529,8 +533,9 @@ def _lease_statement(by_run: bool, excluding: bool, scripted: bool = False) -> P
     return Prepared(_lease_update(by_run, excluding, scripted))
 
 
-def _lease_update(by_run: bool, excluding: bool, scripted: bool):
-    """Take the oldest query the caller may label and set its capacity, counting the new lease.
+def _lease_update(by_run: bool, excluding: bool, scripted: bool, unless_held=None):
+    """Take the oldest query the caller may label and set its capacity, counting the new lease
+    (none while `unless_held`, the caller's held lease as a CTE, has a row).
 
     One statement: the candidate is picked by a subquery (`FOR UPDATE SKIP LOCKED` on
     PostgreSQL; SQLite's writer already holds the database lock) and updated in place. The
@@ -551,6 +556,8 @@ def _lease_update(by_run: bool, excluding: bool, scripted: bool):
         available = and_(available, c.id.not_in(bindparam("exclude", expanding=True)))
     if scripted:  # a scripted teacher judges by true rewards: never a run taught with no reward
         available = and_(available, exists().where(_runs.c.id == c.run_id, _runs.c.task_reward.is_(True)))
+    if unless_held is not None:  # (inside the candidate's query: no row is locked while a lease is held)
+        available = and_(available, ~exists(select(unless_held.c.id)))
     candidate = (select(c.id).where(available).order_by(c.id).limit(1)
                  .with_for_update(skip_locked=True).scalar_subquery())
     others = and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now, a.annotator_id != caller)
@@ -593,15 +600,19 @@ def _segment_columns(with_truth: bool) -> tuple:
 
 
 @functools.cache
-def _lease_assign_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: bool) -> Prepared:
-    """PostgreSQL: the lease, the caller's assignment and the query's segments in one statement.
+def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: bool) -> Prepared:
+    """PostgreSQL: all of `next` in one statement, so that it runs in one round trip and needs
+    no transaction of its own (it runs in autocommit, `Database.connection(single=True)`).
 
-    `WITH leased AS (UPDATE queries ... RETURNING ...), assigned AS (INSERT INTO assignments
-    SELECT ... FROM leased ON CONFLICT ... RETURNING ...) SELECT leased.*, assigned.*, (the
-    segments as one JSON array)`: one round trip where SQLite's writer runs three statements.
-    Both data-modifying parts run once, to completion, under the statement's own locks."""
-    a = _assignments.c
-    leased = _lease_update(by_run, excluding, scripted).cte("leased")
+    `WITH held AS (the caller's live lease), leased AS (UPDATE queries ... unless held has a
+    row ... RETURNING ...), assigned AS (INSERT INTO assignments SELECT ... FROM leased ON
+    CONFLICT ... RETURNING ...) SELECT held ... UNION ALL SELECT leased, assigned ...`, each
+    with the query's segments as one JSON array: where SQLite's writer runs up to four
+    statements. The data-modifying parts run once, to completion, under the statement's own
+    locks; the held lease and the candidate are read in the statement's one snapshot."""
+    q, a = _queries.c, _assignments.c
+    held = _held_select(by_run, excluding).cte("held")
+    leased = _lease_update(by_run, excluding, scripted, unless_held=held).returning(q.lease_expires_at).cte("leased")
     when = UTCDateTime()
     stmt = postgresql_insert(_assignments).from_select(
         ["query_id", "annotator_id", "swapped", "created_at", "expires_at"],
@@ -612,12 +623,18 @@ def _lease_assign_statement(by_run: bool, excluding: bool, scripted: bool, with_
         set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
     ).returning(a.id, a.swapped, a.expires_at).cte("assigned")
     s = _segments.c
-    segments = (select(func.json_agg(aggregate_order_by(func.json_build_array(*_segment_columns(with_truth)),
-                                                        s.position)))
-                .where(s.query_id == leased.c.id).scalar_subquery())
-    return Prepared(select(*leased.c, assigned.c.id.label("assignment_id"), assigned.c.swapped,
-                           assigned.c.expires_at, type_coerce(segments, JSON).label("segments"))
-                    .select_from(leased).join(assigned, true()))
+
+    def segments(query_id):
+        rows = func.json_agg(aggregate_order_by(func.json_build_array(*_segment_columns(with_truth)), s.position))
+        return type_coerce(select(rows).where(s.query_id == query_id).scalar_subquery(), JSON).label("segments")
+
+    lease_columns = [c.key for c in _LEASE_COLUMNS] + ["lease_expires_at"]
+    old = select(*(held.c[k] for k in lease_columns), held.c.assignment_id, held.c.swapped, held.c.expires_at,
+                 true().label("held"), segments(held.c.id))
+    new = select(*(leased.c[k] for k in lease_columns), assigned.c.id.label("assignment_id"), assigned.c.swapped,
+                 assigned.c.expires_at, false().label("held"), segments(leased.c.id)
+                 ).select_from(leased).join(assigned, true())
+    return Prepared(old.union_all(new))
 
 
 _run_exists = Prepared(select(_runs.c.id, _runs.c.task_reward).where(_runs.c.id == bindparam("run_id")))
@@ -634,45 +651,45 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
 
     `exclude`: queries the caller holds but does not want back yet (the web UI's answer that
     is still within its undo window). `with_truth=False` leaves the segments' true rewards out
-    (callers who may not see them). Four statements for a new lease on SQLite, two on PostgreSQL;
-    two for a held one."""
+    (callers who may not see them). One statement on PostgreSQL, which needs no transaction
+    around it; on SQLite four for a new lease and two for a held one, in the writer's transaction."""
     conn = _connection(db)
     now = utcnow()
     by_run, excluding = run_id is not None, bool(exclude)
+    scripted = caller.role == "teacher"
+    expires = now + timedelta(seconds=lease_s)
     # (parameter names differ from the columns': an UPDATE would take a column's name as a value to SET)
-    params = {"caller": caller.id, "now": now, "of_run": run_id, "exclude": list(exclude)}
-    row = _held_statement(by_run, excluding).first(conn, params)
-    if row is not None:
-        query, assignment_id, swapped, expires_at = row, row.assignment_id, row.swapped, row.expires_at
+    params = {"caller": caller.id, "now": now, "of_run": run_id, "exclude": list(exclude), "expires": expires}
+    postgresql = conn.dialect.name == "postgresql"
+    if postgresql:
+        row = _next_statement(by_run, excluding, scripted, with_truth).first(
+            conn, {**params, "swap": secrets.randbelow(2) == 1})
+        held = row is not None and row.held
     else:
-        expires = now + timedelta(seconds=lease_s)
-        scripted, swap = caller.role == "teacher", secrets.randbelow(2) == 1
-        if conn.dialect.name == "postgresql":  # one statement (one round trip) for all three
-            query = _lease_assign_statement(by_run, excluding, scripted, with_truth).first(
-                conn, {**params, "expires": expires, "swap": swap})
-        else:
-            query = _lease_statement(by_run, excluding, scripted).first(conn, {**params, "expires": expires})
-        if query is None:
-            if run_id is not None:
-                run = _run_exists.first(conn, {"run_id": run_id})
-                if run is None:
-                    raise NotFound(f"run {run_id} does not exist")
-                _refuse_scripted(caller, run_id, run.task_reward)
-            return None
-        if conn.dialect.name == "postgresql":
-            assignment_id, swapped, expires_at = query.assignment_id, query.swapped, query.expires_at
-            segment_rows = query.segments
-        else:
-            assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
-                conn, {"leased": query.id, "caller": caller.id, "swap": swap, "now": now, "expires": expires})
-    if row is not None or conn.dialect.name != "postgresql":
-        segment_rows = _segments_statement(with_truth).rows(conn, {"query_id": query.id})
+        row = _held_statement(by_run, excluding).first(conn, params)
+        held = row is not None
+        if row is None:
+            row = _lease_statement(by_run, excluding, scripted).first(conn, params)
+    if row is None:
+        if run_id is not None:
+            run = _run_exists.first(conn, {"run_id": run_id})
+            if run is None:
+                raise NotFound(f"run {run_id} does not exist")
+            _refuse_scripted(caller, run_id, run.task_reward)
+        return None
+    if postgresql or held:
+        assignment_id, swapped, expires_at = row.assignment_id, row.swapped, row.expires_at
+    else:
+        assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
+            conn, {"leased": row.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now,
+                   "expires": expires})
+    segment_rows = row.segments if postgresql else _segments_statement(with_truth).rows(conn, {"query_id": row.id})
     segments = [SegmentRow(*s, *(() if with_truth else (None,))) for s in segment_rows]
-    status = query.status
-    if status == "assigned" and row is not None and row.lease_expires_at is not None and row.lease_expires_at <= now:
+    status = row.status
+    if status == "assigned" and held and row.lease_expires_at is not None and row.lease_expires_at <= now:
         status = "ready"  # effective_status of a held lease's query whose earliest lease ran out
-    return Lease(query.id, query.batch_id, query.run_id, status, query.video_first, query.video_second, query.video,
-                 query.reference_step_reward, segments, assignment_id, swapped, expires_at)
+    return Lease(row.id, row.batch_id, row.run_id, status, row.video_first, row.video_second, row.video,
+                 row.reference_step_reward, segments, assignment_id, swapped, expires_at)
 
 
 OUTCOME_OF = {

@@ -41,7 +41,8 @@ async def next_query(
 
 def _lease(state, caller: Principal, run_id: int | None, exclude: list[int]) -> bytes | None:
     settings = state.settings
-    with state.db.connection(write=True) as connection:
+    # (`next` is one statement on PostgreSQL: repo.next_query)
+    with state.db.connection(write=True, single=True) as connection:
         lease = repo.next_query(connection, caller, run_id, settings.lease_s, exclude,
                                 with_truth=caller.role in views.SEES_TRUE_REWARDS)
         if lease is None:

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import tempfile
 import threading
 import time
 
 import pytest
-from sqlalchemy import text
+from psycopg import pq
+from sqlalchemy import select, text
 
+from server import repository
+from server.auth import lookup
 from server.db import Database, make_engine
+from server.models import Query
+
+from .conftest import make_token
 
 
 @pytest.fixture
@@ -119,3 +126,43 @@ def test_postgresql_connections_the_server_ended_are_replaced_at_checkout(databa
     finally:
         db.dispose()
         outside.dispose()
+
+
+def _round_trips(connection, work):
+    """The round trips `work()` makes on `connection` (PostgreSQL): libpq's trace of what the
+    driver sent, each Sync (extended protocol) or simple Query ending one exchange."""
+    pgconn = connection.connection.driver_connection.pgconn
+    with tempfile.TemporaryFile("w+") as trace:
+        pgconn.trace(trace.fileno())
+        pgconn.set_trace_flags(pq.Trace.SUPPRESS_TIMESTAMPS)
+        try:
+            result = work()
+        finally:
+            pgconn.untrace()
+        trace.seek(0)
+        sent = [line.split("\t") for line in trace.read().splitlines()]
+    return result, sum(1 for fields in sent if fields[0] == "F" and fields[2].split()[0] in ("Sync", "Query"))
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)
+def test_next_on_postgresql_is_one_round_trip_with_no_transaction_around_it(api, database):
+    """A new lease (with its assignment and segments) and a held one each come back from one
+    statement, in autocommit: no BEGIN, no COMMIT. Committed at once: another connection sees it."""
+    run = api.create_run()
+    batch = api.ready_batch(run["id"], 2)
+    token = make_token(database, "labeler")
+    with database.connection(write=False) as connection:
+        caller = lookup(connection, token)
+    leased = []
+    for _ in range(2):  # a new lease, then the same one held
+        with database.connection(write=True, single=True) as connection:
+            for statement in range(2):  # the first execution of a statement runs unprepared; the rest the same
+                lease, trips = _round_trips(connection, lambda: repository.next_query(connection, caller, run["id"], 60.0))
+                assert trips == 1
+                leased.append(lease)
+    assert len({lease.query_id for lease in leased}) == 1 and leased[0].query_id == batch["queries"][0]["id"]
+    assert len({lease.assignment_id for lease in leased}) == 1
+    assert [len(lease.segments) for lease in leased] == [2] * 4 and leased[0].segments[0].true_rewards == [1.0] * 5
+    with database.connection(write=False) as connection:  # nobody committed: autocommit did
+        status = connection.execute(select(Query.status).where(Query.id == leased[0].query_id)).scalar_one()
+    assert status == "assigned"
