@@ -201,6 +201,8 @@ def aggregate(results: Path, env: str) -> list[dict]:
                          "asked": mean("asked"), "answered": mean("answered"), "withdrawn": mean("withdrawn"),
                          "sessions_deferred": mean("sessions_deferred"), "age_steps_mean": mean("age_steps_mean"),
                          "age_updates_mean": mean("age_updates_mean"), "age_s_mean": mean("age_s_mean"),
+                         # the trainer's speed: at a fixed pace, a faster trainer gets fewer answers per env step
+                         "steps_per_s": float(np.mean([d["final_step"] / (60 * d["minutes"]) for d in done])),
                          "return_mean": float(returns.mean()), "return_std": float(returns.std())})
     results.mkdir(parents=True, exist_ok=True)
     with open(results / "summary.csv", "w", newline="") as handle:
@@ -220,12 +222,12 @@ def _pace_seconds(pace: str) -> float:
 
 def markdown(rows: list[dict]) -> str:
     lines = ["| pace (s an answer) | arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
-             "| policy updates | seconds | final return (mean ± std) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| policy updates | seconds | trainer's env steps/s | final return (mean ± std) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['pace']} | {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
                      f"{r['sessions_deferred']:.1f} | {r['age_steps_mean']:.0f} | {r['age_updates_mean']:.0f} | "
-                     f"{r['age_s_mean']:.1f} | {r['return_mean']:.0f} ± {r['return_std']:.0f} |")
+                     f"{r['age_s_mean']:.1f} | {r['steps_per_s']:.0f} | {r['return_mean']:.0f} ± {r['return_std']:.0f} |")
     return "\n".join(lines)
 
 
