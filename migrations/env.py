@@ -47,6 +47,10 @@ def _run(connection) -> None:
         target_metadata=Base.metadata,
         render_as_batch=sqlite,
         compare_type=True,
+        # SQLite's DDL is transactional; Alembic assumes not and commits after each migration,
+        # which let a second process take the lock between two of them and run one again
+        # ("index ... already exists"). One transaction: the version is read under the lock.
+        transactional_ddl=True,
     )
     if sqlite:
         # SQLite alters a table by copying it and dropping the old one; with foreign keys on,
