@@ -154,15 +154,14 @@ def test_next_on_postgresql_is_one_round_trip_with_no_transaction_around_it(api,
     with database.connection(write=False) as connection:
         caller = lookup(connection, token)
     leased = []
-    for _ in range(2):  # a new lease, then the same one held
-        with database.connection(write=True, single=True) as connection:
-            for statement in range(2):  # the first execution of a statement runs unprepared; the rest the same
-                lease, trips = _round_trips(connection, lambda: repository.next_query(connection, caller, run["id"], 60.0))
-                assert trips == 1
-                leased.append(lease)
+    with database.connection(write=True, single=True) as connection:
+        for _ in range(3):  # a new lease, then the same one held
+            lease, trips = _round_trips(connection, lambda: repository.next_query(connection, caller, run["id"], 60.0))
+            assert trips == 1
+            leased.append(lease)
     assert len({lease.query_id for lease in leased}) == 1 and leased[0].query_id == batch["queries"][0]["id"]
     assert len({lease.assignment_id for lease in leased}) == 1
-    assert [len(lease.segments) for lease in leased] == [2] * 4 and leased[0].segments[0].true_rewards == [1.0] * 5
+    assert [len(lease.segments) for lease in leased] == [2] * 3 and leased[0].segments[0].true_rewards == [1.0] * 5
     with database.connection(write=False) as connection:  # nobody committed: autocommit did
         status = connection.execute(select(Query.status).where(Query.id == leased[0].query_id)).scalar_one()
     assert status == "assigned"

@@ -76,4 +76,3 @@ def test_expanding_parameters_fall_back_to_sqlalchemy(api, database):
     with database.connection(write=False) as connection:
         assert [r.id for r in Prepared(statement).rows(connection, {"skip": ids[:2]})] == ids[2:]
         assert [r.id for r in Prepared(statement).rows(connection, {"skip": [ids[3]]})] == ids[:3]
-
