@@ -148,6 +148,7 @@ class CpuSnapshot:
     server: dict[int, float]
     postgres_db: dict[int, float]
     postgres_all: dict[int, float]
+    postgres_reaped: float  # the CPU of every PostgreSQL backend that has ended so far (the postmaster's children)
     system_busy: int
     system_total: int
     everyone: dict[int, tuple[float, str]]  # every process: pid -> (cpu s, cmdline)
@@ -156,17 +157,18 @@ class CpuSnapshot:
 def cpu_snapshot(server_pid: int | None, pg_dbname: str | None) -> CpuSnapshot:
     procs = _all_procs()
     server = {pid: _proc_cpu_s(pid) for pid in _descendants(server_pid, procs)} if server_pid else {}
-    pg_all, pg_db = {}, {}
+    pg_all, pg_db, reaped = {}, {}, 0.0
     for pid, (_, cmdline) in procs.items():
         if cmdline.startswith("postgres"):  # a backend or helper: "postgres: 15/main: user db host state"
             pg_all[pid] = _proc_cpu_s(pid)
             if pg_dbname and f" {pg_dbname} " in f" {cmdline} ":
                 pg_db[pid] = pg_all[pid]
-        elif cmdline.split(" ", 1)[0].endswith("/postgres"):  # the postmaster: count exited backends too
-            pg_all[pid] = _proc_cpu_s(pid, reaped_children=True)
+        elif cmdline.split(" ", 1)[0].endswith("/postgres"):  # the postmaster, and the backends it reaped
+            pg_all[pid] = _proc_cpu_s(pid)
+            reaped += _proc_cpu_s(pid, reaped_children=True) - pg_all[pid]
     everyone = {pid: (_proc_cpu_s(pid), cmdline) for pid, (_, cmdline) in procs.items()}
     busy, total = _system_jiffies()
-    return CpuSnapshot(time.perf_counter(), time.process_time(), server, pg_db, pg_all, busy, total, everyone)
+    return CpuSnapshot(time.perf_counter(), time.process_time(), server, pg_db, pg_all, reaped, busy, total, everyone)
 
 
 def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
@@ -179,8 +181,15 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
     ncpu = os.cpu_count() or 1
     client = after.client - before.client
     server = diff(before.server, after.server)
-    pg_db = diff(before.postgres_db, after.postgres_db)
-    pg_all = diff(before.postgres_all, after.postgres_all)
+    # Backends that ended during the phase (a pool's overflow connections closed on return, an
+    # autovacuum worker) are gone from the second snapshot: their CPU is in the postmaster's
+    # reaped-children time, less what those alive at the start had used before it. They are
+    # counted in the database's share too: during the load only its backends come and go.
+    ended = after.postgres_reaped - before.postgres_reaped - sum(
+        cpu for pid, cpu in before.postgres_all.items() if pid not in after.postgres_all)
+    ended = max(0.0, ended)
+    pg_db = diff(before.postgres_db, after.postgres_db) + ended
+    pg_all = diff(before.postgres_all, after.postgres_all) + ended
     total_j = max(1, after.system_total - before.system_total)
     busy_frac = (after.system_busy - before.system_busy) / total_j
     machine_busy_s = busy_frac * ncpu * wall
@@ -199,6 +208,7 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
         "server_core_pct": round(100 * server / wall, 1) if wall else 0.0,
         "postgres_bench_db_cpu_s": round(pg_db, 3),
         "postgres_all_cpu_s": round(pg_all, 3),
+        "postgres_ended_cpu_s": round(ended, 3),
         "machine_busy_pct": round(100 * busy_frac, 1),
         # what else ran on the machine meanwhile (other people's tests, the kernel's share, ...)
         "other_cpu_s": round(max(0.0, machine_busy_s - client - server - pg_all), 3),
@@ -721,6 +731,8 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
         env.pop(var, None)  # the command line says which
     if args.pool_size:
         env["RLHF_DB_POOL_SIZE"] = str(args.pool_size)
+    if args.writers:
+        env["RLHF_DB_WRITERS"] = str(args.writers)
     service: Service | None = None
     result: dict = {
         "backend": backend,
@@ -853,7 +865,8 @@ def report_backend(r: dict) -> None:
             f"postgres {c['postgres_all_cpu_s']:.1f}s, other {c['other_cpu_s']:.1f}s; machine busy "
             f"{c['machine_busy_pct']:.0f}% -> {verdict}")
         per = ld["cpu_ms_per_label"]
-        log(f"  [{name}] CPU per label: server {per['server']} ms, postgres (this database's backends) "
+        log(f"  [{name}] CPU per label: server {per['server']} ms, postgres (this database's backends and those "
+            f"that ended) "
             f"{per['postgres'] if per['postgres'] is not None else '-'} ms, client {per['client']} ms")
         for other in c["other_top"]:
             log(f"      other process: {other['cpu_s']:.1f}s  {other['cmd']}")
@@ -939,6 +952,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="a PostgreSQL server's URL; the benchmark makes and drops a database of its own there")
     p.add_argument("--pool-size", type=int, default=None,
                    help="RLHF_DB_POOL_SIZE for the service (default: the service's own default)")
+    p.add_argument("--writers", type=int, default=None,
+                   help="RLHF_DB_WRITERS for the service: threads for next and label (default: the service's own)")
     p.add_argument("--python", default=str(DEFAULT_PYTHON if DEFAULT_PYTHON.exists() else Path(sys.executable)),
                    help="the interpreter that runs the service")
     p.add_argument("--timeout-s", type=float, default=60.0, help="per-request timeout")

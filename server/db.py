@@ -123,17 +123,22 @@ class Database:
     the same file still meet at the busy handler.
     """
 
-    def __init__(self, engine: Engine, *, sqlite_synchronous: str = "FULL") -> None:
+    def __init__(self, engine: Engine, *, sqlite_synchronous: str = "FULL", writers: int = 4) -> None:
         self.engine = engine
         self.is_sqlite = is_sqlite(engine)
         write_engine = engine
-        # The hot path's writes run on threads of their own, as many as there are connections to
-        # write on. SQLite's writes are one at a time anyway: they queue in order on one thread
-        # instead of as 30 pool threads woken in turn for the single write connection (a lock
-        # hand-off and a GIL switch each). A plain executor also costs less per call than the
+        # The hot path's writes run on threads of their own. SQLite's writes are one at a time
+        # anyway: they queue in order on one thread instead of as 30 pool threads woken in turn for
+        # the single write connection (a lock hand-off and a GIL switch each). On PostgreSQL a few
+        # threads (`writers`, at most the pool's connections): a run's labels take its row lock one
+        # at a time, and each transaction more that waits for it costs PostgreSQL CPU (waking,
+        # re-checking the row) and the server a thread switch, and adds no throughput: with 32
+        # clients, 4 writers instead of 20 cut PostgreSQL's CPU per label by 15-20% and the label
+        # p99 by 40% (README, "Writers on PostgreSQL"). Requests beyond them wait in the executor's
+        # queue, which costs nothing. A plain executor also costs less per call than the
         # thread pool FastAPI uses for sync endpoints.
         size = getattr(engine.pool, "size", None)  # a QueuePool's connections (others: a few threads)
-        self._writers = 1 if self.is_sqlite else size() if callable(size) else 8
+        self._writers = 1 if self.is_sqlite else min(writers, size()) if callable(size) else writers
         self._writer: ThreadPoolExecutor | None = None  # made at the first write, ended by dispose()
         if self.is_sqlite:
             write_engine = create_engine(
@@ -182,7 +187,8 @@ class Database:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> Database:
-        return cls(engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous)
+        return cls(engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous,
+                   writers=settings.db_writers)
 
     def dispose(self) -> None:
         if self._writer is not None:

@@ -29,6 +29,10 @@ class Settings(BaseSettings):
         "FULL", description="SQLite's synchronous pragma. FULL: a 201 survives power loss; NORMAL: survives a process crash."
     )
     db_pool_size: int = Field(20, ge=1, description="Connections per worker process (PostgreSQL).")
+    db_writers: int = Field(
+        4, ge=1, description="Threads per worker process for `next` and `label`, each with its own connection at "
+        "most (PostgreSQL; at most the pool's size; SQLite has one). More only make more transactions wait on the "
+        "same run's lock, at a cost in PostgreSQL's CPU.")
     telemetry: bool = Field(
         False, description="FastAPI's OpenTelemetry spans, metrics and logs, for a configured provider. Off: no "
         "per-request check for one (it cost a few percent of the service's CPU per request).")

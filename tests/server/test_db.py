@@ -165,3 +165,38 @@ def test_next_on_postgresql_is_one_round_trip_with_no_transaction_around_it(api,
     with database.connection(write=False) as connection:  # nobody committed: autocommit did
         status = connection.execute(select(Query.status).where(Query.id == leased[0].query_id)).scalar_one()
     assert status == "assigned"
+
+
+@pytest.mark.parametrize(("pool", "writers", "at_once"), [(10, 3, 3), (2, 4, 2)])
+def test_hot_path_work_runs_on_at_most_the_writers_at_once(database_url, pool, writers, at_once):
+    """`RLHF_DB_WRITERS` threads take `next` and `label` (no more than the pool holds; SQLite: one),
+    and the rest of the requests wait in line for them."""
+    import asyncio
+
+    from server.settings import Settings
+
+    db = Database.from_settings(Settings(database_url=database_url, db_pool_size=pool, db_writers=writers))
+    inside, most, backends, guard = 0, 0, set(), threading.Lock()
+
+    def work() -> None:
+        nonlocal inside, most
+        with db.connection(write=True) as connection:
+            with guard:
+                inside += 1
+                most = max(most, inside)
+            if not db.is_sqlite:
+                backends.add(connection.execute(text("SELECT pg_backend_pid()")).scalar())
+            time.sleep(0.05)
+            with guard:
+                inside -= 1
+
+    async def requests() -> None:
+        await asyncio.gather(*(db.run_write(work) for _ in range(12)))
+
+    try:
+        asyncio.run(requests())
+    finally:
+        db.dispose()
+    assert most == (1 if db.is_sqlite else at_once)
+    if not db.is_sqlite:  # each thread kept its pooled connection: no overflow connection came and went
+        assert len(backends) == at_once
