@@ -37,7 +37,7 @@ def _stops_on_signals(command):
 @_stops_on_signals
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
-    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq) or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
+    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90) or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
     budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,

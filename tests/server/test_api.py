@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import json
 import time
+from datetime import datetime, timedelta
 
+import pytest
+
+from server import repository
+from server.models import utcnow
 from server.repository import canonical_outcome
 from tests.server.conftest import WEBM_HEAD, auth, fake_mp4, segments
 
@@ -142,25 +147,47 @@ def test_next_returns_the_held_query_again(api):
     assert other["id"] != first["id"]
 
 
-def test_lease_expiry_returns_query_to_pool(api, settings):
-    settings.lease_s = 0.3
+class Clock:
+    """The service's clock (`repository.utcnow`), moved only by the test: a lease's expiry then
+    does not depend on how fast a starved machine runs the requests in between."""
+
+    def __init__(self) -> None:
+        self.now = utcnow()
+
+    def __call__(self) -> datetime:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += timedelta(seconds=seconds)
+
+
+@pytest.fixture
+def clock(monkeypatch) -> Clock:
+    clock = Clock()
+    monkeypatch.setattr(repository, "utcnow", clock)
+    return clock
+
+
+def test_lease_expiry_returns_query_to_pool(api, settings, clock):
+    settings.lease_s = 30
     run = api.create_run()
     query_id = api.ready_batch(run["id"], 1)["queries"][0]["id"]
     assert api.next(api.labeler).json()["id"] == query_id
-    assert api.next(api.teacher).status_code == 204  # held by the labeler
-    time.sleep(0.45)
+    clock.advance(29)
+    assert api.next(api.teacher).status_code == 204  # still held by the labeler
+    clock.advance(2)
     assert api.next(api.teacher).json()["id"] == query_id  # lease ran out
     late = api.label(api.labeler, query_id, "left")
     assert late.status_code == 409 and "someone else" in late.json()["detail"]
     assert api.label(api.teacher, query_id, "right").status_code == 201
 
 
-def test_late_label_accepted_when_nobody_else_took_it(api, settings):
-    settings.lease_s = 0.2
+def test_late_label_accepted_when_nobody_else_took_it(api, settings, clock):
+    settings.lease_s = 30
     run = api.create_run()
     query_id = api.ready_batch(run["id"], 1)["queries"][0]["id"]
     api.next(api.labeler)
-    time.sleep(0.3)
+    clock.advance(31)
     assert api.label(api.labeler, query_id, "equal").status_code == 201
 
 
