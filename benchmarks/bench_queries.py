@@ -25,7 +25,9 @@ Every call aggregates whatever is finished: summary.csv (mean and IQM of the fin
 95% stratified-bootstrap confidence intervals, and DUO's probability of improvement over each
 baseline with its interval, computed as rliable does for one task), plots with intervals, the mechanism's
 curves (the reward's accuracy on fresh on-policy pairs, and its rank correlation with the true
-reward, against queries asked), and the Markdown table for the README.
+reward, against queries asked), whether a run's on-policy accuracy predicts its final return
+(mechanism.csv and mechanism-<env>.png: Spearman's rho over every preference run of a task),
+and the Markdown tables for the README.
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
 (5 deterministic episodes at 60k steps). Results of the earlier budget-400 profile (three seeds,
@@ -281,8 +283,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
         iqm, iqm_low, iqm_high = interval(finals, "iqm")
         asked = [c[-1]["queries"] for c in curves]
         scheme = members[0].scheme
-        accuracy = [float(np.mean(a)) if (a := [p["onpolicy_accuracy"] for p in c if p["queries"] > 0
-                                                 and np.isfinite(p["onpolicy_accuracy"])]) else math.nan for c in curves]
+        accuracy = [run_accuracy(c) for c in curves]
         row = {
             "part": part, "env": env, "label": label, "scheme": scheme, "teacher": members[0].teacher,
             "budget": 0 if scheme == "sac" else members[0].budget,
@@ -312,6 +313,105 @@ def aggregate(runs: list[Run]) -> list[dict]:
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(grouped)
     return summary
+
+
+def run_accuracy(curve: list[dict], until_step: int | None = None) -> float:
+    """A run's mean on-policy accuracy over its evaluations after its first label (up to
+    `until_step`), as the summary's `onpolicy_accuracy_mean`; nan where it has none."""
+    values = [p["onpolicy_accuracy"] for p in curve if p["queries"] > 0 and np.isfinite(p["onpolicy_accuracy"])
+              and (until_step is None or p["step"] <= until_step)]
+    return float(np.mean(values)) if values else math.nan
+
+
+def rank_correlation(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float, float]:
+    """Spearman's rho between paired values, its 95% percentile bootstrap interval (resampling
+    the pairs) and its p-value; nans with fewer than four pairs."""
+    from scipy import stats
+
+    if len(x) < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return math.nan, math.nan, math.nan, math.nan
+    result = stats.spearmanr(x, y)
+    rng = np.random.default_rng(seed)
+    draws = [stats.spearmanr(x[i], y[i]).statistic if np.ptp(x[i]) and np.ptp(y[i]) else math.nan
+             for i in rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))]  # a draw of one repeated run has no rho
+    low, high = np.nanpercentile(draws, [2.5, 97.5])
+    return float(result.statistic), float(low), float(high), float(result.pvalue)
+
+
+def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """Does the reward's accuracy where the policy goes predict the policy a run ends with? Per
+    task, over every finished preference run (all schemes and parts): the rank correlation of a
+    run's mean on-policy accuracy with its final score; of its accuracy in the first half of the
+    run with the final score; and, as a check on the reverse reading (a better policy's pairs
+    being easier to judge), of that first-half accuracy with the score at half time."""
+    per_env: dict[str, list[tuple[str, list[dict]]]] = {}
+    for (_, env, _), members in grouped.items():
+        for run in members:
+            if run.scheme != "sac":
+                per_env.setdefault(env, []).append((run.scheme, read_curve(run.result)))
+    rows = []
+    for env, runs in per_env.items():
+        metaworld = "-" in env
+        half = TOTAL_STEPS // 2
+        score = lambda p: p["success"] if metaworld else p["eval_return"]  # noqa: E731
+        mean_acc = np.array([run_accuracy(c) for _, c in runs])
+        early_acc = np.array([run_accuracy(c, half) for _, c in runs])
+        final = np.array([score(c[-1]) for _, c in runs])
+        at_half = np.array([next((score(p) for p in c if p["step"] >= half), math.nan) for _, c in runs])
+        row = {"env": env, "runs": len(runs), "metric": "success rate" if metaworld else "return"}
+        for name, x, y in (("mean_accuracy_vs_final", mean_acc, final),
+                           ("early_accuracy_vs_final", early_acc, final),
+                           ("early_accuracy_vs_half_time", early_acc, at_half)):
+            keep = np.isfinite(x) & np.isfinite(y)
+            rho, low, high, p = rank_correlation(x[keep], y[keep])
+            row |= {f"{name}_rho": round(rho, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3),
+                    f"{name}_p": float(f"{p:.2g}") if np.isfinite(p) else math.nan}
+        rows.append(row)
+        plot_mechanism(env, runs, mean_acc, final, row)
+    with open(RESULTS / "mechanism.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def plot_mechanism(env: str, runs: list[tuple[str, list[dict]]], accuracy: np.ndarray, final: np.ndarray,
+                   row: dict) -> None:
+    """One point per preference run: its mean on-policy accuracy against its final score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    schemes = list(dict.fromkeys(scheme for scheme, _ in runs))
+    for scheme in schemes:
+        picked = np.array([s == scheme for s, _ in runs])
+        ax.scatter(accuracy[picked], final[picked], label=f"{scheme} ({picked.sum()})", s=28)
+    ax.set(xlabel="reward's accuracy on fresh on-policy pairs (mean over the run, after the first label)",
+           ylabel=f"final {row['metric']}",
+           title=f"{env}: Spearman rho {row['mean_accuracy_vs_final_rho']:.2f} "
+                 f"[{row['mean_accuracy_vs_final_low']:.2f}, {row['mean_accuracy_vs_final_high']:.2f}], "
+                 f"{row['runs']} runs")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"mechanism-{env}.png", dpi=110)
+    plt.close(fig)
+
+
+def mechanism_lines(rows: list[dict]) -> str:
+    def cell(row: dict, name: str) -> str:
+        rho = row[f"{name}_rho"]
+        return "-" if not np.isfinite(rho) else (
+            f"{rho:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}], p {row[f'{name}_p']:.2g}")
+
+    lines = ["| env | preference runs | mean on-policy accuracy vs final | first-half accuracy vs final | "
+             "first-half accuracy vs half-time |", "| --- | --- | --- | --- | --- |"]
+    for row in rows:
+        lines.append(f"| {row['env']} | {row['runs']} | {cell(row, 'mean_accuracy_vs_final')} | "
+                     f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} |")
+    return "\n".join(lines)
 
 
 def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
@@ -397,6 +497,8 @@ def markdown(summary: list[dict]) -> str:
 
 README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.py --readme` -->"
 README_END = "<!-- end of bench-queries table -->"
+MECHANISM_START = "<!-- bench-queries mechanism: written by `benchmarks/bench_queries.py --readme` -->"
+MECHANISM_END = "<!-- end of bench-queries mechanism -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -450,8 +552,11 @@ def main() -> None:
     for s in unspent:
         print(f"[bench-queries] NOT a same-budget comparison: {s['env']} {s['label']} asked "
               f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
+    mechanism = mechanism_vs_outcome(groups(everything))
+    print(mechanism_lines(mechanism))
     if args.readme:
         write_readme(markdown(summary))
+        write_readme(mechanism_lines(mechanism), MECHANISM_START, MECHANISM_END)
     print(f"results: {RESULTS}")
 
 

@@ -29,3 +29,42 @@ def test_intervals_hold_the_statistic_and_iqm_resists_an_outlier():
     assert iqm < 5.0  # the middle half: one wild seed does not carry it
     one = bench_queries.interval(np.array([7.0]), "mean")
     assert one[0] == 7.0 and math.isnan(one[1])
+
+
+def test_rank_correlation_orders_and_refuses_too_few_pairs():
+    x = np.arange(8.0)
+    rho, low, high, p = bench_queries.rank_correlation(x, x ** 3)
+    assert rho == pytest.approx(1.0) and low == pytest.approx(1.0) and high == pytest.approx(1.0) and p < 0.01
+    assert bench_queries.rank_correlation(x, -x)[0] == pytest.approx(-1.0)
+    assert all(math.isnan(v) for v in bench_queries.rank_correlation(x[:3], x[:3]))
+
+
+def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,onpolicy_accuracy,onpolicy_rank_corr"]
+    lines += [f"{s},{r},nan,{q},{q},1.0,1,{a},0.5" for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+    runs = []
+    for seed in range(5):
+        for scheme, base in (("duo", 0.6), ("uniform", 0.5)):
+            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            accuracy = base + 0.02 * seed
+            # before the first label the accuracy (0.9 here) does not count; half time's return is
+            # the opposite order of the final one, so the third correlation is negative
+            _curve(run.result, steps, [0, 50, 100], [0.9, accuracy, accuracy], [0, 100 - 10 * accuracy, 1000 * accuracy])
+            runs.append(run)
+    sac = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)  # no learned reward: left out
+    _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
+    rows = bench_queries.mechanism_vs_outcome(bench_queries.groups([*runs, sac]))
+    [row] = rows
+    assert row["env"] == "walker_walk" and row["runs"] == 10
+    assert row["mean_accuracy_vs_final_rho"] == 1.0 and row["early_accuracy_vs_final_rho"] == 1.0
+    assert row["early_accuracy_vs_half_time_rho"] == -1.0
+    assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
+    assert (tmp_path / "mechanism-walker_walk.png").stat().st_size > 0
+    assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in bench_queries.mechanism_lines(rows)
