@@ -116,14 +116,16 @@ class Run:
 
 def duo_spread(env: str) -> int | None:
     """Queries per session at DUO's spread: B over the sessions DUO needed to spend B (the mean
-    over the task's finished duo runs); None while none is finished."""
+    over the task's five duo runs); None until all five are finished, so that the figure (and
+    the spread runs' names, which carry it) is the same whenever it is first computed."""
     sessions = []
     for seed in SEEDS:
         path = Run("walker", env, "duo", "oracle", BUDGET, seed).result
-        if path.exists():
-            rows = read_curve(path)
-            if rows[-1]["queries"] >= BUDGET:
-                sessions.append(rows[-1]["sessions"])
+        if not path.exists():
+            return None
+        rows = read_curve(path)
+        if rows[-1]["queries"] >= BUDGET:
+            sessions.append(rows[-1]["sessions"])
     return max(1, round(BUDGET / float(np.mean(sessions)))) if sessions else None
 
 

@@ -39,10 +39,12 @@ def test_rank_correlation_orders_and_refuses_too_few_pairs():
     assert all(math.isnan(v) for v in bench_queries.rank_correlation(x[:3], x[:3]))
 
 
-def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float]) -> None:
+def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float],
+           sessions: int = 1) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = ["step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,onpolicy_accuracy,onpolicy_rank_corr"]
-    lines += [f"{s},{r},nan,{q},{q},1.0,1,{a},0.5" for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)]
+    lines += [f"{s},{r},nan,{q},{q},1.0,{sessions},{a},0.5"
+              for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -68,3 +70,18 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
     assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
     assert (tmp_path / "mechanism-walker_walk.png").stat().st_size > 0
     assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in bench_queries.mechanism_lines(rows)
+
+
+def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+    for seed, sessions in zip(range(4), (10, 12, 14, 16), strict=True):
+        run = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
+        _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions)
+    assert bench_queries.duo_spread("walker_walk") is None  # seed 4 is not finished
+    assert not [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS)) if r.env == "walker_walk"]
+    last = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 4)
+    _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], 8)
+    assert bench_queries.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
+    spread = [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS)) if r.env == "walker_walk"]
+    assert len(spread) == 20 and {r.per_session for r in spread} == {8} and spread[0].name.endswith("-q8-s0")
