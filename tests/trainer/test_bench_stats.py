@@ -56,9 +56,11 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
         for scheme, base in (("duo", 0.6), ("uniform", 0.5)):
             run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
             accuracy = base + 0.02 * seed
-            # before the first label the accuracy (0.9 here) does not count; half time's return is
-            # the opposite order of the final one, so the third correlation is negative
-            _curve(run.result, steps, [0, 50, 100], [0.9, accuracy, accuracy], [0, 100 - 10 * accuracy, 1000 * accuracy])
+            # before the first label the accuracy does not count (counted, it would reverse the
+            # order); half time's return is the opposite order of the final one, so the third
+            # correlation is negative
+            _curve(run.result, steps, [0, 50, 100], [0.95 - 0.1 * seed, accuracy, accuracy],
+                   [0, 100 - 10 * accuracy, 1000 * accuracy])
             runs.append(run)
     sac = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)  # no learned reward: left out
     _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
