@@ -11,6 +11,8 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
   walker      duo, entropy, disagreement, uniform, qpa and sac (true reward) on walker_walk
   cheetah     the same six on cheetah_run
   variants    duo's open numerics on walker_walk: duo-sign, duo-pretanh, duo-kq, duo-ev90
+  best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
+              that each task has a row for DUO's best variant; once all the variants' runs are in
   spread      the baselines asked at DUO's spread over time (the paper's section 5.2, Fig. 2d):
               queries per session = B / the sessions DUO needed to spend B (the mean over the
               finished duo runs of the task), so that "DUO queries for longer" is not the only
@@ -67,7 +69,7 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "variants", "spread", "quadruped", "drawer")
+PARTS = ("walker", "cheetah", "variants", "best", "spread", "quadruped", "drawer")
 BOOTSTRAP_REPS = 2000
 
 
@@ -129,6 +131,18 @@ def duo_spread(env: str) -> int | None:
     return max(1, round(BUDGET / float(np.mean(sessions)))) if sessions else None
 
 
+def best_variant(env: str = "walker_walk") -> str | None:
+    """The DUO variant with the highest mean final return over its five seeds on `env` (the first
+    in VARIANTS on a tie); None until every variant has all five."""
+    means = []
+    for scheme in VARIANTS:
+        members = [Run("variants", env, scheme, "oracle", BUDGET, seed) for seed in SEEDS]
+        if not all(r.result.exists() for r in members):
+            return None
+        means.append(float(np.mean(final_scores(members))))
+    return VARIANTS[int(np.argmax(means))]
+
+
 def plan(parts: list[str], seeds: list[int]) -> list[Run]:
     runs: list[Run] = []
     for part in parts:
@@ -136,6 +150,10 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
             runs += [Run(part, TASKS[part], s, "oracle", BUDGET, seed) for seed in seeds for s in MAIN_SCHEMES]
         elif part == "variants":
             runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for seed in seeds for s in VARIANTS]
+        elif part == "best":
+            best = best_variant()
+            if best is not None:  # waits for the variants
+                runs += [Run(part, "cheetah_run", best, "oracle", BUDGET, seed) for seed in seeds]
         elif part == "spread":
             for env in TASKS.values():
                 per_session = duo_spread(env)
@@ -428,7 +446,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
     for (part, env, label), members in grouped.items():
         figures.setdefault((part, env), []).append((label, members))
     for (part, env), series in figures.items():
-        if part in ("variants", "spread"):  # beside DUO and the baselines of the main part
+        if part in ("variants", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [(label, m) for (p, e, label), m in grouped.items()
                                if e == env and p in TASKS and (label == "duo" or part == "spread")]
         fig, axes = plt.subplots(2, 2, figsize=(13, 9))
@@ -528,9 +546,11 @@ def main() -> None:
     if args.list:
         for r in runs:
             print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}")
+        waiting = ([] if "spread" not in parts or all(duo_spread(e) for e in TASKS.values())
+                   else ["spread: waits for the duo runs of a task"])
+        waiting += [] if "best" not in parts or best_variant() else ["best: waits for the variants' runs"]
         print(f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
-              + ("" if "spread" not in parts or all(duo_spread(e) for e in TASKS.values())
-                 else " (spread: waits for the duo runs of a task)"))
+              + (f" ({'; '.join(waiting)})" if waiting else ""))
         return
     if not args.aggregate_only:
         done = 0

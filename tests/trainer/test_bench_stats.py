@@ -87,3 +87,22 @@ def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatc
     assert bench_queries.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
     spread = [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS)) if r.env == "walker_walk"]
     assert len(spread) == 20 and {r.per_session for r in spread} == {8} and spread[0].name.endswith("-q8-s0")
+
+
+def test_the_best_variant_runs_on_cheetah_once_every_variant_has_five_seeds(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+    finals = {"duo-sign": 200, "duo-pretanh": 260, "duo-kq": 250, "duo-ev90": 100}
+    variants = [bench_queries.Run("variants", "walker_walk", scheme, "oracle", 100, seed)
+                for scheme in bench_queries.VARIANTS for seed in bench_queries.SEEDS]
+    for run in variants[:-1]:
+        _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, finals[run.scheme] + run.seed])
+    assert bench_queries.best_variant() is None and bench_queries.plan(["best"], list(bench_queries.SEEDS)) == []
+    last = variants[-1]
+    _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 1000])  # lifts duo-ev90 to a mean of 281
+    assert bench_queries.best_variant() == "duo-ev90"  # above duo-pretanh's 262
+    last.result.unlink()
+    _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 104])
+    assert bench_queries.best_variant() == "duo-pretanh"
+    best = bench_queries.plan(["best"], list(bench_queries.SEEDS))
+    assert [(r.env, r.scheme, r.seed) for r in best] == [("cheetah_run", "duo-pretanh", s) for s in bench_queries.SEEDS]
