@@ -435,8 +435,10 @@ def mechanism_lines(rows: list[dict]) -> str:
 
 
 def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
-    """Per task: the return against env steps and against queries asked, and the mechanism's two
-    curves against queries asked; mean over seeds with a 95% bootstrap band."""
+    """Per task: the return against env steps and against queries asked, the mechanism's two
+    curves against queries asked, the on-policy accuracy against env steps (how the reward ages
+    once the labels stop) and the queries asked against env steps; mean over seeds with a 95%
+    bootstrap band."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -449,8 +451,8 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
         if part in ("variants", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [(label, m) for (p, e, label), m in grouped.items()
                                if e == env and p in TASKS and (label == "duo" or part == "spread")]
-        fig, axes = plt.subplots(2, 2, figsize=(13, 9))
-        (by_steps, by_queries), (accuracy, rank_corr) = axes
+        fig, axes = plt.subplots(3, 2, figsize=(13, 13))
+        (by_steps, by_queries), (accuracy, rank_corr), (accuracy_by_steps, spending) = axes
         for label, members in series:
             curves = [read_curve(r.result) for r in members]
             steps = np.array([p["step"] for p in curves[0]])
@@ -464,12 +466,14 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
                 continue  # SAC asks nothing and has no learned reward
             style = dict(color=line.get_color(), marker=".")
             by_queries.plot(queries, returns.mean(0), **style)
-            for ax, key in ((accuracy, "onpolicy_accuracy"), (rank_corr, "onpolicy_rank_corr")):
+            spending.plot(steps[:n], queries, **style)
+            for ax, x, key in ((accuracy, queries, "onpolicy_accuracy"), (rank_corr, queries, "onpolicy_rank_corr"),
+                               (accuracy_by_steps, steps[:n], "onpolicy_accuracy")):
                 values = np.array([[p[key] for p in c][:n] for c in curves])
                 if np.isfinite(values).any():
-                    ax.plot(queries, np.nanmean(values, 0), **style)
+                    ax.plot(x, np.nanmean(values, 0), **style)
                     low, high = _band(values)
-                    ax.fill_between(queries, low, high, alpha=0.12, color=line.get_color())
+                    ax.fill_between(x, low, high, alpha=0.12, color=line.get_color())
         by_steps.set(xlabel="environment steps", ylabel="true return (deterministic evaluation)",
                      title=f"{env}: {part}, budget {BUDGET} (band: 95% bootstrap CI of the mean)")
         by_queries.set(xlabel="queries asked so far", ylabel="true return", title="the same runs against queries asked")
@@ -477,6 +481,10 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
                      title="the reward where the policy goes: preference accuracy")
         rank_corr.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
                       title="predicted against true per-step reward, on-policy")
+        accuracy_by_steps.set(xlabel="environment steps", ylabel="accuracy on fresh on-policy pairs",
+                              title="the same accuracy against steps: how the reward ages")
+        spending.set(xlabel="environment steps", ylabel="queries asked so far (mean over seeds)",
+                     title="when the budget is spent")
         for ax in axes.flat:
             ax.grid(alpha=0.3)
         by_steps.legend(fontsize=8)

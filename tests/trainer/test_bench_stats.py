@@ -106,3 +106,33 @@ def test_the_best_variant_runs_on_cheetah_once_every_variant_has_five_seeds(tmp_
     assert bench_queries.best_variant() == "duo-pretanh"
     best = bench_queries.plan(["best"], list(bench_queries.SEEDS))
     assert [(r.env, r.scheme, r.seed) for r in best] == [("cheetah_run", "duo-pretanh", s) for s in bench_queries.SEEDS]
+
+
+def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    saved = []
+    real_savefig = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda fig, path, **kw: (saved.append(fig), real_savefig(fig, path, **kw)))
+    steps = [0, 30_000, 60_000]
+    runs = []
+    for seed in range(2):
+        duo = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
+        _curve(duo.result, steps, [0, 40 + 20 * seed, 100], [0.5, 0.7, 0.6 + 0.1 * seed], [0, 100, 200])
+        uniform = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 100, seed)
+        _curve(uniform.result, steps, [0, 100, 100], [0.5, 0.7, 0.5], [0, 100, 150])
+        runs += [duo, uniform]
+    sac = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
+    _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
+    bench_queries.plot(bench_queries.groups([*runs, sac]))
+    assert (tmp_path / "walker-walker_walk.png").stat().st_size > 0
+    [fig] = saved
+    axes = {ax.get_title(): ax for ax in fig.axes}
+    assert len(fig.axes) == 6
+    spending, aging = axes["when the budget is spent"], axes["the same accuracy against steps: how the reward ages"]
+    # one line per preference scheme (SAC asks nothing), the mean over seeds against env steps
+    assert [list(line.get_ydata()) for line in spending.get_lines()] == [[0, 50, 100], [0, 100, 100]]
+    assert [list(line.get_xdata()) for line in aging.get_lines()] == [steps, steps]
+    assert list(aging.get_lines()[0].get_ydata()) == pytest.approx([0.5, 0.7, 0.65])
