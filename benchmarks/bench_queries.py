@@ -29,7 +29,8 @@ baseline with its interval, computed as rliable does for one task), plots with i
 curves (the reward's accuracy on fresh on-policy pairs, and its rank correlation with the true
 reward, against queries asked), whether a run's on-policy accuracy predicts its final return
 (mechanism.csv and mechanism-<env>.png: Spearman's rho over every preference run of a task),
-and the Markdown tables for the README.
+each DUO variant's decision by the rule in `variant_decisions` (variants.csv), and the Markdown
+tables for the README.
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
 (5 deterministic episodes at 60k steps). Results of the earlier budget-400 profile (three seeds,
@@ -335,6 +336,82 @@ def aggregate(runs: list[Run]) -> list[dict]:
     return summary
 
 
+ADOPT_P = 0.75  # the bar a variant must clear against duo to become the default (see variant_decisions)
+
+
+def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """Item 4's decisions, by a rule fixed before any variant had run: a variant replaces the
+    paper-faithful `duo` as the default only if it is the best variant on walker_walk (highest mean
+    final return), its probability of improvement over duo there is at least ADOPT_P with the
+    interval's low end above 0.5, and on cheetah_run (where it was not chosen) that probability is
+    at least 0.5. Anything less keeps duo the default and the variant a named option. Also written:
+    each variant's mean on-policy accuracy beside duo's, the mechanism the variant is meant to help."""
+    best = best_variant()
+    rows = []
+    for scheme in VARIANTS:
+        members = grouped.get(("variants", "walker_walk", scheme), [])
+        duo = grouped.get(("walker", "walker_walk", "duo"), [])
+        row: dict = {"variant": scheme, "walker_seeds": len(members), "walker_mean": "", "walker_p": "",
+                     "walker_p_low": "", "walker_p_high": "", "onpolicy_accuracy_mean": "",
+                     "duo_onpolicy_accuracy_mean": "", "cheetah_seeds": 0, "cheetah_mean": "", "cheetah_p": "",
+                     "cheetah_p_low": "", "cheetah_p_high": "", "decision": ""}
+        if members and duo:
+            p, low, high = probability_of_improvement(final_scores(members), final_scores(duo))
+            row |= {"walker_mean": round(float(np.mean(final_scores(members))), 1), "walker_p": round(p, 3),
+                    "walker_p_low": round(low, 3), "walker_p_high": round(high, 3),
+                    "onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
+                                                                      for r in members])), 4),
+                    "duo_onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
+                                                                          for r in duo])), 4)}
+        cheetah, cheetah_duo = grouped.get(("best", "cheetah_run", scheme), []), grouped.get(("cheetah", "cheetah_run", "duo"), [])
+        if cheetah and cheetah_duo:
+            p, low, high = probability_of_improvement(final_scores(cheetah), final_scores(cheetah_duo))
+            row |= {"cheetah_seeds": len(cheetah), "cheetah_mean": round(float(np.mean(final_scores(cheetah))), 1),
+                    "cheetah_p": round(p, 3), "cheetah_p_low": round(low, 3), "cheetah_p_high": round(high, 3)}
+        if len(members) < len(SEEDS) or len(duo) < len(SEEDS):
+            row["decision"] = f"waits: {len(members)} of {len(SEEDS)} seeds on walker_walk"
+        elif best is None:
+            row["decision"] = "waits for the other variants' seeds"
+        elif scheme != best:
+            row["decision"] = f"stays a named variant: {best} has the higher mean on walker_walk"
+        elif not (row["walker_p"] >= ADOPT_P and row["walker_p_low"] > 0.5):
+            row["decision"] = (f"stays a named variant: P(> duo) {row['walker_p']:.2f} [{row['walker_p_low']:.2f}, "
+                               f"{row['walker_p_high']:.2f}] on walker_walk does not clear {ADOPT_P} with a low end above 0.5")
+        elif row["cheetah_seeds"] < len(SEEDS) or len(cheetah_duo) < len(SEEDS):
+            row["decision"] = "clears the bar on walker_walk; waits for its cheetah_run seeds"
+        elif row["cheetah_p"] < 0.5:
+            row["decision"] = f"stays a named variant: better on walker_walk, not on cheetah_run (P {row['cheetah_p']:.2f})"
+        else:
+            row["decision"] = "becomes the default: clears the bar on walker_walk and holds on cheetah_run"
+        rows.append(row)
+    with open(RESULTS / "variants.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def variant_lines(rows: list[dict]) -> str:
+    def p(row: dict, task: str) -> str:
+        if row[f"{task}_p"] == "":
+            return "-"
+        return f"{row[f'{task}_p']:.2f} [{row[f'{task}_p_low']:.2f}, {row[f'{task}_p_high']:.2f}]"
+
+    def mean(value: float | str) -> str:
+        return "-" if value == "" else f"{value:.0f}"
+
+    lines = ["| variant | walker_walk seeds | final return | P(variant > duo) | on-policy accuracy (duo's) | "
+             "cheetah_run seeds | final return | P(variant > duo) | decision |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        accuracy = ("-" if r["onpolicy_accuracy_mean"] == ""
+                    else f"{r['onpolicy_accuracy_mean']:.3f} ({r['duo_onpolicy_accuracy_mean']:.3f})")
+        lines.append(f"| {r['variant']} | {r['walker_seeds']} | {mean(r['walker_mean'])} | {p(r, 'walker')} | "
+                     f"{accuracy} | {r['cheetah_seeds']} | {mean(r['cheetah_mean'])} | {p(r, 'cheetah')} | "
+                     f"{r['decision']} |")
+    return "\n".join(lines)
+
+
 def run_accuracy(curve: list[dict], until_step: int | None = None) -> float:
     """A run's mean on-policy accuracy over its evaluations after its first label (up to
     `until_step`), as the summary's `onpolicy_accuracy_mean`; nan where it has none."""
@@ -527,6 +604,8 @@ README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.p
 README_END = "<!-- end of bench-queries table -->"
 MECHANISM_START = "<!-- bench-queries mechanism: written by `benchmarks/bench_queries.py --readme` -->"
 MECHANISM_END = "<!-- end of bench-queries mechanism -->"
+VARIANTS_START = "<!-- bench-queries variants: written by `benchmarks/bench_queries.py --readme` -->"
+VARIANTS_END = "<!-- end of bench-queries variants -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -584,9 +663,12 @@ def main() -> None:
               f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
     mechanism = mechanism_vs_outcome(groups(everything))
     print(mechanism_lines(mechanism))
+    decisions = variant_decisions(groups(everything))
+    print(variant_lines(decisions))
     if args.readme:
         write_readme(markdown(summary))
         write_readme(mechanism_lines(mechanism), MECHANISM_START, MECHANISM_END)
+        write_readme(variant_lines(decisions), VARIANTS_START, VARIANTS_END)
     print(f"results: {RESULTS}")
 
 

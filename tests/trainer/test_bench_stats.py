@@ -136,3 +136,47 @@ def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tm
     assert [list(line.get_ydata()) for line in spending.get_lines()] == [[0, 50, 100], [0, 100, 100]]
     assert [list(line.get_xdata()) for line in aging.get_lines()] == [steps, steps]
     assert list(aging.get_lines()[0].get_ydata()) == pytest.approx([0.5, 0.7, 0.65])
+
+
+def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+
+    def runs(part: str, env: str, scheme: str, finals: list[float], accuracy: float = 0.6) -> None:
+        for seed, final in enumerate(finals):
+            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            _curve(run.result, steps, [0, 100, 100], [0.5, accuracy, accuracy], [0, 1, final])
+
+    def decisions() -> dict[str, dict]:
+        plan = bench_queries.plan(list(bench_queries.PARTS[:4]), list(bench_queries.SEEDS))
+        return {r["variant"]: r for r in bench_queries.variant_decisions(bench_queries.groups(plan))}
+
+    runs("walker", "walker_walk", "duo", [100, 101, 102, 103, 104], accuracy=0.6)
+    runs("variants", "walker_walk", "duo-sign", [200, 201, 202, 203, 204], accuracy=0.7)
+    runs("variants", "walker_walk", "duo-pretanh", [150] * 5)
+    runs("variants", "walker_walk", "duo-kq", [90] * 5)
+    runs("variants", "walker_walk", "duo-ev90", [50] * 4)  # one seed short
+    rows = decisions()
+    assert rows["duo-ev90"]["decision"] == "waits: 4 of 5 seeds on walker_walk"
+    assert rows["duo-sign"]["decision"] == "waits for the other variants' seeds"
+    assert rows["duo-sign"]["walker_p"] == 1.0 and rows["duo-kq"]["walker_p"] == 0.0
+    assert rows["duo-sign"]["onpolicy_accuracy_mean"] == pytest.approx(0.7)
+    assert rows["duo-sign"]["duo_onpolicy_accuracy_mean"] == pytest.approx(0.6)
+    runs("variants", "walker_walk", "duo-ev90", [50] * 5)
+    rows = decisions()
+    assert rows["duo-pretanh"]["decision"].startswith("stays a named variant: duo-sign has the higher mean")
+    assert rows["duo-sign"]["decision"] == "clears the bar on walker_walk; waits for its cheetah_run seeds"
+    runs("cheetah", "cheetah_run", "duo", [100, 101, 102, 103, 104])
+    runs("best", "cheetah_run", "duo-sign", [90, 91, 92, 93, 94])  # chosen on walker, worse on cheetah
+    assert decisions()["duo-sign"]["decision"].startswith("stays a named variant: better on walker_walk, not on cheetah_run")
+    runs("best", "cheetah_run", "duo-sign", [120, 121, 122, 123, 124])
+    rows = decisions()
+    assert rows["duo-sign"]["decision"].startswith("becomes the default")
+    assert rows["duo-sign"]["cheetah_seeds"] == 5 and rows["duo-sign"]["cheetah_p"] == 1.0
+    assert "| duo-sign | 5 | 202 | 1.00 [1.00, 1.00] | 0.700 (0.600) | 5 | 122 |" in bench_queries.variant_lines(list(rows.values()))
+    # the best variant only a little ahead of duo on walker: below the bar, duo stays the default
+    runs("variants", "walker_walk", "duo-sign", [99, 103, 105, 100, 106])
+    runs("variants", "walker_walk", "duo-pretanh", [98] * 5)
+    row = decisions()["duo-sign"]
+    assert row["walker_p"] < bench_queries.ADOPT_P and row["decision"].startswith("stays a named variant: P(> duo)")
+    assert (tmp_path / "variants.csv").read_text().count("\n") == 5
