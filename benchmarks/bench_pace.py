@@ -13,11 +13,14 @@ would, while the trainer goes on training (`--no-wait`). The arms:
 
 Per run: queries asked (withdrawn ones given back) and answered, how old the answers were
 (env steps, policy updates and seconds since the pair was selected, from the service's labels),
-and the final return (the last deterministic evaluation). Each run has a service, a trainer and
+the reward's mean on-policy accuracy over the run (eval.csv's `onpolicy_accuracy`, as
+bench-queries reports it: is the reward right where the policy goes?) and the final return (the
+last deterministic evaluation). Each run has a service, a trainer and
 a teacher of its own (launcher/processes.py: they end with this script, however it ends).
 
 Resumable like bench_queries.py: a finished run's result is kept in
-benchmarks/results/pace/runs/<env>/<run>.json and never run again; an interrupted run resumes
+benchmarks/results/pace/runs/<env>/<run>.json, its eval.csv beside it as <run>.eval.csv, and never
+run again; an interrupted run resumes
 from its checkpoint under --runs-dir, with its service's database kept there. Every call
 aggregates what is finished into summary.csv and the Markdown table (`--readme` writes it into
 the README). `--preset tiny --steps 6000 --seeds 0 --arms cap` checks the whole path in a few
@@ -30,6 +33,7 @@ import argparse
 import csv
 import json
 import math
+import shutil
 import sys
 import threading
 import time
@@ -164,16 +168,31 @@ def record(run: Run, out: Path, pace: dict, minutes: float) -> bool:
         "labels_in_service": pace["labels"], "age_steps_mean": pace["age_steps"].get("mean"),
         "age_steps_median": pace["age_steps"].get("median"), "age_updates_mean": pace["age_updates"].get("mean"),
         "age_s_mean": pace["age_s"].get("mean"), "age_s_median": pace["age_s"].get("median"), "minutes": round(minutes, 1),
+        "onpolicy_accuracy_mean": _accuracy(out / "eval.csv"),
     }
     if result["asked"] and not (result["answered"] and result["labels_in_service"] >= result["answered"]):
         print(f"[bench-pace] FAILED {run.name}: {result['asked']} asked, {result['answered']} answered, "
               f"{result['labels_in_service']} labels in the service's run; not kept", flush=True)
         return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out / "eval.csv", _curve_of(run.result))  # the mechanism's curve, kept with the result
     run.result.write_text(json.dumps(result, indent=2) + "\n")
     print(f"[bench-pace] done {run.name} in {minutes:.1f} min: {result['asked']} asked, {result['answered']} answered, "
           f"mean age {result['age_steps_mean'] or math.nan:.0f} steps, return {result['final_return']:.0f}", flush=True)
     return True
+
+
+def _curve_of(result: Path) -> Path:
+    return result.with_suffix(".eval.csv")
+
+
+def _accuracy(eval_csv: Path) -> float | None:
+    """The run's mean on-policy accuracy after its first label (as bench-queries reports it); None
+    where the run's eval.csv was not kept (results from before it was)."""
+    if not eval_csv.exists():
+        return None
+    value = bench_queries.run_accuracy(bench_queries.read_curve(eval_csv))
+    return None if math.isnan(value) else round(value, 4)
 
 
 def progress(train_csv: Path) -> str:
@@ -183,7 +202,12 @@ def progress(train_csv: Path) -> str:
 def aggregate(results: Path, env: str) -> list[dict]:
     """A row per pace and arm over every finished run of the task under `results` (so that runs at
     several paces are reported side by side), slower paces last."""
-    finished = [json.loads(path.read_text()) for path in sorted((results / "runs" / env).glob("*.json"))]
+    finished = []
+    for path in sorted((results / "runs" / env).glob("*.json")):
+        result = json.loads(path.read_text())
+        if result.get("onpolicy_accuracy_mean") is None:  # an older result: from its kept curve, if any
+            result["onpolicy_accuracy_mean"] = _accuracy(_curve_of(path))
+        finished.append(result)
     paces = sorted({d["pace"] for d in finished}, key=lambda pace: (_pace_seconds(pace), pace))
     rows = []
     for pace in paces:
@@ -201,6 +225,9 @@ def aggregate(results: Path, env: str) -> list[dict]:
                          "asked": mean("asked"), "answered": mean("answered"), "withdrawn": mean("withdrawn"),
                          "sessions_deferred": mean("sessions_deferred"), "age_steps_mean": mean("age_steps_mean"),
                          "age_updates_mean": mean("age_updates_mean"), "age_s_mean": mean("age_s_mean"),
+                         # the mechanism: is the reward right where the policy goes (runs with a kept curve)
+                         "onpolicy_accuracy_mean": mean("onpolicy_accuracy_mean"),
+                         "onpolicy_accuracy_seeds": sum(d["onpolicy_accuracy_mean"] is not None for d in done),
                          # the trainer's speed: at a fixed pace, a faster trainer gets fewer answers per env step
                          "steps_per_s": float(np.mean([d["final_step"] / (60 * d["minutes"]) for d in done])),
                          "return_mean": float(returns.mean()), "return_std": float(returns.std())})
@@ -222,12 +249,17 @@ def _pace_seconds(pace: str) -> float:
 
 def markdown(rows: list[dict]) -> str:
     lines = ["| pace (s an answer) | arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
-             "| policy updates | seconds | trainer's env steps/s | final return (mean ± std) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| policy updates | seconds | trainer's env steps/s | on-policy accuracy (mean over the run) "
+             "| final return (mean ± std) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
+        accuracy = "-" if not r["onpolicy_accuracy_seeds"] else (
+            f"{r['onpolicy_accuracy_mean']:.3f}" + ("" if r["onpolicy_accuracy_seeds"] == r["seeds"]
+                                                   else f" ({r['onpolicy_accuracy_seeds']} seeds)"))
         lines.append(f"| {r['pace']} | {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
                      f"{r['sessions_deferred']:.1f} | {r['age_steps_mean']:.0f} | {r['age_updates_mean']:.0f} | "
-                     f"{r['age_s_mean']:.1f} | {r['steps_per_s']:.0f} | {r['return_mean']:.0f} ± {r['return_std']:.0f} |")
+                     f"{r['age_s_mean']:.1f} | {r['steps_per_s']:.0f} | {accuracy} | "
+                     f"{r['return_mean']:.0f} ± {r['return_std']:.0f} |")
     return "\n".join(lines)
 
 

@@ -1,7 +1,9 @@
-"""The statistics bench-queries reports: bootstrap intervals and the probability of improvement."""
+"""The statistics the learning benchmarks report: bootstrap intervals, the probability of
+improvement, the mechanism against the outcome, the variants' decisions, the pace runs' accuracy."""
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -180,3 +182,41 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
     row = decisions()["duo-sign"]
     assert row["walker_p"] < bench_queries.ADOPT_P and row["decision"].startswith("stays a named variant: P(> duo)")
     assert (tmp_path / "variants.csv").read_text().count("\n") == 5
+
+
+def test_bench_pace_reports_on_policy_accuracy_from_each_runs_kept_curve(tmp_path):
+    import bench_pace
+
+    runs = tmp_path / "runs" / "walker_walk"
+    runs.mkdir(parents=True)
+    base = {"env": "walker_walk", "preset": "cpu", "pace": "10", "final_step": 60_000, "asked": 100, "answered": 100,
+            "withdrawn": 0, "sessions": 10, "sessions_deferred": 0, "labels_in_service": 100, "age_steps_mean": 500,
+            "age_steps_median": 400, "age_updates_mean": 510, "age_s_mean": 10, "age_s_median": 8, "minutes": 20}
+    for seed, accuracy in enumerate((0.6, 0.7)):
+        run = bench_pace.Run("cap", seed, "walker_walk", "cpu", "10", None, tmp_path)
+        run.result.write_text(json.dumps(base | {"arm": "cap", "seed": seed, "final_return": 100.0 * seed}))
+        # before the first label (0 queries) the accuracy is not the scheme's: left out
+        _curve(run.result.with_suffix(".eval.csv"), [0, 30_000, 60_000], [0, 100, 100], [0.1, accuracy, accuracy], [0, 1, 2])
+    old = bench_pace.Run("no-cap", 0, "walker_walk", "cpu", "10", None, tmp_path)  # a result without its curve
+    old.result.write_text(json.dumps(base | {"arm": "no-cap", "seed": 0, "final_return": 50.0}))
+    rows = {r["arm"]: r for r in bench_pace.aggregate(tmp_path, "walker_walk")}
+    assert rows["cap"]["onpolicy_accuracy_mean"] == pytest.approx(0.65) and rows["cap"]["onpolicy_accuracy_seeds"] == 2
+    assert rows["no-cap"]["onpolicy_accuracy_seeds"] == 0
+    table = bench_pace.markdown(list(rows.values()))
+    assert "| 50 | 0.650 | 50 ± 50 |" in table and "| 50 | - | 50 ± 0 |" in table  # steps/s, accuracy, return
+
+
+def test_bench_pace_keeps_a_finished_runs_curve_and_accuracy(tmp_path):
+    import bench_pace
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text(json.dumps({"queries": 100, "labels": 100, "sessions": 10}))
+    _curve(out / "eval.csv", [0, 30_000, 60_000], [0, 100, 100], [0.1, 0.6, 0.8], [0, 1, 250])
+    pace = {"labels": 100, "age_steps": {"mean": 500, "median": 400}, "age_updates": {"mean": 510},
+            "age_s": {"mean": 10, "median": 8}}
+    run = bench_pace.Run("cap", 0, "walker_walk", "cpu", "10", None, tmp_path / "results")
+    assert bench_pace.record(run, out, pace, 20.0)
+    result = json.loads(run.result.read_text())
+    assert result["onpolicy_accuracy_mean"] == pytest.approx(0.7) and result["final_return"] == 250
+    assert run.result.with_suffix(".eval.csv").read_text() == (out / "eval.csv").read_text()
