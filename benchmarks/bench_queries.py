@@ -10,13 +10,14 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
 
   walker      duo, entropy, disagreement, uniform, qpa and sac (true reward) on walker_walk
   cheetah     the same six on cheetah_run
+  spread      the baselines asked at DUO's spread over time (the paper's section 5.2, Fig. 2d):
+              queries per session = B / the sessions DUO needed to spend B (the mean over the
+              five duo runs of the task), so that "DUO queries for longer" is not the only
+              difference; for each task once its duo runs are finished. Before the variants:
+              it is the run that tells DUO's selection from DUO's timing
   variants    duo's open numerics on walker_walk: duo-sign, duo-pretanh, duo-kq, duo-ev90
   best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
               that each task has a row for DUO's best variant; once all the variants' runs are in
-  spread      the baselines asked at DUO's spread over time (the paper's section 5.2, Fig. 2d):
-              queries per session = B / the sessions DUO needed to spend B (the mean over the
-              finished duo runs of the task), so that "DUO queries for longer" is not the only
-              difference; for each task once its duo runs are finished
   quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
   drawer      the six on Meta-World's drawer-open, scored by success rate
 
@@ -70,7 +71,7 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "variants", "best", "spread", "quadruped", "drawer")
+PARTS = ("walker", "cheetah", "spread", "variants", "best", "quadruped", "drawer")
 BOOTSTRAP_REPS = 2000
 
 

@@ -150,7 +150,7 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
             _curve(run.result, steps, [0, 100, 100], [0.5, accuracy, accuracy], [0, 1, final])
 
     def decisions() -> dict[str, dict]:
-        plan = bench_queries.plan(list(bench_queries.PARTS[:4]), list(bench_queries.SEEDS))
+        plan = bench_queries.plan(["walker", "cheetah", "variants", "best"], list(bench_queries.SEEDS))
         return {r["variant"]: r for r in bench_queries.variant_decisions(bench_queries.groups(plan))}
 
     runs("walker", "walker_walk", "duo", [100, 101, 102, 103, 104], accuracy=0.6)
