@@ -30,7 +30,8 @@ baseline with its interval, computed as rliable does for one task), plots with i
 curves (the reward's accuracy on fresh on-policy pairs, and its rank correlation with the true
 reward, against queries asked), whether a run's on-policy accuracy predicts its final return
 (mechanism.csv and mechanism-<env>.png: Spearman's rho over every preference run of a task),
-each DUO variant's decision by the rule in `variant_decisions` (variants.csv), and the Markdown
+the spread runs against the same schemes at 20 a session (spread.csv), each DUO variant's
+decision by the rule in `variant_decisions` (variants.csv), and the Markdown
 tables for the README.
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
@@ -337,6 +338,59 @@ def aggregate(runs: list[Run]) -> list[dict]:
     return summary
 
 
+def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """The paper's second setting set against the first: per task and baseline, the runs asked at
+    DUO's spread beside the same scheme at 20 a session. If spreading the labels alone lifts a
+    baseline to DUO, DUO's lead was its timing; if DUO still leads the spread baseline, it was
+    the selection. P(spread > 20 a session) and P(DUO > spread) with bootstrap intervals, and
+    the mean on-policy accuracy of each (the mechanism: does a spread reward age less?)."""
+    def accuracy(members: list[Run]) -> float:
+        return round(float(np.nanmean([run_accuracy(read_curve(r.result)) for r in members])), 4)
+
+    rows = []
+    for (part, env, _), spread in grouped.items():
+        if part != "spread":
+            continue
+        main_part = next(p for p, e in TASKS.items() if e == env)
+        burst, duo = grouped.get((main_part, env, spread[0].scheme), []), grouped.get((main_part, env, "duo"), [])
+        if not burst or not duo:
+            continue
+        row = {"env": env, "scheme": spread[0].scheme, "per_session": spread[0].per_session,
+               "seeds": len(spread), "burst_seeds": len(burst),
+               "burst_mean": round(float(np.mean(final_scores(burst))), 1),
+               "spread_mean": round(float(np.mean(final_scores(spread))), 1),
+               "duo_mean": round(float(np.mean(final_scores(duo))), 1),
+               "burst_accuracy": accuracy(burst), "spread_accuracy": accuracy(spread), "duo_accuracy": accuracy(duo)}
+        for name, (x, y) in (("spread_p", (spread, burst)), ("duo_p", (duo, spread))):
+            p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
+            row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
+        rows.append(row)
+    with open(RESULTS / "spread.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def spread_lines(rows: list[dict]) -> str:
+    def p(row: dict, name: str) -> str:
+        if math.isnan(row[name]):
+            return "-"
+        return f"{row[name]:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}]"
+
+    lines = ["| env | baseline | per session at DUO's spread | seeds | final return: 20 a session | at DUO's spread "
+             "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
+             "| P(DUO > spread) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.0f} | "
+                     f"{r['spread_mean']:.0f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
+                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.0f} | {p(r, 'duo_p')} |")
+    if not rows:
+        lines.append("| no spread run has finished yet | | | | | | | | | |")
+    return "\n".join(lines)
+
+
 ADOPT_P = 0.75  # the bar a variant must clear against duo to become the default (see variant_decisions)
 
 
@@ -605,6 +659,8 @@ README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.p
 README_END = "<!-- end of bench-queries table -->"
 MECHANISM_START = "<!-- bench-queries mechanism: written by `benchmarks/bench_queries.py --readme` -->"
 MECHANISM_END = "<!-- end of bench-queries mechanism -->"
+SPREAD_START = "<!-- bench-queries spread: written by `benchmarks/bench_queries.py --readme` -->"
+SPREAD_END = "<!-- end of bench-queries spread -->"
 VARIANTS_START = "<!-- bench-queries variants: written by `benchmarks/bench_queries.py --readme` -->"
 VARIANTS_END = "<!-- end of bench-queries variants -->"
 
@@ -664,11 +720,14 @@ def main() -> None:
               f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
     mechanism = mechanism_vs_outcome(groups(everything))
     print(mechanism_lines(mechanism))
+    spread = spread_comparison(groups(everything))
+    print(spread_lines(spread))
     decisions = variant_decisions(groups(everything))
     print(variant_lines(decisions))
     if args.readme:
         write_readme(markdown(summary))
         write_readme(mechanism_lines(mechanism), MECHANISM_START, MECHANISM_END)
+        write_readme(spread_lines(spread), SPREAD_START, SPREAD_END)
         write_readme(variant_lines(decisions), VARIANTS_START, VARIANTS_END)
     print(f"results: {RESULTS}")
 

@@ -220,3 +220,25 @@ def test_bench_pace_keeps_a_finished_runs_curve_and_accuracy(tmp_path):
     result = json.loads(run.result.read_text())
     assert result["onpolicy_accuracy_mean"] == pytest.approx(0.7) and result["final_return"] == 250
     assert run.result.with_suffix(".eval.csv").read_text() == (out / "eval.csv").read_text()
+
+
+def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_duo(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+    for seed in bench_queries.SEEDS:
+        for part, scheme, per_session, final, accuracy in (("walker", "duo", 0, 300 + seed, 0.66),
+                                                           ("walker", "uniform", 0, 100 + seed, 0.55),
+                                                           ("spread", "uniform", 7, 200 + seed, 0.62)):
+            run = bench_queries.Run(part, "walker_walk", scheme, "oracle", 100, seed, per_session=per_session)
+            # duo spent its 100 in 14 sessions: the spread runs ask 100 / 14, 7 a session
+            _curve(run.result, steps, [0, 100, 100], [0.5, accuracy, accuracy], [0, 1, final], sessions=14)
+    plan = bench_queries.plan(["walker", "spread"], list(bench_queries.SEEDS))
+    assert bench_queries.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | |")
+    [row] = bench_queries.spread_comparison(bench_queries.groups(plan))
+    assert (row["env"], row["scheme"], row["per_session"], row["seeds"]) == ("walker_walk", "uniform", 7, 5)
+    assert (row["burst_mean"], row["spread_mean"], row["duo_mean"]) == (102, 202, 302)
+    assert row["spread_p"] == 1.0 and row["duo_p"] == 1.0  # spreading lifts uniform, DUO still ahead
+    assert (row["burst_accuracy"], row["spread_accuracy"], row["duo_accuracy"]) == pytest.approx((0.55, 0.62, 0.66))
+    assert ("| walker_walk | uniform | 7 | 5 | 102 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
+            "1.00 [1.00, 1.00] |") in bench_queries.spread_lines([row])
+    assert (tmp_path / "spread.csv").read_text().count("\n") == 2
