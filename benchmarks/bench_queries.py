@@ -196,12 +196,24 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     run.result.parent.mkdir(parents=True, exist_ok=True)
     if run.scheme != "sac":
         record_answers(out, run)
+    record_machine(out, run)
     shutil.copyfile(out / "eval.csv", run.result)
     asked = read_curve(run.result)[-1]["queries"]
     spent = "" if run.scheme == "sac" else (
         f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
     print(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}", flush=True)
     return True
+
+
+def record_machine(out: Path, run: Run) -> None:
+    """Where the run ran, kept with its curve (the run folder does not outlive the session): the
+    CPU and whether SAC had bf16 autocast (the trainer's summary.json), and the median of the
+    trainer's env steps/s over its 1000-step rows (robust to a pause or a resume)."""
+    summary = json.loads((out / "summary.json").read_text())
+    with open(out / "train.csv") as handle:
+        rates = [float(row["steps_per_s"]) for row in csv.DictReader(handle) if row.get("steps_per_s")]
+    machine = {**summary.get("machine", {}), "steps_per_s_median": round(float(np.median(rates)), 1) if rates else None}
+    run.result.with_suffix(".machine.json").write_text(json.dumps(machine) + "\n")
 
 
 def answers_path(run: Run) -> Path:

@@ -242,3 +242,18 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     assert ("| walker_walk | uniform | 7 | 5 | 102 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
             "1.00 [1.00, 1.00] |") in bench_queries.spread_lines([row])
     assert (tmp_path / "spread.csv").read_text().count("\n") == 2
+
+
+def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text(json.dumps({"step": 3000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
+    # a paused row (4 steps/s) does not move the median
+    (out / "train.csv").write_text("step,episode,return,success,queries,labels,reward_accuracy,steps_per_s\n"
+                                   "1000,1,5,nan,0,0,nan,50.0\n2000,2,6,nan,0,0,nan,4.0\n3000,3,7,nan,0,0,nan,52.0\n")
+    run = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
+    run.result.parent.mkdir(parents=True)
+    bench_queries.record_machine(out, run)
+    kept = json.loads(run.result.with_suffix(".machine.json").read_text())
+    assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_median": 50.0}
