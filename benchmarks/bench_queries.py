@@ -350,6 +350,48 @@ def aggregate(runs: list[Run]) -> list[dict]:
     return summary
 
 
+def _seeds_text(seeds: tuple[int, ...]) -> str:
+    contiguous = seeds == tuple(range(seeds[0], seeds[-1] + 1))
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    return f"seeds {seeds[0]}-{seeds[-1]}" if contiguous else "seeds " + ", ".join(map(str, seeds))
+
+
+def status_lines(seeds: tuple[int, ...] = SEEDS) -> str:
+    """What is finished, part by part (and task by task for the spread), and what a part waits for:
+    the README's status, counted rather than written by hand."""
+    rows = []
+    for part in PARTS:
+        if part == "spread":
+            for env in TASKS.values():
+                per_session = duo_spread(env)
+                if per_session is None and env not in ("walker_walk", "cheetah_run"):
+                    continue  # the further tasks' spread runs are counted once their duo runs are in
+                runs = [r for r in plan(["spread"], list(seeds)) if r.env == env]
+                note = f"{per_session} a session" if per_session else "waits for the task's five duo runs"
+                rows.append((f"spread, {env}", runs, len(BASELINES) * len(seeds), note))
+        elif part == "best":
+            best = best_variant()
+            rows.append((part, plan([part], list(seeds)), len(seeds),
+                         f"{best} on cheetah_run" if best else "waits for all the variants' runs"))
+        else:
+            runs = plan([part], list(seeds))
+            rows.append((part, runs, len(runs), ""))
+    lines = ["| part | runs finished | which, or what it waits for |", "| --- | --- | --- |"]
+    for name, runs, total, note in rows:
+        done = [r for r in runs if r.result.exists()]
+        if done and len(done) < total:  # which seeds of which scheme
+            by_seeds: dict[tuple[int, ...], list[str]] = {}
+            for scheme in dict.fromkeys(r.scheme for r in runs):
+                finished = tuple(r.seed for r in done if r.scheme == scheme)
+                if finished:
+                    by_seeds.setdefault(finished, []).append("SAC" if scheme == "sac" else scheme)
+            which = "; ".join(f"{_seeds_text(k)} of {', '.join(v)}" for k, v in by_seeds.items())
+            note = f"{note}; {which}" if note else which
+        lines.append(f"| {name} | {len(done)} of {total} | {note} |")
+    return "\n".join(lines)
+
+
 def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     """The paper's second setting set against the first: per task and baseline, the runs asked at
     DUO's spread beside the same scheme at 20 a session. If spreading the labels alone lifts a
@@ -671,6 +713,8 @@ README_START = "<!-- bench-queries table: written by `benchmarks/bench_queries.p
 README_END = "<!-- end of bench-queries table -->"
 MECHANISM_START = "<!-- bench-queries mechanism: written by `benchmarks/bench_queries.py --readme` -->"
 MECHANISM_END = "<!-- end of bench-queries mechanism -->"
+STATUS_START = "<!-- bench-queries status: written by `benchmarks/bench_queries.py --readme` -->"
+STATUS_END = "<!-- end of bench-queries status -->"
 SPREAD_START = "<!-- bench-queries spread: written by `benchmarks/bench_queries.py --readme` -->"
 SPREAD_END = "<!-- end of bench-queries spread -->"
 VARIANTS_START = "<!-- bench-queries variants: written by `benchmarks/bench_queries.py --readme` -->"
@@ -736,7 +780,9 @@ def main() -> None:
     print(spread_lines(spread))
     decisions = variant_decisions(groups(everything))
     print(variant_lines(decisions))
+    print(status_lines())
     if args.readme:
+        write_readme(status_lines(), STATUS_START, STATUS_END)
         write_readme(markdown(summary))
         write_readme(mechanism_lines(mechanism), MECHANISM_START, MECHANISM_END)
         write_readme(spread_lines(spread), SPREAD_START, SPREAD_END)

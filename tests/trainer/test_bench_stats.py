@@ -257,3 +257,18 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     bench_queries.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_median": 50.0}
+
+
+def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_for(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+    for scheme, seeds in (("duo", range(5)), ("entropy", range(2)), ("sac", [0, 2])):
+        for seed in seeds:
+            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions=14)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in bench_queries.status_lines().splitlines()[2:]}
+    assert rows["walker"] == "| walker | 9 of 30 | seeds 0-4 of duo; seeds 0-1 of entropy; seeds 0, 2 of SAC |"
+    assert rows["spread, walker_walk"] == "| spread, walker_walk | 0 of 20 | 7 a session |"
+    assert rows["spread, cheetah_run"] == "| spread, cheetah_run | 0 of 20 | waits for the task's five duo runs |"
+    assert rows["best"] == "| best | 0 of 5 | waits for all the variants' runs |"
+    assert rows["cheetah"] == "| cheetah | 0 of 30 |  |" and "spread, quadruped_walk" not in rows
