@@ -207,12 +207,13 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
 
 def record_machine(out: Path, run: Run) -> None:
     """Where the run ran, kept with its curve (the run folder does not outlive the session): the
-    CPU and whether SAC had bf16 autocast (the trainer's summary.json), and the median of the
-    trainer's env steps/s over its 1000-step rows (robust to a pause or a resume)."""
+    CPU and whether SAC had bf16 autocast (the trainer's summary.json), and the trainer's env
+    steps/s at its last row (train.csv's rate is over the steps since the trainer last started,
+    so a pause, a resume or a shared core lowers it: a rough figure, not a timing)."""
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "train.csv") as handle:
         rates = [float(row["steps_per_s"]) for row in csv.DictReader(handle) if row.get("steps_per_s")]
-    machine = {**summary.get("machine", {}), "steps_per_s_median": round(float(np.median(rates)), 1) if rates else None}
+    machine = {**summary.get("machine", {}), "steps_per_s_since_last_start": rates[-1] if rates else None}
     run.result.with_suffix(".machine.json").write_text(json.dumps(machine) + "\n")
 
 

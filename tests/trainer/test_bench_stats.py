@@ -249,14 +249,13 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     out = tmp_path / "out"
     out.mkdir()
     (out / "summary.json").write_text(json.dumps({"step": 3000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
-    # a paused row (4 steps/s) does not move the median
     (out / "train.csv").write_text("step,episode,return,success,queries,labels,reward_accuracy,steps_per_s\n"
-                                   "1000,1,5,nan,0,0,nan,50.0\n2000,2,6,nan,0,0,nan,4.0\n3000,3,7,nan,0,0,nan,52.0\n")
+                                   "1000,1,5,nan,0,0,nan,60.0\n2000,2,6,nan,0,0,nan,55.0\n3000,3,7,nan,0,0,nan,52.0\n")
     run = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
     run.result.parent.mkdir(parents=True)
     bench_queries.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
-    assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_median": 50.0}
+    assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_since_last_start": 52.0}
 
 
 def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_for(tmp_path, monkeypatch):
