@@ -457,10 +457,11 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
     at least 0.5. Anything less keeps duo the default and the variant a named option. Also written:
     each variant's mean on-policy accuracy beside duo's, the mechanism the variant is meant to help."""
     best = best_variant()
+    duo, cheetah_duo = grouped.get(("walker", "walker_walk", "duo"), []), grouped.get(("cheetah", "cheetah_run", "duo"), [])
+    duo_accuracy = round(float(np.nanmean([run_accuracy(read_curve(r.result)) for r in duo])), 4) if duo else ""
     rows = []
     for scheme in VARIANTS:
         members = grouped.get(("variants", "walker_walk", scheme), [])
-        duo = grouped.get(("walker", "walker_walk", "duo"), [])
         row: dict = {"variant": scheme, "walker_seeds": len(members), "walker_mean": "", "walker_p": "",
                      "walker_p_low": "", "walker_p_high": "", "onpolicy_accuracy_mean": "",
                      "duo_onpolicy_accuracy_mean": "", "cheetah_seeds": 0, "cheetah_mean": "", "cheetah_p": "",
@@ -471,9 +472,8 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                     "walker_p_low": round(low, 3), "walker_p_high": round(high, 3),
                     "onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
                                                                       for r in members])), 4),
-                    "duo_onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
-                                                                          for r in duo])), 4)}
-        cheetah, cheetah_duo = grouped.get(("best", "cheetah_run", scheme), []), grouped.get(("cheetah", "cheetah_run", "duo"), [])
+                    "duo_onpolicy_accuracy_mean": duo_accuracy}
+        cheetah = grouped.get(("best", "cheetah_run", scheme), [])
         if cheetah and cheetah_duo:
             p, low, high = probability_of_improvement(final_scores(cheetah), final_scores(cheetah_duo))
             row |= {"cheetah_seeds": len(cheetah), "cheetah_mean": round(float(np.mean(final_scores(cheetah))), 1),
