@@ -207,13 +207,22 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
 
 def record_machine(out: Path, run: Run) -> None:
     """Where the run ran, kept with its curve (the run folder does not outlive the session): the
-    CPU and whether SAC had bf16 autocast (the trainer's summary.json), and the trainer's env
-    steps/s at its last row (train.csv's rate is over the steps since the trainer last started,
-    so a pause, a resume or a shared core lowers it: a rough figure, not a timing)."""
+    CPU and whether SAC had bf16 autocast (the trainer's summary.json), the trainer's seconds to
+    the end (train.csv's wall_s, summed over its starts) and its median env steps/s over
+    episodes (a pause or a resume lowers one episode's rate, not the median; a shared core
+    lowers them all: a rough figure, not a timing). A run whose train.csv predates wall_s keeps
+    the old figure, the rate since the trainer last started."""
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "train.csv") as handle:
-        rates = [float(row["steps_per_s"]) for row in csv.DictReader(handle) if row.get("steps_per_s")]
-    machine = {**summary.get("machine", {}), "steps_per_s_since_last_start": rates[-1] if rates else None}
+        rows = list(csv.DictReader(handle))
+    machine = dict(summary.get("machine", {}))
+    timed = [(int(r["step"]), float(r["wall_s"])) for r in rows if r.get("wall_s")]
+    if len(timed) >= 2:
+        rates = [(b[0] - a[0]) / (b[1] - a[1]) for a, b in zip(timed, timed[1:]) if b[1] > a[1]]
+        machine.update(wall_s=timed[-1][1], steps_per_s_median=round(float(np.median(rates)), 1) if rates else None)
+    else:
+        rates = [float(r["steps_per_s"]) for r in rows if r.get("steps_per_s")]
+        machine["steps_per_s_since_last_start"] = rates[-1] if rates else None
     run.result.with_suffix(".machine.json").write_text(json.dumps(machine) + "\n")
 
 

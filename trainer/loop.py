@@ -47,7 +47,7 @@ from .stopping import signals_held
 
 log = logging.getLogger("rlhf.trainer.loop")
 
-TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s"]
+TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s", "wall_s"]
 EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
                "onpolicy_accuracy", "onpolicy_rank_corr", "learned_return"]
 ONPOLICY_PAIRS = 1000  # fresh pairs per evaluation for the on-policy reward diagnostic
@@ -68,6 +68,7 @@ class Counters:
     reward_accuracy: float = math.nan
     next_eval_step: int = 0
     next_checkpoint_step: int = 0
+    wall_s: float = 0.0  # seconds the trainer ran to reach this state, summed over its starts
 
 
 def resolve_device(name: str) -> torch.device:
@@ -121,7 +122,7 @@ class Trainer:
         config, c = self.config, self.counters
         bar = _progress(config.steps, c.step, progress)
         obs, episode_return, episode_success, started = None, 0.0, 0.0, time.monotonic()
-        steps_at_start = c.step
+        steps_at_start, clock = c.step, started
         while c.step < config.steps:
             if obs is None:  # between episodes: evaluate, (a session), checkpoint, reset
                 if c.step >= c.next_eval_step:
@@ -175,7 +176,9 @@ class Trainer:
                 if self.pending:  # answers that came after their session (people, or a timeout)
                     self.absorb_labels()
                 c.episode += 1
-                rate = (c.step - steps_at_start) / max(time.monotonic() - started, 1e-9)
+                now = time.monotonic()
+                c.wall_s, clock = c.wall_s + now - clock, now
+                rate = (c.step - steps_at_start) / max(now - started, 1e-9)
                 self._log_train(episode_return, episode_success, rate)
                 bar.set_postfix(ret=f"{episode_return:.0f}", queries=f"{c.queries}/{config.budget}",
                                 acc=f"{c.reward_accuracy:.2f}", refresh=False)
@@ -390,6 +393,7 @@ class Trainer:
         self.train_rows.append({
             "step": c.step, "episode": c.episode, "return": episode_return, "success": success,
             "queries": c.queries, "labels": c.labels, "reward_accuracy": c.reward_accuracy, "steps_per_s": round(rate, 1),
+            "wall_s": round(c.wall_s, 1),
         })
         _write_csv(self.out_dir / "train.csv", TRAIN_FIELDS, self.train_rows[-1:], append=True)
 

@@ -248,11 +248,18 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
     out = tmp_path / "out"
     out.mkdir()
-    (out / "summary.json").write_text(json.dumps({"step": 3000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
-    (out / "train.csv").write_text("step,episode,return,success,queries,labels,reward_accuracy,steps_per_s\n"
-                                   "1000,1,5,nan,0,0,nan,60.0\n2000,2,6,nan,0,0,nan,55.0\n3000,3,7,nan,0,0,nan,52.0\n")
+    (out / "summary.json").write_text(json.dumps({"step": 4000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
+    header = "step,episode,return,success,queries,labels,reward_accuracy,steps_per_s"
+    # the third episode held a 1000-second pause: the median rate over episodes does not see it
+    (out / "train.csv").write_text(f"{header},wall_s\n1000,1,5,nan,0,0,nan,60.0,20.0\n2000,2,6,nan,0,0,nan,55.0,40.0\n"
+                                   "3000,3,7,nan,0,0,nan,2.9,1040.0\n4000,4,7,nan,0,0,nan,3.8,1065.0\n")
     run = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
     run.result.parent.mkdir(parents=True)
+    bench_queries.record_machine(out, run)
+    kept = json.loads(run.result.with_suffix(".machine.json").read_text())
+    assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "wall_s": 1065.0, "steps_per_s_median": 40.0}
+    # a train.csv from before wall_s keeps the old figure, named as what it is
+    (out / "train.csv").write_text(f"{header}\n1000,1,5,nan,0,0,nan,60.0\n2000,2,6,nan,0,0,nan,52.0\n")
     bench_queries.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_since_last_start": 52.0}

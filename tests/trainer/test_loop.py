@@ -124,6 +124,10 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
     whole_eval, resumed_eval = read_csv(tmp_path / "whole" / "eval.csv"), read_csv(interrupted / "eval.csv")
     assert [r["step"] for r in whole_eval] == [r["step"] for r in resumed_eval]
     assert np.allclose([float(r["eval_return"]) for r in whole_eval], [float(r["eval_return"]) for r in resumed_eval])
+    # the trainer's seconds go on from the checkpoint's across the restart, and reach the summary
+    walls = [float(r["wall_s"]) for r in read_csv(interrupted / "train.csv")]
+    assert len(walls) == 3 and all(0 < a < b for a, b in zip(walls, walls[1:]))
+    assert summary["wall_s"] == pytest.approx(walls[-1], abs=0.1)
 
 
 def test_first_session_waits_for_a_finished_episode(tmp_path):
