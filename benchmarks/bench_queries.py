@@ -50,7 +50,8 @@ import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from typing import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,6 +204,32 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
         f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
     print(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}", flush=True)
     return True
+
+
+def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None, runs_dir: Path,
+            execute_run: Callable[[Run, Path], bool] = execute) -> int:
+    """Keep `jobs` runs going until the plan is done: each time one ends the plan is read again
+    (the spread and best parts' runs appear once the runs they follow are in), so a core never
+    waits for another run to end before its next starts. A failed run starts no further ones;
+    those already going finish. Returns the number of runs started."""
+    running: dict[Future, Run] = {}
+    started, failed = 0, False
+    with ThreadPoolExecutor(jobs) as pool:
+        while True:
+            going = {r.result for r in running.values()}
+            todo = [r for r in plan(parts, seeds) if not r.result.exists() and r.result not in going]
+            room = jobs - len(running) if max_runs is None else min(jobs - len(running), max_runs - started)
+            if todo and room > 0 and not failed:
+                print(f"[bench-queries] {len(todo) + len(running)} runs to go, {jobs} at a time", flush=True)
+                for run in todo[:room]:
+                    running[pool.submit(execute_run, run, runs_dir)] = run
+                    started += 1
+            if not running:
+                return started
+            ended, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in ended:
+                del running[future]
+                failed = failed or not future.result()
 
 
 def record_machine(out: Path, run: Run) -> None:
@@ -756,27 +783,14 @@ def main() -> None:
     if args.list:
         for r in runs:
             print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}")
-        waiting = ([] if "spread" not in parts or all(duo_spread(e) for e in TASKS.values())
-                   else ["spread: waits for the duo runs of a task"])
+        unset = [e for e in TASKS.values() if duo_spread(e) is None]
+        waiting = [f"spread: {', '.join(unset)} wait for their duo runs"] if "spread" in parts and unset else []
         waiting += [] if "best" not in parts or best_variant() else ["best: waits for the variants' runs"]
         print(f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
               + (f" ({'; '.join(waiting)})" if waiting else ""))
         return
     if not args.aggregate_only:
-        done = 0
-        while True:  # the spread part's runs appear once the duo runs they follow are finished
-            todo = [r for r in plan(parts, seeds) if not r.result.exists()]
-            if args.max_runs is not None:
-                todo = todo[: max(0, args.max_runs - done)]
-            if not todo:
-                break
-            batch = todo[: args.jobs * 4]
-            print(f"[bench-queries] {len(todo)} runs to go; running {len(batch)}, {args.jobs} at a time", flush=True)
-            with ThreadPoolExecutor(args.jobs) as pool:
-                finished = list(pool.map(lambda run: execute(run, args.runs_dir), batch))
-            done += len(batch)
-            if not all(finished):
-                break
+        run_all(parts, seeds, args.jobs, args.max_runs, args.runs_dir)
     everything = plan(list(PARTS), list(SEEDS))
     summary = aggregate(everything)
     print(markdown(summary))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -278,3 +279,58 @@ def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_f
     assert rows["spread, cheetah_run"] == "| spread, cheetah_run | 0 of 20 | waits for the task's five duo runs |"
     assert rows["best"] == "| best | 0 of 5 | waits for all the variants' runs |"
     assert rows["cheetah"] == "| cheetah | 0 of 30 |  |" and "spread, quadruped_walk" not in rows
+
+
+def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_path, monkeypatch):
+    """Two at a time throughout: the best part's runs, which the plan holds only once the last
+    variant has ended, start as soon as it has, on the core it freed; a failed run starts no more."""
+    import threading
+
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    finals = {"duo-sign": 200, "duo-pretanh": 260, "duo-kq": 250, "duo-ev90": 100}
+    lock, going, log = threading.Lock(), set(), []
+    slow = bench_queries.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 0)
+    release_slow = threading.Event()
+
+    def fake_execute(run, runs_dir):
+        with lock:
+            going.add(run)
+            log.append(("start", run, len(going)))
+        if run == slow:  # the first run outlasts the next many: its core's partner keeps going
+            release_slow.wait(timeout=30)
+        _curve(run.result, [0, 60_000], [0, 100], [0.5, 0.6], [0, finals.get(run.scheme, 0) + run.seed])
+        with lock:
+            going.discard(run)
+            log.append(("end", run, len(going)))
+            ended = sum(1 for event, *_ in log if event == "end")
+        if ended == 19:  # all the variants but the slow one are in
+            release_slow.set()
+        return True
+
+    started = bench_queries.run_all(["variants", "best"], list(bench_queries.SEEDS), 2, None, tmp_path / "runs",
+                                    execute_run=fake_execute)
+    assert started == 25 and all(r.result.exists() for r in bench_queries.plan(["variants", "best"], [0, 1, 2, 3, 4]))
+    starts = [(run, busy) for event, run, busy in log if event == "start"]
+    assert len(starts) == 25 and len({run for run, _ in starts}) == 25  # each run once
+    assert max(busy for _, busy in starts) == 2
+    # while the slow run held one core, the other ran the 19 further variants one after another
+    slow_end = next(i for i, (event, run, _) in enumerate(log) if event == "end" and run == slow)
+    assert sum(1 for event, *_ in log[:slow_end] if event == "start") == 20
+    # the best part (duo-pretanh, the highest mean) started only after the slow variant ended
+    best = [i for i, (event, run, _) in enumerate(log) if event == "start" and run.part == "best"]
+    assert [log[i][1].scheme for i in best] == ["duo-pretanh"] * 5 and min(best) > slow_end
+
+    # a failed run: the one beside it finishes, nothing new starts
+    for path in (tmp_path / "runs").rglob("*.csv"):
+        path.unlink()
+    log.clear()
+
+    def failing(run, runs_dir):
+        log.append(run)
+        if len(log) == 1:
+            return False  # the first run fails at once
+        time.sleep(0.5)  # the one beside it ends after the failure is seen
+        return True
+
+    assert bench_queries.run_all(["variants"], [0], 2, None, tmp_path / "runs", execute_run=failing) == 2
+    assert bench_queries.run_all(["variants"], [0], 2, 1, tmp_path / "runs", execute_run=failing) == 1
