@@ -586,12 +586,16 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
     task, over every finished preference run (all schemes and parts): the rank correlation of a
     run's mean on-policy accuracy with its final score; of its accuracy in the first half of the
     run with the final score; and, as a check on the reverse reading (a better policy's pairs
-    being easier to judge), of that first-half accuracy with the score at half time."""
+    being easier to judge), of that first-half accuracy with the score at half time. Then the
+    first again within each scheme of five or more seeds (its label: a spread run is not its
+    scheme at 20 a session), which differences between schemes cannot make."""
     per_env: dict[str, list[tuple[str, list[dict]]]] = {}
-    for (_, env, _), members in grouped.items():
+    labels: dict[str, list[str]] = {}
+    for (_, env, label), members in grouped.items():
         for run in members:
             if run.scheme != "sac":
                 per_env.setdefault(env, []).append((run.scheme, read_curve(run.result)))
+                labels.setdefault(env, []).append(label)
     rows = []
     for env, runs in per_env.items():
         metaworld = "-" in env
@@ -609,6 +613,12 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
             rho, low, high, p = rank_correlation(x[keep], y[keep])
             row |= {f"{name}_rho": round(rho, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3),
                     f"{name}_p": float(f"{p:.2g}") if np.isfinite(p) else math.nan}
+        within = []
+        for label in dict.fromkeys(labels[env]):
+            picked = np.array([x == label for x in labels[env]]) & np.isfinite(mean_acc) & np.isfinite(final)
+            if picked.sum() >= len(SEEDS):
+                within.append(f"{label} {rank_correlation(mean_acc[picked], final[picked])[0]:.2f}")
+        row["within_schemes"] = "; ".join(within)
         rows.append(row)
         plot_mechanism(env, runs, mean_acc, final, row)
     with open(RESULTS / "mechanism.csv", "w", newline="") as handle:
@@ -650,10 +660,12 @@ def mechanism_lines(rows: list[dict]) -> str:
             f"{rho:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}], p {row[f'{name}_p']:.2g}")
 
     lines = ["| env | preference runs | mean on-policy accuracy vs final | first-half accuracy vs final | "
-             "first-half accuracy vs half-time |", "| --- | --- | --- | --- | --- |"]
+             "first-half accuracy vs half-time | mean accuracy vs final within each scheme's seeds |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for row in rows:
         lines.append(f"| {row['env']} | {row['runs']} | {cell(row, 'mean_accuracy_vs_final')} | "
-                     f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} |")
+                     f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} | "
+                     f"{row['within_schemes'] or '-'} |")
     return "\n".join(lines)
 
 

@@ -72,9 +72,17 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
     assert row["env"] == "walker_walk" and row["runs"] == 10
     assert row["mean_accuracy_vs_final_rho"] == 1.0 and row["early_accuracy_vs_final_rho"] == 1.0
     assert row["early_accuracy_vs_half_time_rho"] == -1.0
+    assert row["within_schemes"] == "duo 1.00; uniform 1.00"
+    # a scheme whose better rewards ended with worse policies shows it on its own
+    for run in runs[1::2]:
+        _curve(run.result, steps, [0, 50, 100], [0.95, 0.5 + 0.02 * run.seed, 0.5 + 0.02 * run.seed],
+               [0, 0, 500 - 10 * run.seed])
+    [row] = bench_queries.mechanism_vs_outcome(bench_queries.groups([*runs, sac]))
+    assert row["within_schemes"] == "duo 1.00; uniform -1.00"
     assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
     assert (tmp_path / "mechanism-walker_walk.png").stat().st_size > 0
     assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in bench_queries.mechanism_lines(rows)
+    assert bench_queries.mechanism_lines([row]).endswith("| duo 1.00; uniform -1.00 |")
 
 
 def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatch):
