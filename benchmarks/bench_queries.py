@@ -539,7 +539,7 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
 
 def variant_lines(rows: list[dict]) -> str:
     def p(row: dict, task: str) -> str:
-        if row[f"{task}_p"] == "":
+        if row[f"{task}_p"] == "" or math.isnan(row[f"{task}_p"]):  # none yet, or one seed: no interval
             return "-"
         return f"{row[f'{task}_p']:.2f} [{row[f'{task}_p_low']:.2f}, {row[f'{task}_p_high']:.2f}]"
 

@@ -163,6 +163,9 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
         return {r["variant"]: r for r in bench_queries.variant_decisions(bench_queries.groups(plan))}
 
     runs("walker", "walker_walk", "duo", [100, 101, 102, 103, 104], accuracy=0.6)
+    runs("variants", "walker_walk", "duo-sign", [200], accuracy=0.7)  # one seed: a mean, no interval yet
+    assert "| duo-sign | 1 | 200 | - | 0.700 (0.600) | 0 | - | - | waits: 1 of 5 seeds on walker_walk |" in \
+        bench_queries.variant_lines(list(decisions().values()))
     runs("variants", "walker_walk", "duo-sign", [200, 201, 202, 203, 204], accuracy=0.7)
     runs("variants", "walker_walk", "duo-pretanh", [150] * 5)
     runs("variants", "walker_walk", "duo-kq", [90] * 5)
