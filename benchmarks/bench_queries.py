@@ -220,7 +220,7 @@ def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None,
             todo = [r for r in plan(parts, seeds) if not r.result.exists() and r.result not in going]
             room = jobs - len(running) if max_runs is None else min(jobs - len(running), max_runs - started)
             if todo and room > 0 and not failed:
-                print(f"[bench-queries] {len(todo) + len(running)} runs to go, {jobs} at a time", flush=True)
+                print(f"[bench-queries] {time_left(plan(parts, seeds), jobs)}", flush=True)
                 for run in todo[:room]:
                     running[pool.submit(execute_run, run, runs_dir)] = run
                     started += 1
@@ -251,6 +251,40 @@ def record_machine(out: Path, run: Run) -> None:
         rates = [float(r["steps_per_s"]) for r in rows if r.get("steps_per_s")]
         machine["steps_per_s_since_last_start"] = rates[-1] if rates else None
     run.result.with_suffix(".machine.json").write_text(json.dumps(machine) + "\n")
+
+
+def run_seconds(run: Run) -> float | None:
+    """A finished run's trainer seconds from its machine.json: wall_s where it has one, else its
+    steps over its env steps/s (the older record); None where neither was kept."""
+    path = run.result.with_suffix(".machine.json")
+    if not path.exists():
+        return None
+    machine = json.loads(path.read_text())
+    if machine.get("wall_s"):
+        return float(machine["wall_s"])
+    rate = machine.get("steps_per_s_median") or machine.get("steps_per_s_since_last_start")
+    return TOTAL_STEPS / float(rate) if rate else None
+
+
+def time_left(runs: list[Run], jobs: int) -> str:
+    """What is left of `runs`, in hours at `jobs` runs at a time, from each task's median seconds
+    over its finished runs that kept one (on whatever hosts they ran: a rough figure, not a timing)."""
+    todo = [r for r in runs if not r.result.exists()]
+    if not todo:
+        return "nothing left to run"
+    per_env: dict[str, list[float]] = {}
+    for r in plan(list(PARTS), list(SEEDS)):  # every finished run times its task, whatever parts were asked
+        if r.result.exists() and (seconds := run_seconds(r)) is not None:
+            per_env.setdefault(r.env, []).append(seconds)
+    known = [r for r in todo if r.env in per_env]
+    hours = sum(float(np.median(per_env[r.env])) for r in known) / max(jobs, 1) / 3600
+    basis = ", ".join(f"{env} {np.median(v) / 60:.0f} min a run (median of {len(v)})" for env, v in per_env.items()
+                      if any(r.env == env for r in todo))
+    untimed = sorted({r.env for r in todo} - set(per_env))
+    text = f"{len(todo)} runs to go: about {hours:.1f} h at --jobs {jobs}" + (f" ({basis})" if basis else "")
+    if untimed:
+        text += f"; {len(todo) - len(known)} more on {', '.join(untimed)}, not yet timed"
+    return text
 
 
 def answers_path(run: Run) -> Path:
@@ -800,6 +834,7 @@ def main() -> None:
         waiting += [] if "best" not in parts or best_variant() else ["best: waits for the variants' runs"]
         print(f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
               + (f" ({'; '.join(waiting)})" if waiting else ""))
+        print(time_left(runs, args.jobs))
         return
     if not args.aggregate_only:
         run_all(parts, seeds, args.jobs, args.max_runs, args.runs_dir)

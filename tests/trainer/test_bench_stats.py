@@ -345,3 +345,32 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
 
     assert bench_queries.run_all(["variants"], [0], 2, None, tmp_path / "runs", execute_run=failing) == 2
     assert bench_queries.run_all(["variants"], [0], 2, 1, tmp_path / "runs", execute_run=failing) == 1
+
+
+def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+
+    def finish(part: str, env: str, scheme: str, seed: int, machine: dict | None) -> None:
+        run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+        _curve(run.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
+        if machine is not None:
+            run.result.with_suffix(".machine.json").write_text(json.dumps(machine))
+
+    # walker: two runs with the trainer's seconds, one with only the older rate (60k / 50 = 1200 s)
+    finish("walker", "walker_walk", "duo", 0, {"wall_s": 1000.0})
+    finish("walker", "walker_walk", "duo", 1, {"wall_s": 1400.0})
+    finish("walker", "walker_walk", "duo", 2, {"steps_per_s_since_last_start": 50.0})
+    finish("walker", "walker_walk", "duo", 3, None)  # kept no record: not counted
+    finish("cheetah", "cheetah_run", "duo", 0, {"wall_s": 600.0, "steps_per_s_median": 100.0})
+    runs = bench_queries.plan(["walker"], list(bench_queries.SEEDS))  # 30 runs, 4 finished
+    # 26 walker runs at the median 1200 s, two at a time: 26 * 1200 / 2 s = 4.33 h; cheetah's
+    # finished run counts for nothing here since no cheetah run is asked
+    assert bench_queries.time_left(runs, 2) == \
+        "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3))"
+    runs = bench_queries.plan(["cheetah", "quadruped"], [0])  # cheetah: 5 left at 600 s; quadruped untimed
+    assert bench_queries.time_left(runs, 1) == ("11 runs to go: about 0.8 h at --jobs 1 (cheetah_run 10 min a run "
+                                                "(median of 1)); 6 more on quadruped_walk, not yet timed")
+    for r in bench_queries.plan(["cheetah"], [0]):
+        _curve(r.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
+    assert bench_queries.time_left(bench_queries.plan(["cheetah"], [0]), 2) == "nothing left to run"
