@@ -123,7 +123,9 @@ class Run:
 def duo_spread(env: str) -> int | None:
     """Queries per session at DUO's spread: B over the sessions DUO needed to spend B (the mean
     over the task's five duo runs); None until all five are finished, so that the figure (and
-    the spread runs' names, which carry it) is the same whenever it is first computed."""
+    the spread runs' names, which carry it) is the same whenever it is first computed. A duo seed
+    that did not spend B has no such count and is left out (the summary names its cell as not a
+    same-budget comparison)."""
     sessions = []
     for seed in SEEDS:
         path = Run("walker", env, "duo", "oracle", BUDGET, seed).result
@@ -350,8 +352,10 @@ def interval(scores: np.ndarray, statistic: str, seed: int = 0) -> tuple[float, 
 
     fn = np.mean if statistic == "mean" else (lambda x, axis=-1: stats.trim_mean(x, 0.25, axis=axis))
     value = float(fn(scores))
-    if len(scores) < 2 or np.ptp(scores) == 0:
+    if len(scores) < 2:
         return value, math.nan, math.nan
+    if np.ptp(scores) == 0:  # every seed alike (a success rate of 0 on each): every resample is too
+        return value, value, value
     ci = stats.bootstrap((scores,), fn, n_resamples=BOOTSTRAP_REPS, method="percentile",
                          random_state=np.random.default_rng(seed)).confidence_interval
     return value, float(ci.low), float(ci.high)
@@ -378,6 +382,14 @@ def final_scores(members: list[Run]) -> np.ndarray:
     return np.array([c[-1]["success"] if metaworld else c[-1]["eval_return"] for c in curves])
 
 
+def sac_numerics(members: list[Run]) -> dict[str, int]:
+    """How many of a cell's seeds ran SAC under bf16 autocast, in float32, or left no record."""
+    kept = [json.loads(path.read_text()).get("sac_bf16") if (path := r.result.with_suffix(".machine.json")).exists()
+            else None for r in members]
+    return {"sac_bf16_runs": kept.count(True), "sac_float32_runs": kept.count(False),
+            "sac_numerics_unrecorded": sum(k is None for k in kept)}
+
+
 def aggregate(runs: list[Run]) -> list[dict]:
     RESULTS.mkdir(parents=True, exist_ok=True)
     grouped = groups(runs)
@@ -394,11 +406,14 @@ def aggregate(runs: list[Run]) -> list[dict]:
             "part": part, "env": env, "label": label, "scheme": scheme, "teacher": members[0].teacher,
             "budget": 0 if scheme == "sac" else members[0].budget,
             "queries_per_session": 0 if scheme == "sac" else members[0].queries_per_session,
-            "seeds": len(members), "final_step": curves[0][-1]["step"],
+            "seeds": len(members), "final_step": min(c[-1]["step"] for c in curves),
+            # SAC's numerics per seed, from machine.json (bf16 autocast where the CPU is fast at it);
+            # runs from before machine.json was kept are counted as unrecorded
+            **sac_numerics(members),
             "metric": "success rate" if "-" in env else "return",
             "final_mean": round(mean, 3), "final_ci_low": round(mean_low, 3), "final_ci_high": round(mean_high, 3),
             "final_iqm": round(iqm, 3), "iqm_ci_low": round(iqm_low, 3), "iqm_ci_high": round(iqm_high, 3),
-            "final_std": round(float(np.std(finals)), 3),
+            "final_std": round(float(np.std(finals, ddof=1)), 3) if len(finals) > 1 else "",
             "queries_asked_min": min(asked), "queries_asked_max": max(asked),
             "budget_spent": "" if scheme == "sac" else all(a == members[0].budget for a in asked),
             "sessions_to_spend": round(float(np.mean([c[-1]["sessions"] for c in curves])), 1),
@@ -482,9 +497,10 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             continue
         row = {"env": env, "scheme": spread[0].scheme, "per_session": spread[0].per_session,
                "seeds": len(spread), "burst_seeds": len(burst),
-               "burst_mean": round(float(np.mean(final_scores(burst))), 1),
-               "spread_mean": round(float(np.mean(final_scores(spread))), 1),
-               "duo_mean": round(float(np.mean(final_scores(duo))), 1),
+               "metric": "success rate" if "-" in env else "return",
+               "burst_mean": round(float(np.mean(final_scores(burst))), 3),
+               "spread_mean": round(float(np.mean(final_scores(spread))), 3),
+               "duo_mean": round(float(np.mean(final_scores(duo))), 3),
                "burst_accuracy": accuracy(burst), "spread_accuracy": accuracy(spread), "duo_accuracy": accuracy(duo)}
         for name, (x, y) in (("spread_p", (spread, burst)), ("duo_p", (duo, spread))):
             p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
@@ -503,14 +519,15 @@ def spread_lines(rows: list[dict]) -> str:
             return "-"
         return f"{row[name]:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}]"
 
-    lines = ["| env | baseline | per session at DUO's spread | seeds | final return: 20 a session | at DUO's spread "
+    lines = ["| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
              "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
              "| P(DUO > spread) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.0f} | "
-                     f"{r['spread_mean']:.0f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
-                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.0f} | {p(r, 'duo_p')} |")
+        d = 2 if r["metric"] == "success rate" else 0
+        lines.append(f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.{d}f} | "
+                     f"{r['spread_mean']:.{d}f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
+                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} |")
     if not rows:
         lines.append("| no spread run has finished yet | | | | | | | | | |")
     return "\n".join(lines)
@@ -536,10 +553,11 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                      "walker_p_low": "", "walker_p_high": "", "onpolicy_accuracy_mean": "",
                      "duo_onpolicy_accuracy_mean": "", "cheetah_seeds": 0, "cheetah_mean": "", "cheetah_p": "",
                      "cheetah_p_low": "", "cheetah_p_high": "", "decision": ""}
+        walker_low = math.nan
         if members and duo:
-            p, low, high = probability_of_improvement(final_scores(members), final_scores(duo))
+            p, walker_low, high = probability_of_improvement(final_scores(members), final_scores(duo))
             row |= {"walker_mean": round(float(np.mean(final_scores(members))), 1), "walker_p": round(p, 3),
-                    "walker_p_low": round(low, 3), "walker_p_high": round(high, 3),
+                    "walker_p_low": round(walker_low, 3), "walker_p_high": round(high, 3),
                     "onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
                                                                       for r in members])), 4),
                     "duo_onpolicy_accuracy_mean": duo_accuracy}
@@ -548,13 +566,15 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             p, low, high = probability_of_improvement(final_scores(cheetah), final_scores(cheetah_duo))
             row |= {"cheetah_seeds": len(cheetah), "cheetah_mean": round(float(np.mean(final_scores(cheetah))), 1),
                     "cheetah_p": round(p, 3), "cheetah_p_low": round(low, 3), "cheetah_p_high": round(high, 3)}
-        if len(members) < len(SEEDS) or len(duo) < len(SEEDS):
+        if len(duo) < len(SEEDS):
+            row["decision"] = f"waits: duo has {len(duo)} of {len(SEEDS)} seeds on walker_walk"
+        elif len(members) < len(SEEDS):
             row["decision"] = f"waits: {len(members)} of {len(SEEDS)} seeds on walker_walk"
         elif best is None:
             row["decision"] = "waits for the other variants' seeds"
         elif scheme != best:
             row["decision"] = f"stays a named variant: {best} has the higher mean on walker_walk"
-        elif not (row["walker_p"] >= ADOPT_P and row["walker_p_low"] > 0.5):
+        elif not (row["walker_p"] >= ADOPT_P and walker_low > 0.5):  # the interval's end unrounded
             row["decision"] = (f"stays a named variant: P(> duo) {row['walker_p']:.2f} [{row['walker_p_low']:.2f}, "
                                f"{row['walker_p_high']:.2f}] on walker_walk does not clear {ADOPT_P} with a low end above 0.5")
         elif row["cheetah_seeds"] < len(SEEDS) or len(cheetah_duo) < len(SEEDS):
@@ -628,7 +648,7 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
     for (_, env, label), members in grouped.items():
         for run in members:
             if run.scheme != "sac":
-                per_env.setdefault(env, []).append((run.scheme, read_curve(run.result)))
+                per_env.setdefault(env, []).append((label, read_curve(run.result)))
                 labels.setdefault(env, []).append(label)
     rows = []
     for env, runs in per_env.items():
@@ -717,6 +737,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
     for (part, env, label), members in grouped.items():
         figures.setdefault((part, env), []).append((label, members))
     for (part, env), series in figures.items():
+        metric, metric_name = ("success", "success rate") if "-" in env else ("eval_return", "true return")
         if part in ("variants", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [(label, m) for (p, e, label), m in grouped.items()
                                if e == env and p in TASKS and (label == "duo" or part == "spread")]
@@ -726,7 +747,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
             curves = [read_curve(r.result) for r in members]
             steps = np.array([p["step"] for p in curves[0]])
             n = min(len(c) for c in curves)
-            returns = np.array([[p["eval_return"] for p in c][:n] for c in curves])
+            returns = np.array([[p[metric] for p in c][:n] for c in curves])
             queries = np.array([[p["queries"] for p in c][:n] for c in curves]).mean(0)
             line, = by_steps.plot(steps[:n], returns.mean(0), label=f"{label} (n={len(members)})")
             low, high = _band(returns)
@@ -743,9 +764,9 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
                     ax.plot(x, np.nanmean(values, 0), **style)
                     low, high = _band(values)
                     ax.fill_between(x, low, high, alpha=0.12, color=line.get_color())
-        by_steps.set(xlabel="environment steps", ylabel="true return (deterministic evaluation)",
+        by_steps.set(xlabel="environment steps", ylabel=f"{metric_name} (deterministic evaluation)",
                      title=f"{env}: {part}, budget {BUDGET} (band: 95% bootstrap CI of the mean)")
-        by_queries.set(xlabel="queries asked so far", ylabel="true return", title="the same runs against queries asked")
+        by_queries.set(xlabel="queries asked so far", ylabel=metric_name, title="the same runs against queries asked")
         accuracy.set(xlabel="queries asked so far", ylabel="accuracy on fresh on-policy pairs",
                      title="the reward where the policy goes: preference accuracy")
         rank_corr.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
@@ -845,6 +866,10 @@ def main() -> None:
     for s in unspent:
         print(f"[bench-queries] NOT a same-budget comparison: {s['env']} {s['label']} asked "
               f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
+    for s in summary:
+        if s["final_step"] < TOTAL_STEPS:
+            print(f"[bench-queries] {s['env']} {s['label']}: a run ended at step {s['final_step']}, "
+                  f"short of {TOTAL_STEPS}; its final score is not the others'")
     mechanism = mechanism_vs_outcome(groups(everything))
     print(mechanism_lines(mechanism))
     spread = spread_comparison(groups(everything))

@@ -31,7 +31,8 @@ def test_intervals_hold_the_statistic_and_iqm_resists_an_outlier():
     iqm, _, _ = bench_queries.interval(np.array([1.0, 2, 3, 4, 500]), "iqm")
     assert iqm < 5.0  # the middle half: one wild seed does not carry it
     one = bench_queries.interval(np.array([7.0]), "mean")
-    assert one[0] == 7.0 and math.isnan(one[1])
+    assert one[0] == 7.0 and math.isnan(one[1])  # one seed: no interval
+    assert bench_queries.interval(np.array([0.0] * 5), "mean") == (0.0, 0.0, 0.0)  # five alike: a point
 
 
 def test_rank_correlation_orders_and_refuses_too_few_pairs():
@@ -162,8 +163,13 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
         plan = bench_queries.plan(["walker", "cheetah", "variants", "best"], list(bench_queries.SEEDS))
         return {r["variant"]: r for r in bench_queries.variant_decisions(bench_queries.groups(plan))}
 
+    runs("walker", "walker_walk", "duo", [100, 101, 102, 103], accuracy=0.6)
+    runs("variants", "walker_walk", "duo-sign", [200] * 5, accuracy=0.7)
+    assert decisions()["duo-sign"]["decision"] == "waits: duo has 4 of 5 seeds on walker_walk"
     runs("walker", "walker_walk", "duo", [100, 101, 102, 103, 104], accuracy=0.6)
-    runs("variants", "walker_walk", "duo-sign", [200], accuracy=0.7)  # one seed: a mean, no interval yet
+    (tmp_path / "runs" / "walker_walk").joinpath("duo-sign-oracle-b100-s1.csv").unlink()
+    for seed in (2, 3, 4):
+        (tmp_path / "runs" / "walker_walk").joinpath(f"duo-sign-oracle-b100-s{seed}.csv").unlink()  # one seed: a mean, no interval yet
     assert "| duo-sign | 1 | 200 | - | 0.700 (0.600) | 0 | - | - | waits: 1 of 5 seeds on walker_walk |" in \
         bench_queries.variant_lines(list(decisions().values()))
     runs("variants", "walker_walk", "duo-sign", [200, 201, 202, 203, 204], accuracy=0.7)
@@ -254,6 +260,9 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     assert ("| walker_walk | uniform | 7 | 5 | 102 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
             "1.00 [1.00, 1.00] |") in bench_queries.spread_lines([row])
     assert (tmp_path / "spread.csv").read_text().count("\n") == 2
+    # a Meta-World task's success rates keep their two digits
+    drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
+    assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
 
 
 def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch):
@@ -374,3 +383,33 @@ def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp
     for r in bench_queries.plan(["cheetah"], [0]):
         _curve(r.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
     assert bench_queries.time_left(bench_queries.plan(["cheetah"], [0]), 2) == "nothing left to run"
+
+
+def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_probability(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+
+    def finish(scheme: str, finals: list[float], asked: int = 100, bf16: list[bool | None] | None = None) -> None:
+        for seed, final in enumerate(finals):
+            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            _curve(run.result, steps, [0, asked, asked], [0.5, 0.7, 0.7], [0, 1, final], sessions=5 + seed)
+            if bf16 is not None and bf16[seed] is not None:
+                run.result.with_suffix(".machine.json").write_text(json.dumps({"cpu": "x", "sac_bf16": bf16[seed]}))
+
+    finish("duo", [200, 210, 220, 230, 240], bf16=[True, True, False, None, None])
+    finish("uniform", [100, 110, 120, 130, 240])  # one tie with duo's best seed
+    finish("entropy", [150, 150, 150, 150, 150], asked=60)  # stopped short of its budget
+    summary = {r["label"]: r for r in bench_queries.aggregate(bench_queries.plan(["walker"], list(bench_queries.SEEDS)))}
+    assert set(summary) == {"duo", "uniform", "entropy"}  # no cell for the runs that have not finished
+    duo, uniform, entropy = summary["duo"], summary["uniform"], summary["entropy"]
+    assert duo["seeds"] == 5 and duo["final_mean"] == 220 and duo["final_ci_low"] < 220 < duo["final_ci_high"]
+    assert duo["budget_spent"] is True and duo["queries_asked_min"] == duo["queries_asked_max"] == 100
+    assert duo["sessions_to_spend"] == 7.0 and duo["duo_p_improvement"] == ""
+    assert (duo["sac_bf16_runs"], duo["sac_float32_runs"], duo["sac_numerics_unrecorded"]) == (2, 1, 2)
+    assert uniform["duo_p_improvement"] == pytest.approx(20.5 / 25)  # 20 pairs above, one tie, four below
+    assert entropy["budget_spent"] is False and entropy["queries_asked_max"] == 60
+    assert entropy["duo_p_improvement"] == 1.0 and entropy["final_ci_low"] == entropy["final_ci_high"] == 150
+    table = bench_queries.markdown(list(summary.values()))
+    assert "| walker | walker_walk | entropy | 5 | 150 [150, 150] | 150 [150, 150] | 60 | 0.700 | 1.00 [1.00, 1.00] |" in table
+    written = (tmp_path / "summary.csv").read_text().splitlines()
+    assert len(written) == 4 and "sac_float32_runs" in written[0]
