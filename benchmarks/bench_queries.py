@@ -31,7 +31,8 @@ curves (the reward's accuracy on fresh on-policy pairs, and its rank correlation
 reward, against queries asked), whether a run's on-policy accuracy predicts its final return
 (mechanism.csv and mechanism-<env>.png: Spearman's rho over every preference run of a task),
 the spread runs against the same schemes at 20 a session (spread.csv), each DUO variant's
-decision by the rule in `variant_decisions` (variants.csv), and the Markdown
+decision by the rule in `variant_decisions` (variants.csv), the schemes over all tasks
+at once as fractions of SAC's return (across.csv), and the Markdown
 tables for the README.
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
@@ -361,13 +362,15 @@ def interval(scores: np.ndarray, statistic: str, seed: int = 0) -> tuple[float, 
     return value, float(ci.low), float(ci.high)
 
 
+def poi(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """P(A > B) over all pairs of a run of each along the last axis, ties a half."""
+    diff = a[..., :, None] - b[..., None, :]
+    return ((diff > 0) + 0.5 * (diff == 0)).mean(axis=(-1, -2))
+
+
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
     """P(X > Y) for a run of each (ties count a half: the Mann-Whitney U over n m, as rliable
     computes it), with a 95% percentile bootstrap interval resampling each side's seeds."""
-    def poi(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # along the last axis
-        diff = a[..., :, None] - b[..., None, :]
-        return ((diff > 0) + 0.5 * (diff == 0)).mean(axis=(-1, -2))
-
     if len(x) < 2 or len(y) < 2:
         return math.nan, math.nan, math.nan
     rng = np.random.default_rng(seed)
@@ -530,6 +533,81 @@ def spread_lines(rows: list[dict]) -> str:
                      f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} |")
     if not rows:
         lines.append("| no spread run has finished yet | | | | | | | | | |")
+    return "\n".join(lines)
+
+
+def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """The schemes over all tasks at once, as rliable aggregates: each run's final return as a
+    fraction of SAC's mean on the true reward on its task (a Meta-World success rate as it is),
+    the IQM and mean of those scores pooled over tasks, and DUO's probability of improvement
+    averaged over tasks, with 95% stratified-bootstrap intervals (each task's seeds resampled
+    within the task). A task counts once every main scheme has all its seeds there; DUO's best
+    variant counts on the tasks where it ran (walker_walk among the variants, cheetah_run as
+    `best`)."""
+    from scipy import stats
+
+    tasks = [(part, env) for part, env in TASKS.items()
+             if all(len(grouped.get((part, env, "SAC, true reward" if s == "sac" else s), [])) >= len(SEEDS)
+                    for s in MAIN_SCHEMES)]
+    if not tasks:
+        return []
+
+    def normalised(members: list[Run], part: str, env: str) -> np.ndarray:
+        scores = final_scores(members)
+        return scores if "-" in env else scores / float(np.mean(final_scores(grouped[(part, env, "SAC, true reward")])))
+
+    cells = {scheme: {env: normalised(grouped[(part, env, scheme)], part, env) for part, env in tasks}
+             for scheme in MAIN_SCHEMES if scheme != "sac"}
+    best = best_variant()
+    if best:
+        cells[f"{best} (DUO's best variant)"] = {
+            env: normalised(members, main, env) for (part, env, label), members in grouped.items()
+            for main, e in tasks if e == env and label == best and part in ("variants", "best")
+            and len(members) >= len(SEEDS)}
+    rng = np.random.default_rng(0)
+
+    def resample(per_task: dict[str, np.ndarray]) -> dict[str, np.ndarray]:  # (reps, seeds) per task
+        return {env: x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))] for env, x in per_task.items()}
+
+    rows = []
+    for scheme, per_task in cells.items():
+        if not per_task:
+            continue
+        pooled = np.concatenate(list(per_task.values()))
+        draws = resample(per_task)
+        drawn = np.concatenate(list(draws.values()), axis=1)
+        iqm_draws, mean_draws = stats.trim_mean(drawn, 0.25, axis=1), drawn.mean(axis=1)
+        row = {"scheme": scheme, "tasks": ",".join(per_task), "runs": len(pooled),
+               "iqm": round(float(stats.trim_mean(pooled, 0.25)), 3),
+               "iqm_low": round(float(np.percentile(iqm_draws, 2.5)), 3),
+               "iqm_high": round(float(np.percentile(iqm_draws, 97.5)), 3),
+               "mean": round(float(pooled.mean()), 3), "mean_low": round(float(np.percentile(mean_draws, 2.5)), 3),
+               "mean_high": round(float(np.percentile(mean_draws, 97.5)), 3),
+               "duo_p": "", "duo_p_low": "", "duo_p_high": ""}
+        if scheme != "duo":
+            duo, duo_draws = cells["duo"], resample(cells["duo"])
+            p = np.mean([poi(duo[env], per_task[env]) for env in per_task])
+            p_draws = np.mean([poi(duo_draws[env], draws[env]) for env in per_task], axis=0)
+            row |= {"duo_p": round(float(p), 3), "duo_p_low": round(float(np.percentile(p_draws, 2.5)), 3),
+                    "duo_p_high": round(float(np.percentile(p_draws, 97.5)), 3)}
+        rows.append(row)
+    with open(RESULTS / "across.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def across_lines(rows: list[dict]) -> str:
+    lines = ["| scheme | tasks | runs | final return as a fraction of SAC's: IQM [95% CI] | mean [95% CI] | "
+             "P(DUO > this), averaged over tasks [95% CI] |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        p = "" if r["duo_p"] == "" else f"{r['duo_p']:.2f} [{r['duo_p_low']:.2f}, {r['duo_p_high']:.2f}]"
+        lines.append(f"| {r['scheme']} | {r['tasks'].replace(',', ', ')} | {r['runs']} | {r['iqm']:.2f} "
+                     f"[{r['iqm_low']:.2f}, {r['iqm_high']:.2f}] | {r['mean']:.2f} [{r['mean_low']:.2f}, "
+                     f"{r['mean_high']:.2f}] | {p} |")
+    if not rows:
+        lines.append("| no task has all its main runs yet | | | | | |")
     return "\n".join(lines)
 
 
@@ -823,6 +901,8 @@ SPREAD_START = "<!-- bench-queries spread: written by `benchmarks/bench_queries.
 SPREAD_END = "<!-- end of bench-queries spread -->"
 VARIANTS_START = "<!-- bench-queries variants: written by `benchmarks/bench_queries.py --readme` -->"
 VARIANTS_END = "<!-- end of bench-queries variants -->"
+ACROSS_START = "<!-- bench-queries across tasks: written by `benchmarks/bench_queries.py --readme` -->"
+ACROSS_END = "<!-- end of bench-queries across tasks -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -876,6 +956,8 @@ def main() -> None:
     print(spread_lines(spread))
     decisions = variant_decisions(groups(everything))
     print(variant_lines(decisions))
+    across = across_tasks(groups(everything))
+    print(across_lines(across))
     print(status_lines())
     if args.readme:
         write_readme(status_lines(), STATUS_START, STATUS_END)
@@ -883,6 +965,7 @@ def main() -> None:
         write_readme(mechanism_lines(mechanism), MECHANISM_START, MECHANISM_END)
         write_readme(spread_lines(spread), SPREAD_START, SPREAD_END)
         write_readme(variant_lines(decisions), VARIANTS_START, VARIANTS_END)
+        write_readme(across_lines(across), ACROSS_START, ACROSS_END)
     print(f"results: {RESULTS}")
 
 

@@ -413,3 +413,44 @@ def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_proba
     assert "| walker | walker_walk | entropy | 5 | 150 [150, 150] | 150 [150, 150] | 60 | 0.700 | 1.00 [1.00, 1.00] |" in table
     written = (tmp_path / "summary.csv").read_text().splitlines()
     assert len(written) == 4 and "sac_float32_runs" in written[0]
+
+
+def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probability(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 30_000, 60_000]
+
+    def finish(part: str, env: str, scheme: str, finals: list[float]) -> None:
+        for seed, final in enumerate(finals):
+            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            _curve(run.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, final])
+
+    def rows() -> dict[str, dict]:
+        plan = bench_queries.plan(["walker", "cheetah", "variants", "best"], list(bench_queries.SEEDS))
+        return {r["scheme"]: r for r in bench_queries.across_tasks(bench_queries.groups(plan))}
+
+    # walker's SAC mean is 100, cheetah's 200: a return of 50 on walker and of 100 on cheetah are both 0.5
+    for part, env, scale in (("walker", "walker_walk", 1), ("cheetah", "cheetah_run", 2)):
+        finish(part, env, "sac", [100 * scale] * 5)
+        finish(part, env, "duo", [scale * x for x in (50, 50, 50, 50, 50)])
+        for scheme in ("entropy", "disagreement", "uniform"):
+            finish(part, env, scheme, [scale * x for x in (10, 20, 30, 40, 50)])  # one seed ties duo's
+        if part == "walker":
+            finish(part, env, "qpa", [60] * 5)  # above duo on walker
+    assert bench_queries.across_tasks(bench_queries.groups(bench_queries.plan(["walker"], [0]))) == []
+    assert set(rows()["duo"]["tasks"].split(",")) == {"walker_walk"}  # cheetah lacks qpa: not counted yet
+    finish("cheetah", "cheetah_run", "qpa", [40] * 5)  # below duo on cheetah (0.2 of its SAC)
+    got = rows()
+    assert got["duo"]["tasks"] == "walker_walk,cheetah_run" and got["duo"]["runs"] == 10
+    assert got["duo"]["mean"] == got["duo"]["iqm"] == got["duo"]["mean_low"] == got["duo"]["mean_high"] == 0.5
+    assert got["uniform"]["mean"] == pytest.approx(0.3) and got["uniform"]["duo_p"] == pytest.approx(0.9)
+    assert got["qpa"]["mean"] == pytest.approx(0.4) and got["qpa"]["duo_p"] == 0.5  # 0 on walker, 1 on cheetah
+    assert got["qpa"]["duo_p_low"] == got["qpa"]["duo_p_high"] == 0.5  # no spread within a task: none to resample
+    assert "| qpa | walker_walk, cheetah_run | 10 | 0.40 [0.40, 0.40] | 0.40 [0.40, 0.40] | 0.50 [0.50, 0.50] |" \
+        in bench_queries.across_lines(list(got.values()))
+    # DUO's best variant joins once chosen, over the tasks it ran on
+    for scheme in bench_queries.VARIANTS:
+        finish("variants", "walker_walk", scheme, [70 if scheme == "duo-kq" else 30] * 5)
+    finish("best", "cheetah_run", "duo-kq", [100] * 5)
+    variant = rows()["duo-kq (DUO's best variant)"]
+    assert variant["tasks"] == "walker_walk,cheetah_run" and variant["mean"] == pytest.approx(0.6)
+    assert variant["duo_p"] == 0.25  # duo below it on walker_walk (0), level on cheetah_run (0.5)
