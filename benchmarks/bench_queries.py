@@ -201,7 +201,10 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     if run.scheme != "sac":
         record_answers(out, run)
     record_machine(out, run)
-    shutil.copyfile(out / "eval.csv", run.result)
+    # whole or not at all: the pool's thread reads every result while this one may be writing
+    part = run.result.with_name(run.result.name + ".part")
+    shutil.copyfile(out / "eval.csv", part)
+    os.replace(part, run.result)
     asked = read_curve(run.result)[-1]["queries"]
     spent = "" if run.scheme == "sac" else (
         f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))

@@ -318,7 +318,11 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
             log.append(("start", run, len(going)))
         if run == slow:  # the first run outlasts the next many: its core's partner keeps going
             release_slow.wait(timeout=30)
-        _curve(run.result, [0, 60_000], [0, 100], [0.5, 0.6], [0, finals.get(run.scheme, 0) + run.seed])
+        # as `execute` keeps a curve: written aside, then moved into place whole (the pool reads
+        # every result each time a run ends, this one's too while it is being written)
+        part = run.result.with_name(run.result.name + ".part")
+        _curve(part, [0, 60_000], [0, 100], [0.5, 0.6], [0, finals.get(run.scheme, 0) + run.seed])
+        part.replace(run.result)
         with lock:
             going.discard(run)
             log.append(("end", run, len(going)))
@@ -454,3 +458,47 @@ def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probabi
     variant = rows()["duo-kq (DUO's best variant)"]
     assert variant["tasks"] == "walker_walk,cheetah_run" and variant["mean"] == pytest.approx(0.6)
     assert variant["duo_p"] == 0.25  # duo below it on walker_walk (0), level on cheetah_run (0.5)
+
+
+
+FAKE_TRAINER = """#!{python}
+# stands in for `python -m server train ... --out DIR`: writes what the trainer leaves in DIR
+import json, sys
+from pathlib import Path
+args = sys.argv[1:]
+out = Path(args[args.index("--out") + 1])
+if "--seed" in args and args[args.index("--seed") + 1] == "1":
+    sys.exit(3)  # a run that fails
+import torch
+(out / "checkpoint").mkdir(parents=True, exist_ok=True)
+torch.save({{"labels": {{"answers": [0.0, 1.0, 1.0, 0.5, float("nan")]}}}}, out / "checkpoint" / "state.pt")
+(out / "summary.json").write_text(json.dumps({{"machine": {{"cpu": "fake", "sac_bf16": False}}}}))
+(out / "train.csv").write_text("step,steps_per_s,wall_s\\n1000,50,20\\n2000,50,40\\n3000,25,80\\n4000,50,100\\n")
+(out / "eval.csv").write_text("step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,"
+                              "onpolicy_accuracy,onpolicy_rank_corr\\n0,1,nan,0,0,nan,0,nan,nan\\n"
+                              "3000,9,nan,5,5,1.0,1,0.6,0.2\\n")
+"""
+
+
+def test_execute_keeps_a_finished_runs_curve_answers_and_machine_and_nothing_of_a_failed_one(tmp_path, monkeypatch):
+    """`execute`'s bookkeeping around the trainer's subprocess (here a stand-in that writes what
+    the trainer leaves in its folder; the trainer itself is tested in test_loop): a finished run's
+    curve, answers and machine are kept beside each other with nothing half-written left; a
+    failed one keeps nothing and says so."""
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path / "results")
+    fake = tmp_path / "python"
+    fake.write_text(FAKE_TRAINER.format(python=sys.executable))
+    fake.chmod(0o755)
+    monkeypatch.setattr(bench_queries.sys, "executable", str(fake))
+    run = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 5, 0)
+    assert bench_queries.execute(run, tmp_path / "runs")
+    assert bench_queries.read_curve(run.result)[-1]["queries"] == 5
+    assert json.loads(bench_queries.answers_path(run).read_text()) == {
+        "answers": 5, "skip": 1, "equal": 1, "first": 1, "second": 2}
+    assert json.loads(run.result.with_suffix(".machine.json").read_text()) == {
+        "cpu": "fake", "sac_bf16": False, "wall_s": 100.0, "steps_per_s_median": 50.0}
+    assert sorted(p.name for p in run.result.parent.iterdir()) == [
+        f"{run.name}.answers.json", f"{run.name}.csv", f"{run.name}.machine.json"]
+    failed = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 5, 1)
+    assert not bench_queries.execute(failed, tmp_path / "runs")
+    assert not failed.result.exists() and len(list(run.result.parent.iterdir())) == 3
