@@ -93,7 +93,8 @@ def test_the_scheme_brings_qpas_settings():
     dmc = preset("cpu", "walker_walk", "qpa")
     assert (dmc.scheme, dmc.reward.ensemble_size, dmc.reward.crop_repeats, dmc.reward.accuracy_stop) == ("qpa", 1, 20, 0.98)
     assert (dmc.recent_episodes, dmc.hybrid_replay_fraction, dmc.hybrid_replay_episodes) == (10, 0.5, 10)
-    assert preset("cpu", "drawer-open", "qpa").reward.crop_repeats == 0  # QPA crops on DMC only
+    drawer = preset("cpu", "drawer-open", "qpa").reward
+    assert drawer.crop_repeats == 0 and drawer.accuracy_stop == 0.97  # QPA crops on DMC only; its Meta-World stop
     entropy = preset("cpu", "walker_walk", "entropy")
     assert entropy.reward.ensemble_size == 3 and entropy.hybrid_replay_fraction == 0.0
 
