@@ -68,6 +68,24 @@ def test_save_and_load_round_trip(tmp_path):
     assert loaded.stored_episodes()[0].tolist() == buffer.stored_episodes()[0].tolist()
 
 
+def test_pre_tanh_samples_survive_a_checkpoint_and_older_checkpoints_get_atanh(tmp_path):
+    buffer = ReplayBuffer(10, 2, 2, 1)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        u = rng.normal(scale=8.0, size=2).astype(np.float32)  # some far out along tanh
+        buffer.add(np.zeros(2), np.tanh(u), 0.0, 0.0, np.zeros(2), False, np.zeros(1), pre_tanh=u)
+    buffer.save(tmp_path / "b.npz")
+    loaded = ReplayBuffer.load(tmp_path / "b.npz")
+    assert np.array_equal(loaded.pre_tanh, buffer.pre_tanh) and np.abs(loaded.pre_tanh).max() > 8
+    # a checkpoint written before the column existed: the samples come back as atanh of the actions
+    data = dict(np.load(tmp_path / "b.npz"))
+    del data["pre_tanh"]
+    np.savez(tmp_path / "old.npz", **data)
+    old = ReplayBuffer.load(tmp_path / "old.npz")
+    assert np.allclose(old.pre_tanh[:6], np.arctanh(np.clip(buffer.actions[:6], -1 + 1e-6, 1 - 1e-6)))
+    assert np.abs(old.pre_tanh).max() < 8  # the clamp: what duo-pretanh exists to avoid
+
+
 def test_sample_returns_typed_tensors():
     import torch
 

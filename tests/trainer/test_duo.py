@@ -261,6 +261,7 @@ def test_k_range_of_the_kept_candidates_can_exceed_the_batch_and_asks_the_larges
     assert max_k == kept == 8 and clusters.k == 8 > 4  # scanned up to |Q_U| = 2 x batch
     assert len(chosen.first) == 4  # but asks at most the batch: the 4 largest clusters
     assert sorted(r["cluster_size"] for r in chosen.records) == sorted(clusters.sizes)[-4:]
+    assert "K=8 above the batch: the 4 largest of its clusters asked" in chosen.records[0]["notes"]
     select("duo", buffer, ensemble, 4, 20, np.random.default_rng(5), log_prob=agent.policy_log_prob)
     assert scans[-1][1] == 4  # the default scans 1..batch
 
@@ -273,3 +274,51 @@ def test_explained_variance_rule():
     assert diversity.representatives(points, 10, seed=0, rule="ev90").k == 3
     with pytest.raises(ValueError, match="unknown elbow rule"):
         diversity.representatives(points, 10, seed=0, rule="knee")
+
+
+def test_ev90_says_when_no_k_explains_its_share_and_records_the_inertia_ratio(world, monkeypatch):
+    buffer, agent, ensemble = world
+    chosen = select("duo-ev90", buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    record = chosen.records[0]
+    reached = record["inertia_ratio"] <= 1 - diversity.EV_SHARE
+    assert reached == (not any(n.startswith("ev90:") for n in record["notes"]))
+    # features with no cluster structure: no K up to the batch leaves 10% of the spread
+    original = diversity.representatives
+
+    def noise(features, max_k, seed, rule="chord"):
+        return original(np.random.default_rng(seed).normal(size=features.shape), max_k, seed, rule)
+
+    monkeypatch.setattr(diversity, "representatives", noise)
+    fallback = select("duo-ev90", buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    record = fallback.records[0]
+    assert record["inertia_ratio"] > 0.1 and "ev90: no K up to 8 explains 90%: the largest taken" in record["notes"]
+    plain = select("duo", buffer, ensemble, 8, 20, np.random.default_rng(3), log_prob=agent.policy_log_prob)
+    assert not any(n.startswith("ev90:") for n in plain.records[0]["notes"])  # the default's rule is the chord
+
+
+def test_duo_pretanh_scores_trajectories_from_the_stored_pre_tanh_samples(world):
+    """The variant reads the buffer's pre-tanh column, the default does not: saturate one
+    episode's stored samples (its actions stay as they are) and only duo-pretanh's on-policy
+    priorities move."""
+    buffer, agent, ensemble = world
+    starts, lengths = buffer.stored_episodes()
+    before = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob, pre_tanh=True)
+    saturated = buffer.pre_tanh.copy()
+    buffer.pre_tanh[starts[3]:starts[3] + lengths[3]] = 9.0  # far out along tanh
+    try:
+        after = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob, pre_tanh=True)
+        plain = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob)
+        assert after[3] != pytest.approx(before[3]) and np.allclose(np.delete(after, 3), np.delete(before, 3))
+        assert np.allclose(plain, before, rtol=1e-3)  # duo's atanh(actions) is what the pre-tanh column held
+        seen = {}
+
+        def spy(obs, actions, pre_tanh=False):
+            seen["pre_tanh"] = pre_tanh
+            return agent.policy_log_prob(obs, actions, pre_tanh=pre_tanh)
+
+        select("duo-pretanh", buffer, ensemble, 4, 20, np.random.default_rng(3), log_prob=spy)
+        assert seen["pre_tanh"] is True
+        select("duo", buffer, ensemble, 4, 20, np.random.default_rng(3), log_prob=spy)
+        assert seen["pre_tanh"] is False
+    finally:
+        buffer.pre_tanh[:] = saturated

@@ -26,9 +26,10 @@ from sklearn.cluster import KMeans, kmeans_plusplus
 
 
 ELBOW_RULES = ("chord", "ev90")
+EV_SHARE = 0.9  # `duo-ev90`'s share of the one-cluster spread that its K must explain
 
 
-def explained_variance_k(inertias: np.ndarray, share: float = 0.9) -> int:
+def explained_variance_k(inertias: np.ndarray, share: float = EV_SHARE) -> int:
     """The other elbow rule measured (`duo-ev90`): the smallest K whose clusters explain `share`
     of the spread that one cluster leaves, i.e. inertia(K) <= (1 - share) inertia(1)."""
     inertias = np.asarray(inertias, dtype=np.float64)

@@ -201,9 +201,15 @@ def select_duo(
         cluster_of = {int(c): (int(clusters.labels[j]), int(size))
                       for c, j, size in zip(chosen, representatives, sizes)}
         k = clusters.k
+        # the share of the one-cluster spread that K clusters leave (ev90 wants <= 1 - EV_SHARE)
+        inertia_ratio = float(clusters.inertias[k - 1] / clusters.inertias[0]) if clusters.inertias[0] > 0 else 0.0
+        if k > num_queries:
+            notes.append(f"K={k} above the batch: the {num_queries} largest of its clusters asked")
+        if elbow_rule == "ev90" and inertia_ratio > 1.0 - diversity.EV_SHARE:
+            notes.append(f"ev90: no K up to {len(clusters.inertias)} explains {diversity.EV_SHARE:.0%}: the largest taken")
     else:
         chosen = candidates[:num_queries]
-        cluster_of, k = {}, None
+        cluster_of, k, inertia_ratio = {}, None, None
     o_prime = priorities if priorities is not None else np.zeros(len(starts))
     name = name or {(False, True, True): "duo-no-o", (True, False, True): "duo-no-u",
                     (True, True, False): "duo-no-d"}.get((onpolicy, uncertain, diverse), "duo")
@@ -219,6 +225,7 @@ def select_duo(
             "cluster": cluster,
             "cluster_size": size,
             "k": k,
+            "inertia_ratio": inertia_ratio,
             "pool_size": int(len(pool.first)),
             "kept_by_uncertainty": int(len(candidates)),
             "notes": notes,

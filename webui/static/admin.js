@@ -251,7 +251,7 @@ function showPace(run, pace) {
 const RECORD_FIELDS = [
   ["scheme", "scheme"], ["onpolicy_first", "on-policiness O′ (left)"], ["onpolicy_second", "on-policiness O′ (right)"],
   ["interval_length", "interval length"], ["score", "score"], ["cluster", "cluster"], ["cluster_size", "cluster size"],
-  ["k", "K chosen"], ["kept_by_uncertainty", "kept by ξ_U"], ["pool_size", "pool"], ["session", "session"],
+  ["k", "K chosen"], ["inertia_ratio", "inertia at K / at 1"], ["kept_by_uncertainty", "kept by ξ_U"], ["pool_size", "pool"], ["session", "session"],
 ];
 
 async function batchView(batchId, first, live = () => true) {
