@@ -72,6 +72,12 @@ def test_crops_mask_per_step_rewards_and_repeat_each_label():
     first, second = ensemble._cropped_returns(steps, 2 * steps, np.random.default_rng(4))
     assert first.shape == second.shape == (1, 140)
     assert torch.equal(second, 2 * first) and first.min() >= 35 and first.max() <= 45
+    # pair i's rewards are i per step: each of the 140 cropped returns is its own pair's, in
+    # the order the labels are repeated in
+    per_pair = torch.arange(1.0, 8.0)[None, :, None].expand(1, 7, 50)
+    first, _ = ensemble._cropped_returns(per_pair, per_pair, np.random.default_rng(4))
+    lengths = first / per_pair[0, :, 0].repeat(20)  # repeat-major: pairs 0..6, twenty times
+    assert torch.allclose(lengths, lengths.round()) and lengths.min() >= 35 and lengths.max() <= 45
 
 
 def test_an_ensemble_of_one_learns_through_crops():
@@ -105,14 +111,27 @@ def test_hybrid_replay_runs_while_the_budget_lasts_and_stops_after(tmp_path, mon
     calls = []
     original = trainer.buffer.sample_hybrid
 
+    plain_sample, plain = trainer.buffer.sample, []
+
     def counted(*args, **kwargs):
         calls.append((trainer.counters.step, trainer.counters.queries))
         return original(*args, **kwargs)
 
+    def counted_plain(*args, **kwargs):
+        plain.append((trainer.counters.step, trainer.counters.queries))
+        return plain_sample(*args, **kwargs)
+
     monkeypatch.setattr(trainer.buffer, "sample_hybrid", counted)
+    monkeypatch.setattr(trainer.buffer, "sample", counted_plain)
     counters = trainer.run(progress=False)
     assert counters.queries == 20 and trainer.ensemble.config.ensemble_size == 1
-    assert calls and all(q < 20 for _, q in calls)  # only while the budget is not spent
-    first_session_step = config.random_steps + config.pretrain_steps
-    assert min(s for s, _ in calls) >= first_session_step  # not during pre-training
-    assert trainer.agent.num_updates > len(calls) + 500  # plain replay before and after
+    first_session_step = config.random_steps + config.pretrain_steps  # 10 queries at 1000, 10 more at 1300
+    spent_step = min(step for step, queries in plain if queries == 20)
+    assert (first_session_step, spent_step) == (1000, 1300)
+    # one hybrid update at every step from the first session until the budget is spent, none else
+    assert sorted(step for step, _ in calls) == list(range(first_session_step, spent_step))
+    assert all(q < 20 for _, q in calls)
+    # plain replay before (pre-training), for the reward reset's updates after the first session,
+    # and after the budget is spent
+    assert {step for step, _ in plain if step < spent_step} == set(range(config.random_steps, first_session_step + 1))
+    assert len(plain) + len(calls) == trainer.agent.num_updates
