@@ -32,7 +32,8 @@ reward, against queries asked), whether a run's on-policy accuracy predicts its 
 (mechanism.csv and mechanism-<env>.png: Spearman's rho over every preference run of a task),
 the spread runs against the same schemes at 20 a session (spread.csv), each DUO variant's
 decision by the rule in `variant_decisions` (variants.csv), the schemes over all tasks
-at once as fractions of SAC's return (across.csv), and the Markdown
+at once as fractions of SAC's return (across.csv), DUO against each baseline seed by seed
+(paired.csv: the seeds share their first 5000 steps), and the Markdown
 tables for the README.
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
@@ -614,6 +615,90 @@ def across_lines(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def sign_flip_p(differences: np.ndarray) -> float:
+    """One-sided exact p-value of a paired comparison: the share of the 2^n ways of flipping the
+    differences' signs (each pair's two runs exchangeable if the schemes do not differ) whose mean
+    is at least the observed one."""
+    d = np.asarray(differences, dtype=np.float64)
+    signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)  # every +-1 pattern
+    return float(np.mean((signs * d).mean(axis=1) >= d.mean() - 1e-12))
+
+
+def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """DUO against each baseline seed by seed. A seed fixes the task's start states and the
+    networks' initial weights, and the trainer is deterministic on one host, so the preference
+    schemes of one seed share their first 5000 steps (random and pre-training steps) exactly
+    where they ran with the same numerics: the pairs are then common random numbers, and the
+    seed-to-seed spread that the unpaired comparison must see through drops out. Per task and
+    baseline: the per-seed differences DUO - baseline, their mean with a 95% bootstrap interval
+    over seeds, the seeds DUO wins, the exact sign-flip p-value, and whether every pair's
+    evaluation at 5000 steps is the same (the pairing was exact). Then over tasks: each
+    difference as a fraction of the task's SAC mean, pooled."""
+    rows, pooled = [], {}
+    for part, env in TASKS.items():
+        duo = {r.seed: r for r in grouped.get((part, env, "duo"), [])}
+        sac = grouped.get((part, env, "SAC, true reward"), [])
+        for scheme in BASELINES:
+            other = {r.seed: r for r in grouped.get((part, env, scheme), [])}
+            seeds = sorted(set(duo) & set(other))
+            if len(seeds) < 2:
+                continue
+            d = final_scores([duo[s] for s in seeds]) - final_scores([other[s] for s in seeds])
+
+            def at_5000(run: Run) -> float:
+                return next((p["eval_return"] for p in read_curve(run.result) if p["step"] == 5000), math.nan)
+
+            shared = all(at_5000(duo[s]) == at_5000(other[s]) for s in seeds)
+            draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
+            metric_digits = 3 if "-" in env else 1
+            rows.append({"env": env, "baseline": scheme, "seeds": len(seeds),
+                         "differences": " ".join(f"{x:.{2 if '-' in env else 0}f}" for x in d),
+                         "mean_difference": round(float(d.mean()), metric_digits),
+                         "ci_low": round(float(np.percentile(draws, 2.5)), metric_digits),
+                         "ci_high": round(float(np.percentile(draws, 97.5)), metric_digits),
+                         "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
+                         "first_5000_steps_shared": shared})
+            if len(sac) >= len(SEEDS):
+                scale = 1.0 if "-" in env else float(np.mean(final_scores(sac)))
+                pooled.setdefault(scheme, []).append((env, d / scale))
+    for scheme, parts in pooled.items():
+        if len(parts) < 2:
+            continue
+        d = np.concatenate([x for _, x in parts])
+        if len(d) > 16:  # 2^n sign patterns: beyond this, a random sample of them
+            signs = np.random.default_rng(0).choice([-1.0, 1.0], size=(100_000, len(d)))
+            p = float(np.mean((signs * d).mean(axis=1) >= d.mean() - 1e-12))
+        else:
+            p = sign_flip_p(d)
+        rng = np.random.default_rng(0)  # stratified: each task's seeds resampled within the task
+        draws = np.concatenate([x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))] for _, x in parts], axis=1).mean(1)
+        rows.append({"env": "all: " + ", ".join(env for env, _ in parts), "baseline": scheme, "seeds": len(d),
+                     "differences": "", "mean_difference": round(float(d.mean()), 3),
+                     "ci_low": round(float(np.percentile(draws, 2.5)), 3),
+                     "ci_high": round(float(np.percentile(draws, 97.5)), 3),
+                     "duo_wins": int((d > 0).sum()), "sign_flip_p": round(p, 4), "first_5000_steps_shared": ""})
+    with open(RESULTS / "paired.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def paired_lines(rows: list[dict]) -> str:
+    lines = ["| env | baseline | seeds | first 5000 steps shared | DUO - baseline per seed | mean [95% CI] | "
+             "DUO better on | sign-flip p (one-sided) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        shared = {True: "yes", False: "no", "": ""}[r["first_5000_steps_shared"]]
+        pooled = r["env"].startswith("all")
+        lines.append(f"| {r['env']} | {r['baseline']} | {r['seeds']} | {shared} | {r['differences'] or '-'} | "
+                     f"{r['mean_difference']:.{2 if pooled else 0}f} [{r['ci_low']:.{2 if pooled else 0}f}, "
+                     f"{r['ci_high']:.{2 if pooled else 0}f}]{' of SAC' if pooled else ''} | "
+                     f"{r['duo_wins']} of {r['seeds']} | {r['sign_flip_p']:.3f} |")
+    if not rows:
+        lines.append("| no pair of runs yet | | | | | | | |")
+    return "\n".join(lines)
+
+
 ADOPT_P = 0.75  # the bar a variant must clear against duo to become the default (see variant_decisions)
 
 
@@ -906,6 +991,8 @@ VARIANTS_START = "<!-- bench-queries variants: written by `benchmarks/bench_quer
 VARIANTS_END = "<!-- end of bench-queries variants -->"
 ACROSS_START = "<!-- bench-queries across tasks: written by `benchmarks/bench_queries.py --readme` -->"
 ACROSS_END = "<!-- end of bench-queries across tasks -->"
+PAIRED_START = "<!-- bench-queries paired: written by `benchmarks/bench_queries.py --readme` -->"
+PAIRED_END = "<!-- end of bench-queries paired -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -961,6 +1048,8 @@ def main() -> None:
     print(variant_lines(decisions))
     across = across_tasks(groups(everything))
     print(across_lines(across))
+    paired = paired_comparison(groups(everything))
+    print(paired_lines(paired))
     print(status_lines())
     if args.readme:
         write_readme(status_lines(), STATUS_START, STATUS_END)
@@ -969,6 +1058,7 @@ def main() -> None:
         write_readme(spread_lines(spread), SPREAD_START, SPREAD_END)
         write_readme(variant_lines(decisions), VARIANTS_START, VARIANTS_END)
         write_readme(across_lines(across), ACROSS_START, ACROSS_END)
+        write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
     print(f"results: {RESULTS}")
 
 

@@ -502,3 +502,42 @@ def test_execute_keeps_a_finished_runs_curve_answers_and_machine_and_nothing_of_
     failed = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 5, 1)
     assert not bench_queries.execute(failed, tmp_path / "runs")
     assert not failed.result.exists() and len(list(run.result.parent.iterdir())) == 3
+
+
+def test_sign_flip_p_counts_the_sign_patterns_at_least_as_favourable():
+    assert bench_queries.sign_flip_p(np.array([1.0, 2.0, 3.0])) == 1 / 8  # only the observed signs
+    assert bench_queries.sign_flip_p(np.array([1.0, -1.0])) == 3 / 4  # means 0, 1, 0 of four are >= 0
+    assert bench_queries.sign_flip_p(np.array([5.0, 4.0, 3.0, 2.0, -1.0])) == 2 / 32  # flipping the -1 too
+
+
+def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_baseline(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 5000, 60_000]
+
+    def finish(part: str, env: str, scheme: str, finals: list[float], at_5000: list[float]) -> None:
+        for seed, (final, early) in enumerate(zip(finals, at_5000)):
+            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            _curve(run.result, steps, [0, 0, 100], [0.5, 0.5, 0.6], [0, early, final])
+
+    shared = [10, 20, 30, 40, 50]  # one seed's first 5000 steps are the same whatever the scheme
+    finish("walker", "walker_walk", "duo", [300, 110, 200, 320, 340], shared)
+    finish("walker", "walker_walk", "uniform", [200, 100, 100, 200, 180], shared)
+    finish("walker", "walker_walk", "qpa", [310, 100, 150, 250, 220], [11, 21, 31, 41, 51])  # its own start
+    finish("walker", "walker_walk", "sac", [1000] * 5, [0] * 5)
+    finish("cheetah", "cheetah_run", "duo", [100] * 5, shared)
+    finish("cheetah", "cheetah_run", "uniform", [150] * 5, shared)
+    finish("cheetah", "cheetah_run", "sac", [500] * 5, [0] * 5)
+    plan = bench_queries.plan(["walker", "cheetah"], list(bench_queries.SEEDS))
+    rows = {(r["env"], r["baseline"]): r for r in bench_queries.paired_comparison(bench_queries.groups(plan))}
+    uniform = rows[("walker_walk", "uniform")]
+    assert uniform["differences"] == "100 10 100 120 160" and uniform["mean_difference"] == 98
+    assert uniform["duo_wins"] == 5 and uniform["sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
+    assert uniform["first_5000_steps_shared"] is True and rows[("walker_walk", "qpa")]["first_5000_steps_shared"] is False
+    assert rows[("walker_walk", "qpa")]["duo_wins"] == 4  # seed 0: 300 against 310
+    assert uniform["ci_low"] <= 98 <= uniform["ci_high"]
+    # pooled over the two tasks as fractions of SAC: walker's +0.098 a seed on average, cheetah's -0.1
+    pooled = rows[("all: walker_walk, cheetah_run", "uniform")]
+    assert pooled["seeds"] == 10 and pooled["mean_difference"] == pytest.approx((0.098 - 0.1) / 2, abs=1e-3)
+    assert pooled["duo_wins"] == 5 and ("all: walker_walk, cheetah_run", "qpa") not in rows  # qpa: one task only
+    table = bench_queries.paired_lines(list(rows.values()))
+    assert "| walker_walk | uniform | 5 | yes | 100 10 100 120 160 | 98 [" in table and "| 5 of 5 | 0.031 |" in table
