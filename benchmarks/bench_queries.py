@@ -328,6 +328,22 @@ def progress(train_csv: Path, total: int | None = TOTAL_STEPS) -> str:
             f"{last['labels']} answered")
 
 
+def checkpoint_note(run: Run, runs_dir: Path) -> str:
+    """For a run not yet finished: the step its checkpoint under `runs_dir` would resume from."""
+    state = runs_dir / run.env / run.name / "checkpoint" / "state.pt"
+    if not state.exists():
+        return ""
+    import pickle
+
+    import torch
+
+    try:
+        step = torch.load(state, map_location="cpu", weights_only=False)["counters"]["step"]
+    except (OSError, RuntimeError, KeyError, EOFError, pickle.UnpicklingError):
+        return f"  (its checkpoint does not read, so resuming it fails: remove {state.parent.parent})"
+    return f"  (resumes from step {step:,})"
+
+
 def _float(value: str | None) -> float:
     return float(value) if value not in (None, "") else math.nan
 
@@ -1019,7 +1035,8 @@ def main() -> None:
     runs = plan(parts, seeds)
     if args.list:
         for r in runs:
-            print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}")
+            print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}"
+                  + ("" if r.result.exists() else checkpoint_note(r, args.runs_dir)))
         unset = [e for e in TASKS.values() if duo_spread(e) is None]
         waiting = [f"spread: {', '.join(unset)} wait for their duo runs"] if "spread" in parts and unset else []
         waiting += [] if "best" not in parts or best_variant() else ["best: waits for the variants' runs"]

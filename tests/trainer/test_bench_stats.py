@@ -541,3 +541,17 @@ def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_basel
     assert pooled["duo_wins"] == 5 and ("all: walker_walk, cheetah_run", "qpa") not in rows  # qpa: one task only
     table = bench_queries.paired_lines(list(rows.values()))
     assert "| walker_walk | uniform | 5 | yes | 100 10 100 120 160 | 98 [" in table and "| 5 of 5 | 0.031 |" in table
+
+
+def test_list_names_the_step_an_unfinished_run_resumes_from(tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path / "results")
+    run = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 2)
+    assert bench_queries.checkpoint_note(run, tmp_path / "runs") == ""  # none: it starts from the beginning
+    state = tmp_path / "runs" / "walker_walk" / run.name / "checkpoint" / "state.pt"
+    state.parent.mkdir(parents=True)
+    torch.save({"counters": {"step": 15_000, "queries": 60}}, state)
+    assert bench_queries.checkpoint_note(run, tmp_path / "runs") == "  (resumes from step 15,000)"
+    state.write_bytes(b"not a checkpoint")
+    assert "does not read" in bench_queries.checkpoint_note(run, tmp_path / "runs")
