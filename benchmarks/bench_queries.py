@@ -573,8 +573,7 @@ def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
         return []
 
     def normalised(members: list[Run], part: str, env: str) -> np.ndarray:
-        scores = final_scores(members)
-        return scores if "-" in env else scores / float(np.mean(final_scores(grouped[(part, env, "SAC, true reward")])))
+        return final_scores(members) / sac_scale(grouped, part, env)
 
     cells = {scheme: {env: normalised(grouped[(part, env, scheme)], part, env) for part, env in tasks}
              for scheme in MAIN_SCHEMES if scheme != "sac"}
@@ -632,12 +631,28 @@ def across_lines(rows: list[dict]) -> str:
 
 
 def sign_flip_p(differences: np.ndarray) -> float:
-    """One-sided exact p-value of a paired comparison: the share of the 2^n ways of flipping the
+    """One-sided p-value of a paired comparison: the share of the 2^n ways of flipping the
     differences' signs (each pair's two runs exchangeable if the schemes do not differ) whose mean
-    is at least the observed one."""
+    is at least the observed one; exact up to 16 pairs, from 100,000 random patterns beyond."""
     d = np.asarray(differences, dtype=np.float64)
-    signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)  # every +-1 pattern
+    if len(d) <= 16:
+        signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)  # every +-1 pattern
+    else:
+        signs = np.random.default_rng(0).choice([-1.0, 1.0], size=(100_000, len(d)))
     return float(np.mean((signs * d).mean(axis=1) >= d.mean() - 1e-12))
+
+
+def sac_scale(grouped: dict[tuple[str, str, str], list[Run]], part: str, env: str) -> float | None:
+    """What a task's scores are divided by to pool tasks: SAC's mean final return on the true
+    reward (None until all its seeds are in); 1 for a Meta-World success rate."""
+    if "-" in env:
+        return 1.0
+    sac = grouped.get((part, env, "SAC, true reward"), [])
+    return float(np.mean(final_scores(sac))) if len(sac) >= len(SEEDS) else None
+
+
+def return_at(run: Run, step: int) -> float:
+    return next((p["eval_return"] for p in read_curve(run.result) if p["step"] == step), math.nan)
 
 
 def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
@@ -653,18 +668,13 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
     rows, pooled = [], {}
     for part, env in TASKS.items():
         duo = {r.seed: r for r in grouped.get((part, env, "duo"), [])}
-        sac = grouped.get((part, env, "SAC, true reward"), [])
         for scheme in BASELINES:
             other = {r.seed: r for r in grouped.get((part, env, scheme), [])}
             seeds = sorted(set(duo) & set(other))
             if len(seeds) < 2:
                 continue
             d = final_scores([duo[s] for s in seeds]) - final_scores([other[s] for s in seeds])
-
-            def at_5000(run: Run) -> float:
-                return next((p["eval_return"] for p in read_curve(run.result) if p["step"] == 5000), math.nan)
-
-            shared = all(at_5000(duo[s]) == at_5000(other[s]) for s in seeds)
+            shared = all(return_at(duo[s], 5000) == return_at(other[s], 5000) for s in seeds)
             draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
             metric_digits = 3 if "-" in env else 1
             rows.append({"env": env, "baseline": scheme, "seeds": len(seeds),
@@ -674,25 +684,20 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                          "ci_high": round(float(np.percentile(draws, 97.5)), metric_digits),
                          "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
                          "first_5000_steps_shared": shared})
-            if len(sac) >= len(SEEDS):
-                scale = 1.0 if "-" in env else float(np.mean(final_scores(sac)))
+            if (scale := sac_scale(grouped, part, env)) is not None:
                 pooled.setdefault(scheme, []).append((env, d / scale))
     for scheme, parts in pooled.items():
         if len(parts) < 2:
             continue
         d = np.concatenate([x for _, x in parts])
-        if len(d) > 16:  # 2^n sign patterns: beyond this, a random sample of them
-            signs = np.random.default_rng(0).choice([-1.0, 1.0], size=(100_000, len(d)))
-            p = float(np.mean((signs * d).mean(axis=1) >= d.mean() - 1e-12))
-        else:
-            p = sign_flip_p(d)
         rng = np.random.default_rng(0)  # stratified: each task's seeds resampled within the task
         draws = np.concatenate([x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))] for _, x in parts], axis=1).mean(1)
         rows.append({"env": "all: " + ", ".join(env for env, _ in parts), "baseline": scheme, "seeds": len(d),
                      "differences": "", "mean_difference": round(float(d.mean()), 3),
                      "ci_low": round(float(np.percentile(draws, 2.5)), 3),
                      "ci_high": round(float(np.percentile(draws, 97.5)), 3),
-                     "duo_wins": int((d > 0).sum()), "sign_flip_p": round(p, 4), "first_5000_steps_shared": ""})
+                     "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
+                     "first_5000_steps_shared": ""})
     with open(RESULTS / "paired.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
         writer.writeheader()

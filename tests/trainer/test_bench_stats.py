@@ -508,6 +508,9 @@ def test_sign_flip_p_counts_the_sign_patterns_at_least_as_favourable():
     assert bench_queries.sign_flip_p(np.array([1.0, 2.0, 3.0])) == 1 / 8  # only the observed signs
     assert bench_queries.sign_flip_p(np.array([1.0, -1.0])) == 3 / 4  # means 0, 1, 0 of four are >= 0
     assert bench_queries.sign_flip_p(np.array([5.0, 4.0, 3.0, 2.0, -1.0])) == 2 / 32  # flipping the -1 too
+    # beyond 16 pairs, sampled patterns: twenty wins is far out, a symmetric set sits at the middle
+    assert bench_queries.sign_flip_p(np.ones(20)) < 1e-3
+    assert 0.45 < bench_queries.sign_flip_p(np.array([1.0, -1.0] * 10)) < 0.65
 
 
 def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_baseline(tmp_path, monkeypatch):
