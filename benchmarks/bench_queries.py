@@ -16,6 +16,8 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
               difference; for each task once its duo runs are finished. Before the variants:
               it is the run that tells DUO's selection from DUO's timing
   variants    duo's open numerics on walker_walk: duo-sign, duo-pretanh, duo-kq, duo-ev90
+  control     duo again on walker_walk, seeds 1-2, on the host that runs the variants (a seed's
+              runs are the same only on one host: this tells a variant's gap from the host's)
   best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
               that each task has a row for DUO's best variant; once all the variants' runs are in
   quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
@@ -75,7 +77,8 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "spread", "variants", "best", "quadruped", "drawer")
+PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "quadruped", "drawer")
+CONTROL_SEEDS = (1, 2)  # duo again beside the variants, on the host that runs them (see plan)
 BOOTSTRAP_REPS = 2000
 
 
@@ -88,6 +91,7 @@ class Run:
     budget: int
     seed: int
     per_session: int = 0  # queries per session; 0: QUERIES_PER_SESSION
+    rerun: bool = False  # the same run again (the control part), kept under a name of its own
 
     @property
     def queries_per_session(self) -> int:
@@ -98,7 +102,7 @@ class Run:
         if self.scheme == "sac":
             return f"sac-s{self.seed}"
         batch = f"-q{self.per_session}" if self.per_session else ""
-        return f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}"
+        return f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}" + ("-rerun" if self.rerun else "")
 
     @property
     def label(self) -> str:
@@ -106,7 +110,7 @@ class Run:
             return "SAC, true reward"
         teacher = "" if self.teacher == "oracle" else f", {self.teacher}"
         batch = f", {self.per_session} per session" if self.per_session else ""
-        return f"{self.scheme}{teacher}{batch}"
+        return f"{self.scheme}{teacher}{batch}" + (", rerun" if self.rerun else "")
 
     @property
     def result(self) -> Path:
@@ -158,6 +162,12 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
             runs += [Run(part, TASKS[part], s, "oracle", BUDGET, seed) for seed in seeds for s in MAIN_SCHEMES]
         elif part == "variants":
             runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for seed in seeds for s in VARIANTS]
+        elif part == "control":
+            # the variants run on later hosts than duo's walker seeds did, and a seed's runs are
+            # the same only on one host and numerics: duo again on the host that runs the
+            # variants, so a variant's gap to duo can be told from the host's
+            runs += [Run(part, "walker_walk", "duo", "oracle", BUDGET, seed, rerun=True)
+                     for seed in seeds if seed in CONTROL_SEEDS]
         elif part == "best":
             best = best_variant()
             if best is not None:  # waits for the variants
@@ -925,7 +935,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
         figures.setdefault((part, env), []).append((label, members))
     for (part, env), series in figures.items():
         metric, metric_name = ("success", "success rate") if "-" in env else ("eval_return", "true return")
-        if part in ("variants", "best", "spread"):  # beside DUO and the baselines of the main part
+        if part in ("variants", "control", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [(label, m) for (p, e, label), m in grouped.items()
                                if e == env and p in TASKS and (label == "duo" or part == "spread")]
         fig, axes = plt.subplots(3, 2, figsize=(13, 13))

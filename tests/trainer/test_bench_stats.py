@@ -558,3 +558,17 @@ def test_list_names_the_step_an_unfinished_run_resumes_from(tmp_path, monkeypatc
     assert bench_queries.checkpoint_note(run, tmp_path / "runs") == "  (resumes from step 15,000)"
     state.write_bytes(b"not a checkpoint")
     assert "does not read" in bench_queries.checkpoint_note(run, tmp_path / "runs")
+
+
+def test_the_control_part_runs_duo_again_under_names_of_its_own(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    control = bench_queries.plan(["control"], list(bench_queries.SEEDS))
+    assert [(r.scheme, r.seed) for r in control] == [("duo", 1), ("duo", 2)]
+    duo = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 1)
+    assert control[0].command() == duo.command()  # the same run, again
+    assert control[0].name == "duo-oracle-b100-s1-rerun" and control[0].result != duo.result
+    _curve(duo.result, [0, 60_000], [0, 100], [0.5, 0.6], [0, 250])
+    assert not control[0].result.exists()  # duo's finished run does not count as its rerun
+    assert set(bench_queries.groups([duo, *control])) == {("walker", "walker_walk", "duo")}
+    _curve(control[0].result, [0, 60_000], [0, 100], [0.5, 0.6], [0, 150])
+    assert ("control", "walker_walk", "duo, rerun") in bench_queries.groups(control)
