@@ -730,6 +730,46 @@ def paired_lines(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def control_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """Per control seed: duo's walker_walk run, duo's rerun on the variants' host, and each
+    variant's run of that seed, marked where it shares its first 5000 steps with the rerun (the
+    same host and numerics: then variant and rerun differ only by the variant)."""
+    duo = {r.seed: r for r in grouped.get(("walker", "walker_walk", "duo"), [])}
+    rerun = {r.seed: r for r in grouped.get(("control", "walker_walk", "duo, rerun"), [])}
+    rows = []
+    for seed in CONTROL_SEEDS:
+        if seed not in rerun:
+            continue
+        [again] = final_scores([rerun[seed]])
+        row = {"seed": seed, "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
+               "duo_rerun": float(again),
+               "rerun_shares_duos_start": seed in duo and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
+        for scheme in VARIANTS:
+            run = next((r for r in grouped.get(("variants", "walker_walk", scheme), []) if r.seed == seed), None)
+            row[scheme] = float(final_scores([run])[0]) if run else math.nan
+            row[f"{scheme}_shares_reruns_start"] = bool(run) and return_at(run, 5000) == return_at(rerun[seed], 5000)
+        rows.append(row)
+    with open(RESULTS / "control.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["seed"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def control_lines(rows: list[dict]) -> str:
+    def cell(value: float, shared: bool) -> str:
+        return "-" if math.isnan(value) else f"{value:.0f}" + ("" if shared else " (other host)")
+
+    lines = ["| seed | duo | duo again, the variants' host | " + " | ".join(VARIANTS) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |"]
+    for r in rows:
+        lines.append(f"| {r['seed']} | {r['duo']:.0f} | {cell(r['duo_rerun'], True)} | "
+                     + " | ".join(cell(r[v], r[f"{v}_shares_reruns_start"]) for v in VARIANTS) + " |")
+    if not rows:
+        lines.append("| no control run has finished yet | | | " + " | ".join("" for _ in VARIANTS) + " |")
+    return "\n".join(lines)
+
+
 ADOPT_P = 0.75  # the bar a variant must clear against duo to become the default (see variant_decisions)
 
 
@@ -1024,6 +1064,8 @@ ACROSS_START = "<!-- bench-queries across tasks: written by `benchmarks/bench_qu
 ACROSS_END = "<!-- end of bench-queries across tasks -->"
 PAIRED_START = "<!-- bench-queries paired: written by `benchmarks/bench_queries.py --readme` -->"
 PAIRED_END = "<!-- end of bench-queries paired -->"
+CONTROL_START = "<!-- bench-queries control: written by `benchmarks/bench_queries.py --readme` -->"
+CONTROL_END = "<!-- end of bench-queries control -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -1082,6 +1124,8 @@ def main() -> None:
     print(across_lines(across))
     paired = paired_comparison(groups(everything))
     print(paired_lines(paired))
+    control = control_comparison(groups(everything))
+    print(control_lines(control))
     print(status_lines())
     if args.readme:
         write_readme(status_lines(), STATUS_START, STATUS_END)
@@ -1091,6 +1135,7 @@ def main() -> None:
         write_readme(variant_lines(decisions), VARIANTS_START, VARIANTS_END)
         write_readme(across_lines(across), ACROSS_START, ACROSS_END)
         write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
+        write_readme(control_lines(control), CONTROL_START, CONTROL_END)
     print(f"results: {RESULTS}")
 
 

@@ -572,3 +572,24 @@ def test_the_control_part_runs_duo_again_under_names_of_its_own(tmp_path, monkey
     assert set(bench_queries.groups([duo, *control])) == {("walker", "walker_walk", "duo")}
     _curve(control[0].result, [0, 60_000], [0, 100], [0.5, 0.6], [0, 150])
     assert ("control", "walker_walk", "duo, rerun") in bench_queries.groups(control)
+
+
+def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_host(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    steps = [0, 5000, 60_000]
+
+    def finish(run: bench_queries.Run, at_5000: float, final: float) -> None:
+        _curve(run.result, steps, [0, 0, 100], [0.5, 0.5, 0.6], [0, at_5000, final])
+
+    for seed in bench_queries.SEEDS:
+        finish(bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed), 98.0, 300 + seed)
+    runs = bench_queries.plan(["walker", "variants", "control"], list(bench_queries.SEEDS))
+    assert bench_queries.control_comparison(bench_queries.groups(runs)) == []  # no rerun yet
+    finish(bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True), 160.0, 180)
+    finish(bench_queries.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 1), 160.0, 190)  # the rerun's host
+    finish(bench_queries.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 1), 120.0, 150)  # another host
+    [row] = bench_queries.control_comparison(bench_queries.groups(runs))
+    assert (row["seed"], row["duo"], row["duo_rerun"], row["rerun_shares_duos_start"]) == (1, 301, 180, False)
+    assert row["duo-kq_shares_reruns_start"] and not row["duo-sign_shares_reruns_start"]
+    assert bench_queries.control_lines([row]).splitlines()[-1] == \
+        "| 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
