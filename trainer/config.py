@@ -98,8 +98,9 @@ def with_qpa_settings(config: TrainConfig) -> TrainConfig:
     """QPA's own settings (huxiao09/QPA's code, for DMC): queries uniform from the last 10
     episodes, hybrid replay of half of every SAC batch from the last 10 episodes while the budget
     lasts, one reward network, temporal-crop augmentation x20 on dm_control (not Meta-World),
-    reward training until 0.98 accuracy (0.97 on Meta-World, as its Meta-World scripts). The run's budget, sessions, networks and reward epochs
-    stay the preset's (see the README's QPA section for where that departs from QPA's scripts)."""
+    reward training until 0.98 accuracy (0.97 on Meta-World, as its Meta-World scripts). The
+    run's budget, sessions, networks and reward epochs stay the preset's (see the README's QPA
+    section for where that departs from QPA's scripts)."""
     metaworld = _is_metaworld(config.env)
     reward = replace(config.reward, ensemble_size=1, accuracy_stop=0.97 if metaworld else 0.98,
                      crop_repeats=0 if metaworld else 20)
