@@ -408,6 +408,15 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0) -> t
     return float(poi(x, y)), float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
+def write_csv(name: str, rows: list[dict], empty_header: str | None = None) -> None:
+    """One of the results' tables, `RESULTS/name`; with no rows, just the header `empty_header`
+    (a table that may be empty before its runs are in)."""
+    with open(RESULTS / name, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else [empty_header])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def final_scores(members: list[Run]) -> np.ndarray:
     """Final return per seed (success rate on Meta-World tasks)."""
     curves = [read_curve(r.result) for r in members]
@@ -460,10 +469,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
             p, low, high = probability_of_improvement(final_scores(duo[0]), finals)
             row |= {"duo_p_improvement": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
         summary.append(row)
-    with open(RESULTS / "summary.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(summary[0]) if summary else ["part"])
-        writer.writeheader()
-        writer.writerows(summary)
+    write_csv("summary.csv", summary, empty_header="part")
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(grouped)
     return summary
@@ -539,10 +545,7 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
             row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
         rows.append(row)
-    with open(RESULTS / "spread.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("spread.csv", rows, empty_header="env")
     return rows
 
 
@@ -620,10 +623,7 @@ def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
             row |= {"duo_p": round(float(p), 3), "duo_p_low": round(float(np.percentile(p_draws, 2.5)), 3),
                     "duo_p_high": round(float(np.percentile(p_draws, 97.5)), 3)}
         rows.append(row)
-    with open(RESULTS / "across.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("across.csv", rows)
     return rows
 
 
@@ -708,10 +708,7 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                      "ci_high": round(float(np.percentile(draws, 97.5)), 3),
                      "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
                      "first_5000_steps_shared": ""})
-    with open(RESULTS / "paired.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("paired.csv", rows, empty_header="env")
     return rows
 
 
@@ -749,10 +746,7 @@ def control_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
             row[scheme] = float(final_scores([run])[0]) if run else math.nan
             row[f"{scheme}_shares_reruns_start"] = bool(run) and return_at(run, 5000) == return_at(rerun[seed], 5000)
         rows.append(row)
-    with open(RESULTS / "control.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["seed"])
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("control.csv", rows, empty_header="seed")
     return rows
 
 
@@ -821,10 +815,7 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         else:
             row["decision"] = "becomes the default: clears the bar on walker_walk and holds on cheetah_run"
         rows.append(row)
-    with open(RESULTS / "variants.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("variants.csv", rows)
     return rows
 
 
@@ -912,10 +903,7 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
         row["within_schemes"] = "; ".join(within)
         rows.append(row)
         plot_mechanism(env, runs, mean_acc, final, row)
-    with open(RESULTS / "mechanism.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["env"])
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv("mechanism.csv", rows, empty_header="env")
     return rows
 
 
