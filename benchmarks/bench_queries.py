@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import filecmp
 import json
 import math
 import os
@@ -728,37 +729,45 @@ def paired_lines(rows: list[dict]) -> str:
 
 
 def control_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
-    """Per control seed: duo's walker_walk run, duo's rerun on the variants' host, and each
-    variant's run of that seed, marked where it shares its first 5000 steps with the rerun (the
-    same host and numerics: then variant and rerun differ only by the variant)."""
+    """Per seed with a variant's run or a rerun of duo: duo's walker_walk run, duo's rerun on the
+    variants' host (the control part, seeds CONTROL_SEEDS), and each variant's run of that seed,
+    marked where it shares its first 5000 steps with duo's rerun, or with duo's own run where the
+    seed has no rerun (the same host and numerics: then the two differ only by the variant), and
+    where its evaluation curve is duo's byte for byte."""
     duo = {r.seed: r for r in grouped.get(("walker", "walker_walk", "duo"), [])}
     rerun = {r.seed: r for r in grouped.get(("control", "walker_walk", "duo, rerun"), [])}
+    variants = {scheme: {r.seed: r for r in grouped.get(("variants", "walker_walk", scheme), [])} for scheme in VARIANTS}
     rows = []
-    for seed in CONTROL_SEEDS:
-        if seed not in rerun:
+    for seed in SEEDS:
+        reference = rerun.get(seed) or duo.get(seed)
+        if reference is None or (seed not in rerun and not any(seed in runs for runs in variants.values())):
             continue
-        [again] = final_scores([rerun[seed]])
         row = {"seed": seed, "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
-               "duo_rerun": float(again),
-               "rerun_shares_duos_start": seed in duo and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
+               "duo_rerun": float(final_scores([rerun[seed]])[0]) if seed in rerun else math.nan,
+               "rerun_shares_duos_start": seed in rerun and seed in duo
+                                          and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
         for scheme in VARIANTS:
-            run = next((r for r in grouped.get(("variants", "walker_walk", scheme), []) if r.seed == seed), None)
+            run = variants[scheme].get(seed)
             row[scheme] = float(final_scores([run])[0]) if run else math.nan
-            row[f"{scheme}_shares_reruns_start"] = bool(run) and return_at(run, 5000) == return_at(rerun[seed], 5000)
+            row[f"{scheme}_shares_duos_start"] = bool(run) and return_at(run, 5000) == return_at(reference, 5000)
+            row[f"{scheme}_is_duos_curve"] = bool(run) and filecmp.cmp(run.result, reference.result, shallow=False)
         rows.append(row)
     write_csv("control.csv", rows, empty_header="seed")
     return rows
 
 
 def control_lines(rows: list[dict]) -> str:
-    def cell(value: float, shared: bool) -> str:
-        return "-" if math.isnan(value) else f"{value:.0f}" + ("" if shared else " (other host)")
+    def cell(row: dict, scheme: str) -> str:
+        if math.isnan(row[scheme]):
+            return "-"
+        return f"{row[scheme]:.0f}" + (" (= duo)" if row[f"{scheme}_is_duos_curve"] else
+                                       "" if row[f"{scheme}_shares_duos_start"] else " (other host)")
 
     lines = ["| seed | duo | duo again, the variants' host | " + " | ".join(VARIANTS) + " |",
              "| --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |"]
     for r in rows:
-        lines.append(f"| {r['seed']} | {r['duo']:.0f} | {cell(r['duo_rerun'], True)} | "
-                     + " | ".join(cell(r[v], r[f"{v}_shares_reruns_start"]) for v in VARIANTS) + " |")
+        duo, again = ("-" if math.isnan(r[k]) else f"{r[k]:.0f}" for k in ("duo", "duo_rerun"))
+        lines.append(f"| {r['seed']} | {duo} | {again} | " + " | ".join(cell(r, v) for v in VARIANTS) + " |")
     if not rows:
         lines.append("| no control run has finished yet | | | " + " | ".join("" for _ in VARIANTS) + " |")
     return "\n".join(lines)

@@ -590,6 +590,17 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     finish(bench_queries.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 1), 120.0, 150)  # another host
     [row] = bench_queries.control_comparison(bench_queries.groups(runs))
     assert (row["seed"], row["duo"], row["duo_rerun"], row["rerun_shares_duos_start"]) == (1, 301, 180, False)
-    assert row["duo-kq_shares_reruns_start"] and not row["duo-sign_shares_reruns_start"]
+    assert row["duo-kq_shares_duos_start"] and not row["duo-sign_shares_duos_start"]
     assert bench_queries.control_lines([row]).splitlines()[-1] == \
         "| 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
+    # a seed with no rerun: its variants are set beside duo's own run, and one whose curve is
+    # duo's byte for byte says so
+    finish(bench_queries.Run("variants", "walker_walk", "duo-ev90", "oracle", 100, 4), 98.0, 250)
+    pretanh = bench_queries.Run("variants", "walker_walk", "duo-pretanh", "oracle", 100, 4)
+    pretanh.result.write_bytes(bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 4).result.read_bytes())
+    finish(bench_queries.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 4), 120.0, 200)
+    one, four = bench_queries.control_comparison(bench_queries.groups(runs))
+    assert (one["seed"], four["seed"]) == (1, 4) and math.isnan(four["duo_rerun"])
+    assert four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
+    assert bench_queries.control_lines([four]).splitlines()[-1] == \
+        "| 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
