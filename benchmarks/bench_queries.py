@@ -54,6 +54,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Callable
@@ -74,6 +75,15 @@ SESSION_EVERY = 2000
 TOTAL_STEPS = 60_000  # the cpu preset's
 SEEDS = (0, 1, 2, 3, 4)
 PROGRESS_EVERY_S = 300  # a line per running run this often
+_SAY = threading.Lock()
+
+
+def say(line: str) -> None:
+    """One whole line on stdout: the runs' threads print at once, and print() writes the text and
+    its newline apart, so two lines could run together."""
+    with _SAY:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
 MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
@@ -192,7 +202,7 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     if resumed:
         cmd.append("--resume")
     out.mkdir(parents=True, exist_ok=True)
-    print(f"[{tag}] start {run.env} {run.name}{' (resume)' if resumed else ''}", flush=True)
+    say(f"[{tag}] start {run.env} {run.name}{' (resume)' if resumed else ''}")
     started = time.monotonic()
     with open(out / "log.txt", "a") as log:
         # The trainer gets SIGTERM (it checkpoints and stops) when this script ends, however it ends:
@@ -204,10 +214,10 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
                 code = proc.wait(timeout=PROGRESS_EVERY_S)
                 break
             except subprocess.TimeoutExpired:
-                print(f"[{tag}] {run.env} {run.name}: {progress(out / 'train.csv')}", flush=True)
+                say(f"[{tag}] {run.env} {run.name}: {progress(out / 'train.csv')}")
     minutes = (time.monotonic() - started) / 60
     if code != 0 or not (out / "summary.json").exists():
-        print(f"[{tag}] FAILED ({code}) {run.env} {run.name} after {minutes:.1f} min; see {out / 'log.txt'}", flush=True)
+        say(f"[{tag}] FAILED ({code}) {run.env} {run.name} after {minutes:.1f} min; see {out / 'log.txt'}")
         return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
     if run.scheme != "sac":
@@ -220,7 +230,7 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     asked = read_curve(run.result)[-1]["queries"]
     spent = "" if run.scheme == "sac" else (
         f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
-    print(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}", flush=True)
+    say(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}")
     return True
 
 
@@ -238,7 +248,7 @@ def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None,
             todo = [r for r in plan(parts, seeds) if not r.result.exists() and r.result not in going]
             room = jobs - len(running) if max_runs is None else min(jobs - len(running), max_runs - started)
             if todo and room > 0 and not failed:
-                print(f"[bench-queries] {time_left(plan(parts, seeds), jobs)}", flush=True)
+                say(f"[bench-queries] {time_left(plan(parts, seeds), jobs)}")
                 for run in todo[:room]:
                     running[pool.submit(execute_run, run, runs_dir)] = run
                     started += 1
@@ -317,7 +327,7 @@ def record_answers(out: Path, run: Run) -> None:
         state = torch.load(out / "checkpoint" / "state.pt", map_location="cpu", weights_only=False)
         answers = np.asarray(state["labels"]["answers"], dtype=np.float64)
     except (OSError, KeyError, RuntimeError) as error:  # the curve is kept all the same
-        print(f"[bench-queries] {run.env} {run.name}: answers not recorded ({error})", flush=True)
+        say(f"[bench-queries] {run.env} {run.name}: answers not recorded ({error})")
         return
     counts = {"answers": int(answers.size), "skip": int(np.isnan(answers).sum()), "equal": int((answers == 0.5).sum()),
               "first": int((answers == 0.0).sum()), "second": int((answers == 1.0).sum())}
