@@ -555,6 +555,12 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         for name, (x, y) in (("spread_p", (spread, burst)), ("duo_p", (duo, spread))):
             p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
             row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
+        # seed by seed, as in paired.csv: the spread run against the same seed at 20 a session,
+        # and duo's seed against the spread run
+        for name, (x, y) in (("spread_minus_burst", (spread, burst)), ("duo_minus_spread", (duo, spread))):
+            _, stats = paired_stats(x, y, env, min_seeds=1) or (None, {})
+            row |= {f"{name}_{key}": stats.get(key, "") for key in
+                    ("differences", "mean_difference", "wins", "sign_flip_p", "first_5000_steps_shared")}
         rows.append(row)
     write_csv("spread.csv", rows, empty_header="env")
     return rows
@@ -568,15 +574,26 @@ def spread_lines(rows: list[dict]) -> str:
 
     lines = ["| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
              "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
-             "| P(DUO > spread) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p) | DUO - spread, per seed (sign-flip p) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def seeds(row: dict, name: str) -> str:
+        if not row[f"{name}_differences"]:
+            return "-"
+        host = "" if row[f"{name}_first_5000_steps_shared"] else "not all on one host"
+        # one pair's p (0.5 or 1) says nothing
+        p = f"p {row[f'{name}_sign_flip_p']:.3f}" if " " in row[f"{name}_differences"] else ""
+        note = ", ".join(x for x in (p, host) if x)
+        return row[f"{name}_differences"] + (f" ({note})" if note else "")
+
     for r in rows:
         d = 2 if r["metric"] == "success rate" else 0
         lines.append(f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.{d}f} | "
                      f"{r['spread_mean']:.{d}f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
-                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} |")
+                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} | "
+                     f"{seeds(r, 'spread_minus_burst')} | {seeds(r, 'duo_minus_spread')} |")
     if not rows:
-        lines.append("| no spread run has finished yet | | | | | | | | | |")
+        lines.append("| no spread run has finished yet | | | | | | | | | | | |")
     return "\n".join(lines)
 
 
@@ -676,6 +693,28 @@ def return_at(run: Run, step: int) -> float:
     return next((p["eval_return"] for p in read_curve(run.result) if p["step"] == step), math.nan)
 
 
+def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tuple[np.ndarray, dict] | None:
+    """a's final scores minus b's, seed by seed over the seeds both have: the differences (as an
+    array and as text), their mean with a 95% bootstrap interval over seeds, the seeds a wins,
+    the exact one-sided sign-flip p-value, and whether each pair's evaluations at 5000 steps
+    are equal (the two runs shared their start, so the pairing was exact). None below
+    `min_seeds` common seeds."""
+    x, y = {r.seed: r for r in a}, {r.seed: r for r in b}
+    seeds = sorted(set(x) & set(y))
+    if len(seeds) < min_seeds:
+        return None
+    d = final_scores([x[s] for s in seeds]) - final_scores([y[s] for s in seeds])
+    digits = 3 if "-" in env else 1
+    low = high = math.nan
+    if len(d) >= 2:
+        draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
+        low, high = round(float(np.percentile(draws, 2.5)), digits), round(float(np.percentile(draws, 97.5)), digits)
+    return d, {"seeds": len(seeds), "differences": " ".join(f"{v:.{2 if '-' in env else 0}f}" for v in d),
+               "mean_difference": round(float(d.mean()), digits), "ci_low": low, "ci_high": high,
+               "wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
+               "first_5000_steps_shared": all(return_at(x[s], 5000) == return_at(y[s], 5000) for s in seeds)}
+
+
 def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     """DUO against each baseline seed by seed. A seed fixes the task's start states and the
     networks' initial weights, and the trainer is deterministic on one host, so the preference
@@ -688,23 +727,13 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
     difference as a fraction of the task's SAC mean, pooled."""
     rows, pooled = [], {}
     for part, env in TASKS.items():
-        duo = {r.seed: r for r in grouped.get((part, env, "duo"), [])}
         for scheme in BASELINES:
-            other = {r.seed: r for r in grouped.get((part, env, scheme), [])}
-            seeds = sorted(set(duo) & set(other))
-            if len(seeds) < 2:
+            paired = paired_stats(grouped.get((part, env, "duo"), []), grouped.get((part, env, scheme), []), env)
+            if paired is None:
                 continue
-            d = final_scores([duo[s] for s in seeds]) - final_scores([other[s] for s in seeds])
-            shared = all(return_at(duo[s], 5000) == return_at(other[s], 5000) for s in seeds)
-            draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
-            metric_digits = 3 if "-" in env else 1
-            rows.append({"env": env, "baseline": scheme, "seeds": len(seeds),
-                         "differences": " ".join(f"{x:.{2 if '-' in env else 0}f}" for x in d),
-                         "mean_difference": round(float(d.mean()), metric_digits),
-                         "ci_low": round(float(np.percentile(draws, 2.5)), metric_digits),
-                         "ci_high": round(float(np.percentile(draws, 97.5)), metric_digits),
-                         "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
-                         "first_5000_steps_shared": shared})
+            d, stats = paired
+            rows.append({"env": env, "baseline": scheme} | {
+                {"wins": "duo_wins"}.get(key, key): value for key, value in stats.items()})
             if (scale := sac_scale(grouped, part, env)) is not None:
                 pooled.setdefault(scheme, []).append((env, d / scale))
     for scheme, parts in pooled.items():

@@ -242,24 +242,38 @@ def test_bench_pace_keeps_a_finished_runs_curve_and_accuracy(tmp_path):
 
 def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_duo(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
-    steps = [0, 30_000, 60_000]
+    steps = [0, 5000, 60_000]
     for seed in bench_queries.SEEDS:
         for part, scheme, per_session, final, accuracy in (("walker", "duo", 0, 300 + seed, 0.66),
-                                                           ("walker", "uniform", 0, 100 + seed, 0.55),
+                                                           ("walker", "uniform", 0, 100 + 3 * seed, 0.55),
                                                            ("spread", "uniform", 7, 200 + seed, 0.62)):
             run = bench_queries.Run(part, "walker_walk", scheme, "oracle", 100, seed, per_session=per_session)
-            # duo spent its 100 in 14 sessions: the spread runs ask 100 / 14, 7 a session
-            _curve(run.result, steps, [0, 100, 100], [0.5, accuracy, accuracy], [0, 1, final], sessions=14)
+            # duo spent its 100 in 14 sessions: the spread runs ask 100 / 14, 7 a session; a seed's
+            # runs share their first 5000 steps
+            _curve(run.result, steps, [0, 0, 100], [0.5, accuracy, accuracy], [0, seed, final], sessions=14)
     plan = bench_queries.plan(["walker", "spread"], list(bench_queries.SEEDS))
-    assert bench_queries.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | |")
+    assert bench_queries.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | | | |")
     [row] = bench_queries.spread_comparison(bench_queries.groups(plan))
     assert (row["env"], row["scheme"], row["per_session"], row["seeds"]) == ("walker_walk", "uniform", 7, 5)
-    assert (row["burst_mean"], row["spread_mean"], row["duo_mean"]) == (102, 202, 302)
+    assert (row["burst_mean"], row["spread_mean"], row["duo_mean"]) == (106, 202, 302)
     assert row["spread_p"] == 1.0 and row["duo_p"] == 1.0  # spreading lifts uniform, DUO still ahead
     assert (row["burst_accuracy"], row["spread_accuracy"], row["duo_accuracy"]) == pytest.approx((0.55, 0.62, 0.66))
-    assert ("| walker_walk | uniform | 7 | 5 | 102 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
-            "1.00 [1.00, 1.00] |") in bench_queries.spread_lines([row])
+    # seed by seed: spread - 20 a session is 100 - 2 * seed, duo - spread 100 on every seed
+    assert row["spread_minus_burst_differences"] == "100 98 96 94 92" and row["spread_minus_burst_wins"] == 5
+    assert row["duo_minus_spread_differences"] == "100 100 100 100 100"
+    assert row["duo_minus_spread_sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
+    assert row["spread_minus_burst_first_5000_steps_shared"] is True
+    assert ("| walker_walk | uniform | 7 | 5 | 106 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
+            "1.00 [1.00, 1.00] | 100 98 96 94 92 (p 0.031) | 100 100 100 100 100 (p 0.031) |") in bench_queries.spread_lines([row])
     assert (tmp_path / "spread.csv").read_text().count("\n") == 2
+    # one seed in, on another host than the run it is set beside: no p, and the host said
+    other_host = bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, 0, per_session=7)
+    for seed in range(1, 5):
+        bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, seed, per_session=7).result.unlink()
+    _curve(other_host.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 99, 150], sessions=14)
+    [one] = bench_queries.spread_comparison(bench_queries.groups(plan))
+    assert one["seeds"] == 1 and math.isnan(one["duo_p"])
+    assert "| - | 50 (not all on one host) | 150 (not all on one host) |" in bench_queries.spread_lines([one])
     # a Meta-World task's success rates keep their two digits
     drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
     assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
