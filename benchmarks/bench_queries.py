@@ -365,6 +365,37 @@ def checkpoint_note(run: Run, runs_dir: Path) -> str:
     return f"  (resumes from step {step:,})"
 
 
+def saturated_steps(buffer_npz: Path, gap: float = 0.5) -> tuple[int, int, float]:
+    """How often the policy's stored actions sit so near the tanh's bounds that atanh of the
+    clamped action (what `duo` computes log pi from) misses the pre-tanh sample the buffer kept
+    (what `duo-pretanh` uses) by more than `gap` in some coordinate: (such steps, steps stored,
+    the largest |u|). A segment holding one such step has its log pi off by several nats."""
+    from trainer.buffer import _atanh
+
+    data = np.load(buffer_npz)
+    if "pre_tanh" not in data.files:
+        raise ValueError(f"{buffer_npz} keeps no pre-tanh samples (a checkpoint from before they were kept)")
+    size = min(int(data["counters"][0]), len(data["actions"]))
+    u = data["pre_tanh"][:size].astype(np.float32)
+    misses = np.abs(u - _atanh(data["actions"][:size])) > gap
+    return int(misses.any(axis=1).sum()), size, float(np.abs(u).max(initial=0.0))
+
+
+def saturation_lines(runs_dir: Path) -> str:
+    lines = ["| env | run | steps where atanh(clamped action) misses u by > 0.5 | steps stored | largest abs(u) |",
+             "| --- | --- | --- | --- | --- |"]
+    for path in sorted(runs_dir.glob("*/*/checkpoint/buffer.npz")):
+        try:
+            missed, size, largest = saturated_steps(path)
+        except (OSError, ValueError, KeyError) as error:
+            lines.append(f"| {path.parts[-4]} | {path.parts[-3]} | {error} | | |")
+            continue
+        lines.append(f"| {path.parts[-4]} | {path.parts[-3]} | {missed} | {size} | {largest:.1f} |")
+    if len(lines) == 2:
+        lines.append(f"| no run checkpoint under {runs_dir} | | | | |")
+    return "\n".join(lines)
+
+
 def _float(value: str | None) -> float:
     return float(value) if value not in (None, "") else math.nan
 
@@ -1123,7 +1154,14 @@ def main() -> None:
     parser.add_argument("--aggregate-only", action="store_true")
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
     parser.add_argument("--readme", action="store_true", help="also write the table into README.md")
+    parser.add_argument("--saturation", action="store_true",
+                        help="count, in each run checkpoint under --runs-dir, the steps whose stored action is "
+                             "too near the tanh's bounds for atanh to recover its sample (duo against "
+                             "duo-pretanh), and stop")
     args = parser.parse_args()
+    if args.saturation:
+        print(saturation_lines(args.runs_dir))
+        return
     parts, seeds = args.parts.split(","), [int(s) for s in args.seeds.split(",")]
     runs = plan(parts, seeds)
     if args.list:

@@ -618,3 +618,22 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     assert four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
     assert bench_queries.control_lines([four]).splitlines()[-1] == \
         "| 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
+
+
+def test_saturation_counts_the_steps_where_atanh_of_the_stored_action_misses_its_sample(tmp_path):
+    from trainer.buffer import ReplayBuffer
+
+    buffer = ReplayBuffer(capacity=8, obs_dim=1, action_dim=2, sim_state_dim=1)
+    # u = 2 and 7 come back from atanh of tanh(u) (float32's clamp at 1 - 1e-6 is atanh 7.25);
+    # u = 9 and -11 do not; the random warm-up step has no sample of its own (u = atanh(a))
+    for u in ([2.0, 0.0], [9.0, 0.5], [0.0, -11.0], [7.0, 7.0], [0.3, 0.1]):
+        u = np.array(u, np.float32)
+        buffer.add([0.0], np.tanh(u), 0.0, 0.0, [0.0], False, [0.0], pre_tanh=u)
+    buffer.add([0.0], np.array([1.0, -1.0], np.float32), 0.0, 0.0, [0.0], False, [0.0])
+    run = tmp_path / "cheetah_run" / "duo-oracle-b100-s0" / "checkpoint"
+    run.mkdir(parents=True)
+    buffer.save(run / "buffer.npz")
+    assert bench_queries.saturated_steps(run / "buffer.npz") == (2, 6, pytest.approx(11.0))
+    table = bench_queries.saturation_lines(tmp_path)
+    assert "| cheetah_run | duo-oracle-b100-s0 | 2 | 6 | 11.0 |" in table
+    assert "no run checkpoint" in bench_queries.saturation_lines(tmp_path / "none")
