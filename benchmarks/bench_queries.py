@@ -587,8 +587,14 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
             row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
         # seed by seed, as in paired.csv: the spread run against the same seed at 20 a session,
-        # and duo's seed against the spread run
-        for name, (x, y) in (("spread_minus_burst", (spread, burst)), ("duo_minus_spread", (duo, spread))):
+        # and duo's seed against the spread run: duo's own run, or its rerun on a later host (the
+        # control part) where that one, not duo's own, shared the spread run's first 5000 steps
+        reruns = {r.seed: r for r in grouped.get(("control", env, "duo, rerun"), [])}
+        spread_start = {r.seed: return_at(r, 5000) for r in spread}
+        duo_beside = [reruns[r.seed] if r.seed in reruns and r.seed in spread_start
+                      and return_at(r, 5000) != spread_start[r.seed]
+                      and return_at(reruns[r.seed], 5000) == spread_start[r.seed] else r for r in duo]
+        for name, (x, y) in (("spread_minus_burst", (spread, burst)), ("duo_minus_spread", (duo_beside, spread))):
             _, stats = paired_stats(x, y, env, min_seeds=1) or (None, {})
             row |= {f"{name}_{key}": stats.get(key, "") for key in
                     ("differences", "mean_difference", "wins", "sign_flip_p", "first_5000_steps_shared")}

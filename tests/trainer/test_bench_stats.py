@@ -274,6 +274,16 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     [one] = bench_queries.spread_comparison(bench_queries.groups(plan))
     assert one["seeds"] == 1 and math.isnan(one["duo_p"])
     assert "| - | 50 (not all on one host) | 150 (not all on one host) |" in bench_queries.spread_lines([one])
+    # seed 1's spread run ran on a later host, where duo's control rerun of seed 1 also ran: DUO's
+    # side of that seed is the rerun (the run that shared its start), not duo's own run
+    rerun = bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True)
+    _curve(rerun.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 400], sessions=14)
+    later = bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, 1, per_session=7)
+    _curve(later.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 250], sessions=14)
+    [two] = bench_queries.spread_comparison(bench_queries.groups(bench_queries.plan(
+        ["walker", "spread", "control"], list(bench_queries.SEEDS))))
+    assert two["duo_minus_spread_differences"] == "150 150"  # 300 - 150 on seed 0, 400 - 250 (not 301 - 250) on 1
+    assert two["spread_minus_burst_differences"] == "50 147" and two["duo_minus_spread_first_5000_steps_shared"] is False
     # a Meta-World task's success rates keep their two digits
     drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
     assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
