@@ -16,8 +16,11 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
               difference; for each task once its duo runs are finished. Before the variants:
               it is the run that tells DUO's selection from DUO's timing
   variants    duo's open numerics on walker_walk: duo-sign, duo-pretanh, duo-kq, duo-ev90
-  control     duo again on walker_walk, seeds 1-2, on the host that runs the variants (a seed's
-              runs are the same only on one host: this tells a variant's gap from the host's)
+  control     duo again on a later host, where the runs it is set beside ran (a seed's runs are
+              the same only on one host: this tells a scheme's gap from the host's): walker_walk
+              seeds 1-2 beside the variants, seeds 3-4 beside the spread runs; cheetah_run seeds
+              0-4 beside the spread runs and the best variant. The spread part runs a seed's
+              rerun just before that seed's spread runs, so the two share a host
   best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
               that each task has a row for DUO's best variant; once all the variants' runs are in
   quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
@@ -89,7 +92,10 @@ BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
 PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "quadruped", "drawer")
-CONTROL_SEEDS = (1, 2)  # duo again beside the variants, on the host that runs them (see plan)
+# duo again, per task, on the host that runs what it is set beside (see plan): walker_walk's
+# seeds 1-2 for the variants, 3-4 for the spread runs; cheetah_run's five for its spread runs and
+# for the best variant, whose seeds 1-4 ran on another host than duo's
+CONTROL = {"walker_walk": (1, 2, 3, 4), "cheetah_run": (0, 1, 2, 3, 4)}
 BOOTSTRAP_REPS = 2000
 
 
@@ -174,11 +180,10 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
         elif part == "variants":
             runs += [Run(part, "walker_walk", s, "oracle", BUDGET, seed) for seed in seeds for s in VARIANTS]
         elif part == "control":
-            # the variants run on later hosts than duo's walker seeds did, and a seed's runs are
-            # the same only on one host and numerics: duo again on the host that runs the
-            # variants, so a variant's gap to duo can be told from the host's
-            runs += [Run(part, "walker_walk", "duo", "oracle", BUDGET, seed, rerun=True)
-                     for seed in seeds if seed in CONTROL_SEEDS]
+            # the variants and the spread runs ran on later hosts than duo's seeds did, and a
+            # seed's runs are the same only on one host and numerics: duo again on the host that
+            # runs them, so a scheme's gap to duo can be told from the host's
+            runs += [control_run(env, seed) for env, control in CONTROL.items() for seed in seeds if seed in control]
         elif part == "best":
             best = best_variant()
             if best is not None:  # waits for the variants
@@ -186,12 +191,18 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
         elif part == "spread":
             for env in TASKS.values():
                 per_session = duo_spread(env)
-                if per_session is not None:  # waits for the task's duo runs
-                    runs += [Run(part, env, s, "oracle", BUDGET, seed, per_session=per_session)
-                             for seed in seeds for s in BASELINES]
+                if per_session is None:  # waits for the task's duo runs
+                    continue
+                for seed in seeds:  # a seed's duo rerun first, so that it runs on the spread runs' host
+                    runs += [control_run(env, seed)] if seed in CONTROL.get(env, ()) else []
+                    runs += [Run(part, env, s, "oracle", BUDGET, seed, per_session=per_session) for s in BASELINES]
         else:
             raise SystemExit(f"unknown part {part!r}; choose from {', '.join(PARTS)}")
-    return runs
+    return list(dict.fromkeys(runs))  # a rerun that two parts name runs once
+
+
+def control_run(env: str, seed: int) -> Run:
+    return Run("control", env, "duo", "oracle", BUDGET, seed, rerun=True)
 
 
 def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
@@ -236,7 +247,8 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
 
 def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None, runs_dir: Path,
             execute_run: Callable[[Run, Path], bool] = execute) -> int:
-    """Keep `jobs` runs going until the plan is done: each time one ends the plan is read again
+    """Keep `jobs` runs going until the plan is done, interrupted runs (those with a checkpoint
+    under `runs_dir`) first and then in the plan's order: each time one ends the plan is read again
     (the spread and best parts' runs appear once the runs they follow are in), so a core never
     waits for another run to end before its next starts. A failed run starts no further ones;
     those already going finish. Returns the number of runs started."""
@@ -246,6 +258,8 @@ def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None,
         while True:
             going = {r.result for r in running.values()}
             todo = [r for r in plan(parts, seeds) if not r.result.exists() and r.result not in going]
+            # an interrupted run goes on before a new one starts: a restart leaves no run half done
+            todo.sort(key=lambda r: not (runs_dir / r.env / r.name / "checkpoint" / "state.pt").exists())
             room = jobs - len(running) if max_runs is None else min(jobs - len(running), max_runs - started)
             if todo and room > 0 and not failed:
                 say(f"[bench-queries] {time_left(plan(parts, seeds), jobs)}")
@@ -534,7 +548,7 @@ def status_lines(seeds: tuple[int, ...] = SEEDS) -> str:
                 per_session = duo_spread(env)
                 if per_session is None and env not in ("walker_walk", "cheetah_run"):
                     continue  # the further tasks' spread runs are counted once their duo runs are in
-                runs = [r for r in plan(["spread"], list(seeds)) if r.env == env]
+                runs = [r for r in plan(["spread"], list(seeds)) if r.env == env and r.part == "spread"]
                 note = f"{per_session} a session" if per_session else "waits for the task's five duo runs"
                 rows.append((f"spread, {env}", runs, len(BASELINES) * len(seeds), note))
         elif part == "best":
@@ -805,30 +819,38 @@ def paired_lines(rows: list[dict]) -> str:
 
 
 def control_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
-    """Per seed with a variant's run or a rerun of duo: duo's walker_walk run, duo's rerun on the
-    variants' host (the control part, seeds CONTROL_SEEDS), and each variant's run of that seed,
-    marked where it shares its first 5000 steps with duo's rerun, or with duo's own run where the
-    seed has no rerun (the same host and numerics: then the two differ only by the variant), and
-    where its evaluation curve is duo's byte for byte."""
-    duo = {r.seed: r for r in grouped.get(("walker", "walker_walk", "duo"), [])}
-    rerun = {r.seed: r for r in grouped.get(("control", "walker_walk", "duo, rerun"), [])}
-    variants = {scheme: {r.seed: r for r in grouped.get(("variants", "walker_walk", scheme), [])} for scheme in VARIANTS}
+    """Per task and seed with a DUO variant's run or a rerun of duo: duo's run of the main part,
+    duo's rerun on a later host (the control part, seeds CONTROL), and each variant's run of that
+    seed (walker_walk's variants; cheetah_run's best variant), marked where it shares its first
+    5000 steps with neither duo's rerun nor duo's own run (it ran on another host: the two differ
+    by more than the variant), and where its evaluation curve is byte for byte that of the duo run
+    whose start it shares."""
     rows = []
-    for seed in SEEDS:
-        reference = rerun.get(seed) or duo.get(seed)
-        if reference is None or (seed not in rerun and not any(seed in runs for runs in variants.values())):
-            continue
-        row = {"seed": seed, "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
-               "duo_rerun": float(final_scores([rerun[seed]])[0]) if seed in rerun else math.nan,
-               "rerun_shares_duos_start": seed in rerun and seed in duo
-                                          and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
-        for scheme in VARIANTS:
-            run = variants[scheme].get(seed)
-            row[scheme] = float(final_scores([run])[0]) if run else math.nan
-            row[f"{scheme}_shares_duos_start"] = bool(run) and return_at(run, 5000) == return_at(reference, 5000)
-            row[f"{scheme}_is_duos_curve"] = bool(run) and filecmp.cmp(run.result, reference.result, shallow=False)
-        rows.append(row)
-    write_csv("control.csv", rows, empty_header="seed")
+    for main, env in TASKS.items():
+        duo = {r.seed: r for r in grouped.get((main, env, "duo"), [])}
+        rerun = {r.seed: r for r in grouped.get(("control", env, "duo, rerun"), [])}
+        variants = {scheme: {r.seed: r for (part, e, label), members in grouped.items()
+                             if e == env and label == scheme and part in ("variants", "best") for r in members}
+                    for scheme in VARIANTS}
+        for seed in SEEDS:
+            if seed not in rerun and not (seed in duo and any(seed in runs for runs in variants.values())):
+                continue
+            row = {"env": env, "seed": seed,
+                   "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
+                   "duo_rerun": float(final_scores([rerun[seed]])[0]) if seed in rerun else math.nan,
+                   "rerun_shares_duos_start": seed in rerun and seed in duo
+                                              and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
+            for scheme in VARIANTS:
+                run = variants[scheme].get(seed)
+                # set beside the duo run of its host: the rerun, or duo's own run, whichever shared its start
+                beside = next((r for r in (rerun.get(seed), duo.get(seed)) if run and r
+                               and return_at(r, 5000) == return_at(run, 5000)), None)
+                row[scheme] = float(final_scores([run])[0]) if run else math.nan
+                row[f"{scheme}_shares_duos_start"] = beside is not None
+                row[f"{scheme}_is_duos_curve"] = beside is not None and filecmp.cmp(run.result, beside.result,
+                                                                                   shallow=False)
+            rows.append(row)
+    write_csv("control.csv", rows, empty_header="env")
     return rows
 
 
@@ -839,13 +861,13 @@ def control_lines(rows: list[dict]) -> str:
         return f"{row[scheme]:.0f}" + (" (= duo)" if row[f"{scheme}_is_duos_curve"] else
                                        "" if row[f"{scheme}_shares_duos_start"] else " (other host)")
 
-    lines = ["| seed | duo | duo again, the variants' host | " + " | ".join(VARIANTS) + " |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |"]
+    lines = ["| env | seed | duo | duo again, a later host | " + " | ".join(VARIANTS) + " |",
+             "| --- | --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |"]
     for r in rows:
         duo, again = ("-" if math.isnan(r[k]) else f"{r[k]:.0f}" for k in ("duo", "duo_rerun"))
-        lines.append(f"| {r['seed']} | {duo} | {again} | " + " | ".join(cell(r, v) for v in VARIANTS) + " |")
+        lines.append(f"| {r['env']} | {r['seed']} | {duo} | {again} | " + " | ".join(cell(r, v) for v in VARIANTS) + " |")
     if not rows:
-        lines.append("| no control run has finished yet | | | " + " | ".join("" for _ in VARIANTS) + " |")
+        lines.append("| no control run has finished yet | | | | " + " | ".join("" for _ in VARIANTS) + " |")
     return "\n".join(lines)
 
 

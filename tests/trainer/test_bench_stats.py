@@ -97,7 +97,8 @@ def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatc
     last = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 4)
     _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], 8)
     assert bench_queries.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
-    spread = [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS)) if r.env == "walker_walk"]
+    spread = [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS))
+              if r.env == "walker_walk" and r.part == "spread"]
     assert len(spread) == 20 and {r.per_session for r in spread} == {8} and spread[0].name.endswith("-q8-s0")
 
 
@@ -252,6 +253,13 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
             # runs share their first 5000 steps
             _curve(run.result, steps, [0, 0, 100], [0.5, accuracy, accuracy], [0, seed, final], sessions=14)
     plan = bench_queries.plan(["walker", "spread"], list(bench_queries.SEEDS))
+    # each seed's spread runs follow duo's rerun of the seed where the task has one, so the two
+    # run on one host; a rerun that the control part names too is planned once
+    spread = [(r.part, r.scheme, r.seed) for r in plan if r.part != "walker"]
+    assert spread[:4] == [("spread", s, 0) for s in bench_queries.BASELINES]  # walker_walk's seed 0 has no rerun
+    assert spread[14:19] == [("control", "duo", 3)] + [("spread", s, 3) for s in bench_queries.BASELINES]
+    both = bench_queries.plan(["spread", "control"], [3])
+    assert len(spread) == 20 + 4 and both == bench_queries.plan(["spread"], [3]) + [bench_queries.control_run("cheetah_run", 3)]
     assert bench_queries.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | | | |")
     [row] = bench_queries.spread_comparison(bench_queries.groups(plan))
     assert (row["env"], row["scheme"], row["per_session"], row["seeds"]) == ("walker_walk", "uniform", 7, 5)
@@ -322,6 +330,7 @@ def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_f
     assert rows["spread, walker_walk"] == "| spread, walker_walk | 0 of 20 | 7 a session |"
     assert rows["spread, cheetah_run"] == "| spread, cheetah_run | 0 of 20 | waits for the task's five duo runs |"
     assert rows["best"] == "| best | 0 of 5 | waits for all the variants' runs |"
+    assert rows["control"] == "| control | 0 of 9 |  |"
     assert rows["cheetah"] == "| cheetah | 0 of 30 |  |" and "spread, quadruped_walk" not in rows
 
 
@@ -382,6 +391,14 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
 
     assert bench_queries.run_all(["variants"], [0], 2, None, tmp_path / "runs", execute_run=failing) == 2
     assert bench_queries.run_all(["variants"], [0], 2, 1, tmp_path / "runs", execute_run=failing) == 1
+
+    # interrupted runs go on first, then the plan's order: here the plan's third and fourth
+    for run in bench_queries.plan(["variants"], [0])[2:]:
+        (tmp_path / "runs" / run.env / run.name / "checkpoint").mkdir(parents=True)
+        (tmp_path / "runs" / run.env / run.name / "checkpoint" / "state.pt").write_bytes(b"")
+    log.clear()
+    assert bench_queries.run_all(["variants"], [0], 1, 2, tmp_path / "runs", execute_run=failing) == 1
+    assert log == [bench_queries.plan(["variants"], [0])[2]]
 
 
 def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp_path, monkeypatch):
@@ -587,7 +604,8 @@ def test_list_names_the_step_an_unfinished_run_resumes_from(tmp_path, monkeypatc
 def test_the_control_part_runs_duo_again_under_names_of_its_own(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
     control = bench_queries.plan(["control"], list(bench_queries.SEEDS))
-    assert [(r.scheme, r.seed) for r in control] == [("duo", 1), ("duo", 2)]
+    assert [(r.env, r.scheme, r.seed) for r in control] == [("walker_walk", "duo", s) for s in (1, 2, 3, 4)] + [
+        ("cheetah_run", "duo", s) for s in range(5)]
     duo = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 1)
     assert control[0].command() == duo.command()  # the same run, again
     assert control[0].name == "duo-oracle-b100-s1-rerun" and control[0].result != duo.result
@@ -616,7 +634,7 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     assert (row["seed"], row["duo"], row["duo_rerun"], row["rerun_shares_duos_start"]) == (1, 301, 180, False)
     assert row["duo-kq_shares_duos_start"] and not row["duo-sign_shares_duos_start"]
     assert bench_queries.control_lines([row]).splitlines()[-1] == \
-        "| 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
+        "| walker_walk | 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
     # a seed with no rerun: its variants are set beside duo's own run, and one whose curve is
     # duo's byte for byte says so
     finish(bench_queries.Run("variants", "walker_walk", "duo-ev90", "oracle", 100, 4), 98.0, 250)
@@ -627,7 +645,23 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     assert (one["seed"], four["seed"]) == (1, 4) and math.isnan(four["duo_rerun"])
     assert four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
     assert bench_queries.control_lines([four]).splitlines()[-1] == \
-        "| 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
+        "| walker_walk | 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
+    # a rerun of seed 4 on a third host: duo-kq shares its start; the variants that share duo's
+    # own start are still set beside duo's own run
+    finish(bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 4, rerun=True), 120.0, 220)
+    _, four = bench_queries.control_comparison(bench_queries.groups(runs))
+    assert bench_queries.control_lines([four]).splitlines()[-1] == \
+        "| walker_walk | 4 | 304 | 220 | - | 304 (= duo) | 200 | 250 |"
+    # cheetah_run: its best variant beside duo's rerun of the seed, on the variant's host
+    for seed in bench_queries.SEEDS:
+        finish(bench_queries.Run("cheetah", "cheetah_run", "duo", "oracle", 100, seed), 8.0, 140 + seed)
+    best = bench_queries.Run("best", "cheetah_run", "duo-pretanh", "oracle", 100, 2)
+    finish(best, 17.0, 90)
+    finish(bench_queries.Run("control", "cheetah_run", "duo", "oracle", 100, 2, rerun=True), 17.0, 120)
+    runs = bench_queries.plan(["walker", "variants", "control", "cheetah"], list(bench_queries.SEEDS)) + [best]
+    cheetah = [r for r in bench_queries.control_comparison(bench_queries.groups(runs)) if r["env"] == "cheetah_run"]
+    assert [r["seed"] for r in cheetah] == [2]
+    assert bench_queries.control_lines(cheetah).splitlines()[-1] == "| cheetah_run | 2 | 142 | 120 | - | 90 | - | - |"
 
 
 def test_saturation_counts_the_steps_where_atanh_of_the_stored_action_misses_its_sample(tmp_path):
