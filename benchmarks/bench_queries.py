@@ -1205,7 +1205,8 @@ def main() -> None:
         return
     if not args.aggregate_only:
         run_all(parts, seeds, args.jobs, args.max_runs, args.runs_dir)
-    everything = plan(list(PARTS), list(SEEDS))
+    # by part, as PARTS orders them (the spread part plans the control reruns among its own runs)
+    everything = sorted(plan(list(PARTS), list(SEEDS)), key=lambda r: PARTS.index(r.part))
     summary = aggregate(everything)
     print(markdown(summary))
     unspent = [s for s in summary if s["budget_spent"] is False]
