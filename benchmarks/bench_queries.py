@@ -611,7 +611,8 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         for name, (x, y) in (("spread_minus_burst", (spread, burst)), ("duo_minus_spread", (duo_beside, spread))):
             _, stats = paired_stats(x, y, env, min_seeds=1) or (None, {})
             row |= {f"{name}_{key}": stats.get(key, "") for key in
-                    ("differences", "mean_difference", "wins", "sign_flip_p", "first_5000_steps_shared")}
+                    ("differences", "mean_difference", "wins", "sign_flip_p", "first_5000_steps_shared",
+                     "seeds_compared", "other_host_seeds", "one_host_pairs", "one_host_wins")}
         rows.append(row)
     write_csv("spread.csv", rows, empty_header="env")
     return rows
@@ -625,17 +626,23 @@ def spread_lines(rows: list[dict]) -> str:
 
     lines = ["| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
              "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
-             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p) | DUO - spread, per seed (sign-flip p) |",
+             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p; * crossed hosts) "
+             "| DUO - spread, per seed (sign-flip p; * crossed hosts) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
 
     def seeds(row: dict, name: str) -> str:
         if not row[f"{name}_differences"]:
             return "-"
-        host = "" if row[f"{name}_first_5000_steps_shared"] else "not all on one host"
+        # a pair that did not share its first 5000 steps (it crossed hosts) is starred
+        other = set(str(row[f"{name}_other_host_seeds"]).split())
+        marked = " ".join(d + ("*" if seed in other else "") for d, seed in
+                          zip(row[f"{name}_differences"].split(), str(row[f"{name}_seeds_compared"]).split()))
         # one pair's p (0.5 or 1) says nothing
         p = f"p {row[f'{name}_sign_flip_p']:.3f}" if " " in row[f"{name}_differences"] else ""
-        note = ", ".join(x for x in (p, host) if x)
-        return row[f"{name}_differences"] + (f" ({note})" if note else "")
+        pairs = row[f"{name}_one_host_pairs"]
+        one_host = f"one host: {row[f'{name}_one_host_wins']} of {pairs} ahead" if other and pairs else ""
+        note = "; ".join(x for x in (p, one_host) if x)
+        return marked + (f" ({note})" if note else "")
 
     for r in rows:
         d = 2 if r["metric"] == "success rate" else 0
@@ -760,10 +767,15 @@ def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tu
     if len(d) >= 2:
         draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
         low, high = round(float(np.percentile(draws, 2.5)), digits), round(float(np.percentile(draws, 97.5)), digits)
+    shared = [return_at(x[s], 5000) == return_at(y[s], 5000) for s in seeds]
     return d, {"seeds": len(seeds), "differences": " ".join(f"{v:.{2 if '-' in env else 0}f}" for v in d),
                "mean_difference": round(float(d.mean()), digits), "ci_low": low, "ci_high": high,
                "wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
-               "first_5000_steps_shared": all(return_at(x[s], 5000) == return_at(y[s], 5000) for s in seeds)}
+               "first_5000_steps_shared": all(shared),
+               # seed by seed: which pairs crossed hosts, and the wins among those that did not
+               "seeds_compared": " ".join(map(str, seeds)),
+               "other_host_seeds": " ".join(str(s) for s, same in zip(seeds, shared) if not same),
+               "one_host_pairs": sum(shared), "one_host_wins": int(sum(v > 0 for v, same in zip(d, shared) if same))}
 
 
 def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
@@ -784,7 +796,9 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                 continue
             d, stats = paired
             rows.append({"env": env, "baseline": scheme} | {
-                {"wins": "duo_wins"}.get(key, key): value for key, value in stats.items()})
+                {"wins": "duo_wins"}.get(key, key): value for key, value in stats.items()
+                if key in ("seeds", "differences", "mean_difference", "ci_low", "ci_high", "wins", "sign_flip_p",
+                           "first_5000_steps_shared")})
             if (scale := sac_scale(grouped, part, env)) is not None:
                 pooled.setdefault(scheme, []).append((env, d / scale))
     for scheme, parts in pooled.items():

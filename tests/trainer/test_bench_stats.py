@@ -281,7 +281,7 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     _curve(other_host.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 99, 150], sessions=14)
     [one] = bench_queries.spread_comparison(bench_queries.groups(plan))
     assert one["seeds"] == 1 and math.isnan(one["duo_p"])
-    assert "| - | 50 (not all on one host) | 150 (not all on one host) |" in bench_queries.spread_lines([one])
+    assert "| - | 50* | 150* |" in bench_queries.spread_lines([one])
     # seed 1's spread run ran on a later host, where duo's control rerun of seed 1 also ran: DUO's
     # side of that seed is the rerun (the run that shared its start), not duo's own run
     rerun = bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True)
@@ -292,6 +292,9 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
         ["walker", "spread", "control"], list(bench_queries.SEEDS))))
     assert two["duo_minus_spread_differences"] == "150 150"  # 300 - 150 on seed 0, 400 - 250 (not 301 - 250) on 1
     assert two["spread_minus_burst_differences"] == "50 147" and two["duo_minus_spread_first_5000_steps_shared"] is False
+    # the pair on one host is told from the one that crossed: seed 1's spread run shares the
+    # rerun's start, not the start of seed 1 at 20 a session
+    assert "| 50* 147* (p 0.250) | 150* 150 (p 0.250; one host: 1 of 1 ahead) |" in bench_queries.spread_lines([two])
     # a Meta-World task's success rates keep their two digits
     drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
     assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
