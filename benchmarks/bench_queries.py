@@ -79,14 +79,6 @@ TOTAL_STEPS = 60_000  # the cpu preset's
 SEEDS = (0, 1, 2, 3, 4)
 PROGRESS_EVERY_S = 300  # a line per running run this often
 _SAY = threading.Lock()
-
-
-def say(line: str) -> None:
-    """One whole line on stdout: the runs' threads print at once, and print() writes the text and
-    its newline apart, so two lines could run together."""
-    with _SAY:
-        sys.stdout.write(line + "\n")
-        sys.stdout.flush()
 MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
@@ -97,6 +89,14 @@ PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "quadrupe
 # for the best variant, whose seeds 1-4 ran on another host than duo's
 CONTROL = {"walker_walk": (1, 2, 3, 4), "cheetah_run": (0, 1, 2, 3, 4)}
 BOOTSTRAP_REPS = 2000
+
+
+def say(line: str) -> None:
+    """One whole line on stdout: the runs' threads print at once, and print() writes the text and
+    its newline apart, so two lines could run together."""
+    with _SAY:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
 
 
 @dataclass(frozen=True)
