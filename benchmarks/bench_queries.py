@@ -563,10 +563,12 @@ def status_lines(seeds: tuple[int, ...] = SEEDS) -> str:
         done = [r for r in runs if r.result.exists()]
         if done and len(done) < total:  # which seeds of which scheme
             by_seeds: dict[tuple[int, ...], list[str]] = {}
-            for scheme in dict.fromkeys(r.scheme for r in runs):
-                finished = tuple(r.seed for r in done if r.scheme == scheme)
+            several_tasks = len({r.env for r in runs}) > 1  # the control part reruns duo on two
+            for env, scheme in dict.fromkeys((r.env, r.scheme) for r in runs):
+                finished = tuple(r.seed for r in done if (r.env, r.scheme) == (env, scheme))
                 if finished:
-                    by_seeds.setdefault(finished, []).append("SAC" if scheme == "sac" else scheme)
+                    label = "SAC" if scheme == "sac" else scheme
+                    by_seeds.setdefault(finished, []).append(f"{label} on {env}" if several_tasks else label)
             which = "; ".join(f"{_seeds_text(k)} of {', '.join(v)}" for k, v in by_seeds.items())
             note = f"{note}; {which}" if note else which
         lines.append(f"| {name} | {len(done)} of {total} | {note} |")
@@ -626,8 +628,8 @@ def spread_lines(rows: list[dict]) -> str:
 
     lines = ["| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
              "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
-             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p; * crossed hosts) "
-             "| DUO - spread, per seed (sign-flip p; * crossed hosts) |",
+             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p; * did not share its start) "
+             "| DUO - spread, per seed (sign-flip p; * did not share its start) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
 
     def seeds(row: dict, name: str) -> str:

@@ -335,6 +335,12 @@ def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_f
     assert rows["best"] == "| best | 0 of 5 | waits for all the variants' runs |"
     assert rows["control"] == "| control | 0 of 9 |  |"
     assert rows["cheetah"] == "| cheetah | 0 of 30 |  |" and "spread, quadruped_walk" not in rows
+    # the control part reruns duo on two tasks: its finished seeds are named task by task
+    for env, seeds in (("walker_walk", (1, 2, 3, 4)), ("cheetah_run", (0,))):
+        for seed in seeds:
+            _curve(bench_queries.control_run(env, seed).result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions=14)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in bench_queries.status_lines().splitlines()[2:]}
+    assert rows["control"] == "| control | 5 of 9 | seeds 1-4 of duo on walker_walk; seed 0 of duo on cheetah_run |"
 
 
 def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_path, monkeypatch):
