@@ -657,6 +657,64 @@ def spread_lines(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+SPREAD_PAIRS = (("duo_minus_spread", "DUO - baseline at DUO's pace"),
+                ("spread_minus_burst", "at DUO's pace - at 20 a session"))
+
+
+def spread_points(rows: list[dict]) -> list[dict]:
+    """spread.csv's seed-by-seed differences as points: per task, baseline and comparison, each
+    seed's difference and whether its two runs shared their first 5000 steps (a clean pair)."""
+    points = []
+    for row in rows:
+        for name, _ in SPREAD_PAIRS:
+            if not row[f"{name}_differences"]:
+                continue
+            other = set(str(row[f"{name}_other_host_seeds"]).split())
+            for d, seed in zip(row[f"{name}_differences"].split(), str(row[f"{name}_seeds_compared"]).split()):
+                points.append({"env": row["env"], "scheme": row["scheme"], "comparison": name, "seed": int(seed),
+                               "difference": float(d), "same_start": seed not in other})
+    return points
+
+
+def plot_spread(rows: list[dict]) -> None:
+    """spread-pairs.png: every spread pair, seed by seed, one column per task: filled where the
+    two runs shared their start, hollow where they did not (the host alone moves a seed)."""
+    points = spread_points(rows)
+    if not points:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = list(dict.fromkeys(p["env"] for p in points))
+    fig, axes = plt.subplots(len(SPREAD_PAIRS), len(envs), figsize=(6.5 * len(envs), 8), squeeze=False)
+    for j, env in enumerate(envs):
+        schemes = list(dict.fromkeys(p["scheme"] for p in points if p["env"] == env))
+        metric = next(r["metric"] for r in rows if r["env"] == env)
+        for i, (name, title) in enumerate(SPREAD_PAIRS):
+            ax = axes[i][j]
+            ax.axhline(0, color="black", lw=0.8)
+            for k, scheme in enumerate(schemes):
+                mine = [p for p in points if (p["env"], p["scheme"], p["comparison"]) == (env, scheme, name)]
+                for p in mine:
+                    x = k + (p["seed"] - 2) * 0.12
+                    ax.scatter([x], [p["difference"]], s=36, color=f"C{k}",
+                               facecolors=f"C{k}" if p["same_start"] else "none")
+                    ax.annotate(str(p["seed"]), (x, p["difference"]), fontsize=7, xytext=(3, 3),
+                                textcoords="offset points")
+                if mine:
+                    ax.hlines(np.mean([p["difference"] for p in mine]), k - 0.3, k + 0.3, color=f"C{k}", lw=2)
+            ax.set_xticks(range(len(schemes)), schemes)
+            ax.set(title=f"{env}: {title}", ylabel=f"difference in final {metric}")
+            ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("spread pairs seed by seed (label: seed; filled: the pair shared its start; "
+                 "hollow: it did not; bar: mean)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "spread-pairs.png", dpi=110)
+    plt.close(fig)
+
+
 def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     """The schemes over all tasks at once, as rliable aggregates: each run's final return as a
     fraction of SAC's mean on the true reward on its task (a Meta-World success rate as it is),
@@ -1237,6 +1295,7 @@ def main() -> None:
     print(mechanism_lines(mechanism))
     spread = spread_comparison(groups(everything))
     print(spread_lines(spread))
+    plot_spread(spread)
     decisions = variant_decisions(groups(everything))
     print(variant_lines(decisions))
     across = across_tasks(groups(everything))
