@@ -295,6 +295,12 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     # the pair on one host is told from the one that crossed: seed 1's spread run shares the
     # rerun's start, not the start of seed 1 at 20 a session
     assert "| 50* 147* (p 0.250) | 150* 150 (p 0.250; one host: 1 of 1 ahead) |" in bench_queries.spread_lines([two])
+    # the figure's points: each seed's difference, filled where its pair shared the start
+    points = {(p["comparison"], p["seed"]): (p["difference"], p["same_start"]) for p in bench_queries.spread_points([two])}
+    assert points == {("duo_minus_spread", 0): (150.0, False), ("duo_minus_spread", 1): (150.0, True),
+                      ("spread_minus_burst", 0): (50.0, False), ("spread_minus_burst", 1): (147.0, False)}
+    bench_queries.plot_spread([two])
+    assert (tmp_path / "spread-pairs.png").stat().st_size > 10_000
     # a Meta-World task's success rates keep their two digits
     drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
     assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
