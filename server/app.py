@@ -15,7 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import text
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -43,6 +43,14 @@ def _json_safe(value):
     if isinstance(value, list | tuple):
         return [_json_safe(v) for v in value]
     return value
+
+
+def _constraint(exc: IntegrityError) -> str:
+    """The violated constraint's name (PostgreSQL), or the database's own words for it (SQLite)."""
+    name = getattr(getattr(exc.orig, "diag", None), "constraint_name", None)
+    if name:
+        return name
+    return str(exc.orig).strip().splitlines()[0] if exc.orig is not None else "a constraint"
 
 
 def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
@@ -95,6 +103,18 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         log.warning("no database connection free in time: %s", exc)
         return JSONResponse({"detail": "the service is overloaded; try again shortly"}, status_code=503,
                             headers={"Retry-After": "1"})
+
+    @app.exception_handler(IntegrityError)
+    async def integrity_conflict(request: Request, exc: IntegrityError) -> JSONResponse:
+        # The last line of defence: every write path checks its constraints under the locks it
+        # takes (repository.py), so a violation that gets here is a race those checks missed.
+        # The database refused the write and the transaction was rolled back: nothing was
+        # stored, and the client learns so, rather than a 500 that it may retry forever.
+        constraint = _constraint(exc)
+        log.warning("integrity error on %s %s (%s): %s", request.method, request.url.path, constraint,
+                    str(exc.orig).strip().splitlines()[0] if exc.orig is not None else exc)
+        return JSONResponse({"detail": f"the request conflicts with what is stored ({constraint}): nothing was "
+                             "changed; read the current state before trying again"}, status_code=409)
 
     @app.exception_handler(OperationalError)
     async def database_unavailable(_request: Request, exc: OperationalError) -> JSONResponse:

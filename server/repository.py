@@ -1,15 +1,39 @@
 """The service's rules, as functions over a session. Routes call these and commit.
 
 Locking. On SQLite every write transaction already holds the database's write lock
-(`BEGIN IMMEDIATE`, see db.py), so the row locks below are no-ops there. On PostgreSQL:
-- `next` takes one leasable query row with `FOR UPDATE SKIP LOCKED`; whether a row is
-  leasable depends only on its own columns (`status`, `lease_expires_at`), so the recheck
-  PostgreSQL makes after a concurrent commit cannot hand one query to two annotators.
-- A label insert first locks its run's row (`FOR NO KEY UPDATE`). Label ids therefore commit
-  in id order within a run, and the feed's cursor (`id > after`) never passes over a label
-  that commits later with a smaller id.
-- Withdrawing superseded queries locks their rows, then checks again that nobody holds a lease
-  on them (as `prune_videos` does for videos): a `next` that leased one meanwhile keeps it.
+(`BEGIN IMMEDIATE`, see db.py), so the row locks below are no-ops there. On PostgreSQL every
+write path takes its row locks in one order, so that two writers wait for each other in a line
+and never each for the other (a deadlock, which PostgreSQL breaks by aborting one: a 503):
+
+  1. the run's row (`runs`);
+  2. query rows (`queries`), several of them in id order;
+  3. batch rows (`batches`), in id order;
+  4. video rows (`videos`), then the evaluation's row (`evaluations`);
+  5. annotator rows (`annotators`).
+
+A path may skip a level, never go back up one. Row locks that a foreign key takes on the row it
+refers to (FOR KEY SHARE: a label's insert on its query, run, batch and annotator) conflict with
+none of the locks taken here but FOR UPDATE, which only a query's own writers take, in order.
+
+- `label` locks the run's row, then the query's, in its first statement (`_label_read_statement`),
+  and, after the query's update, completes the batch. The run's lock serialises the run's label
+  inserts: label ids commit in id order within a run, and the feed's cursor (`id > after`) never
+  passes over a label that commits later with a smaller id. What the read saw of the caller's
+  lease and labels is from before its wait for the locks; the write after it finishes the lease
+  only if it is still open, so the same label posted twice at once is a 409.
+- `next` takes one leasable query row with `FOR UPDATE SKIP LOCKED` (it never waits); whether
+  a row is leasable depends only on its own columns (`status`, `lease_expires_at`), so the
+  recheck PostgreSQL makes after a concurrent commit cannot hand one query to two annotators.
+- Marking a run finished locks the run (`get_run(lock="update")`), then its open queries in id
+  order, then closes its open batches in id order; a batch's close locks its open queries, then
+  the batch. A new batch locks the run, then withdraws superseded queries (locked in id order,
+  then checked again by a second statement, which sees a lease that a `next` committed while it
+  waited, as `prune_videos` does for videos) and completes their batches.
+- A progress report locks the run before it checks the run's status; an evaluation's upload
+  takes the run's row FOR SHARE before it checks the status (a run being finished waits for it,
+  and it for a run being finished), then upserts the video's row and the evaluation's.
+- A query's video upload locks the query's row, then upserts the video's.
+- A revocation locks the annotator's row: of two at once, the second is a 409.
 """
 
 from __future__ import annotations
@@ -83,7 +107,9 @@ def list_annotators(session: Session) -> list[Annotator]:
 
 
 def revoke_annotator(session: Session, annotator_id: int, caller: Principal) -> Annotator:
-    annotator = session.get(Annotator, annotator_id)
+    # locked: of two revocations at once, the second sees the first's and is a 409
+    annotator = session.scalars(_for_update(session, select(Annotator).where(Annotator.id == annotator_id)
+                                            .execution_options(populate_existing=True), key_share=True)).first()
     if annotator is None:
         raise NotFound(f"annotator {annotator_id} does not exist")
     if annotator.id == caller.id:
@@ -123,8 +149,15 @@ def create_run(session: Session, owner: Principal, data: schemas.RunCreate, defa
     return run
 
 
-def get_run(session: Session, caller: Principal, run_id: int) -> Run:
-    run = session.get(Run, run_id)
+def get_run(session: Session, caller: Principal, run_id: int, *, lock: str | None = None) -> Run:
+    """The caller's run. `lock` (PostgreSQL; see the module's lock order): "update" for a write
+    that changes the run or must not overlap a change of it (FOR NO KEY UPDATE: labels wait, as
+    for each other), "share" for one that needs it unchanged until it commits (FOR SHARE)."""
+    if lock is None:
+        run = session.get(Run, run_id)
+    else:
+        stmt = select(Run).where(Run.id == run_id).execution_options(populate_existing=True)
+        run = session.scalars(_for_update(session, stmt, read=lock == "share", key_share=lock == "update")).first()
     if run is None:
         raise NotFound(f"run {run_id} does not exist")
     if caller.role == "trainer" and run.owner_id != caller.id:
@@ -133,7 +166,8 @@ def get_run(session: Session, caller: Principal, run_id: int) -> Run:
 
 
 def _lock_run(session: Session, run_id: int) -> None:
-    """Serialise label inserts and batch changes within one run (PostgreSQL: FOR NO KEY UPDATE)."""
+    """Serialise label inserts and batch changes within one run (PostgreSQL: FOR NO KEY UPDATE).
+    Taking it again in the same transaction costs one round trip and waits for nothing."""
     if session.get_bind().dialect.name == "postgresql":
         session.execute(select(Run.id).where(Run.id == run_id).with_for_update(key_share=True))
 
@@ -186,7 +220,18 @@ def set_progress(session: Session, run: Run, step: int, updates: int | None, now
     run.progress_step, run.progress_updates, run.progress_at = step, updates, now
 
 
+# figures computed from the task's reward: for a run taught with no reward they mean nothing (the
+# trainer leaves them out of such a run's curves; the service refuses them all the same)
+TASK_REWARD_METRICS = ("eval_return", "eval_success", "onpolicy_accuracy", "onpolicy_rank_corr", "heldout_accuracy",
+                       "heldout_rank_corr")
+
+
 def add_metrics(session: Session, run: Run, data: schemas.MetricsIn) -> int:
+    if not run.task_reward:
+        refused = sorted(set(data.values) & set(TASK_REWARD_METRICS))
+        if refused:
+            raise Unprocessable(f"run {run.id} has no task reward: it takes no metrics computed from it "
+                                f"({', '.join(refused)})")
     session.add_all(Metric(run_id=run.id, step=data.step, name=name, value=value) for name, value in data.values.items())
     return len(data.values)
 
@@ -259,7 +304,7 @@ def _withdraw_superseded(session: Session, run: Run, batch: Batch, now: datetime
     never_leased = ~exists().where(Assignment.query_id == Query.id)
     superseded = select(Query.id).where(Query.run_id == run.id, Query.batch_id != batch.id,
                                         Query.status.in_(("pending", "ready")), never_leased)
-    candidates = list(session.scalars(_for_update(session, superseded, of=Query)))
+    candidates = list(session.scalars(_for_update(session, superseded.order_by(Query.id), of=Query)))
     chunks = [candidates[i:i + 500] for i in range(0, len(candidates), 500)]
     still = [query_id for chunk in chunks for query_id in session.scalars(superseded.where(Query.id.in_(chunk)))]
     batches = set()
@@ -295,9 +340,18 @@ def get_batch(session: Session, caller: Principal, batch_id: int) -> Batch:
     return batch
 
 
+def _lock_open_queries(session: Session, *where) -> None:
+    """Lock the queries that are not final yet (PostgreSQL), in id order: two writers that take
+    overlapping sets of query rows then wait for each other, never each for the other."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(select(Query.id).where(*where, Query.status.not_in(FINAL_STATUSES)).order_by(Query.id)
+                        .with_for_update(key_share=True))
+
+
 def close_batch(session: Session, batch: Batch) -> int:
     """Expire the batch's queries that have no final label; return how many."""
     now = utcnow()
+    _lock_open_queries(session, Query.batch_id == batch.id)
     expired = session.execute(
         update(Query)
         .where(Query.batch_id == batch.id, Query.status.not_in(FINAL_STATUSES))
@@ -315,9 +369,14 @@ def close_batch(session: Session, batch: Batch) -> int:
 def set_run_status(session: Session, run: Run, status: str) -> None:
     """A run that is no longer running takes no more labels: its open batches are closed (their
     unfinished queries expire) instead of being handed to annotators whose work nobody reads."""
+    _lock_run(session, run.id)  # the run first (the route has it locked already)
     run.status = status
     if status != "running":
-        for batch in session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.status == "open")).all():
+        session.flush()
+        open_batch = exists().where(Batch.id == Query.batch_id, Batch.status == "open")
+        _lock_open_queries(session, Query.run_id == run.id, open_batch)  # then its open queries, in id order
+        for batch in session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.status == "open")
+                                     .order_by(Batch.id)).all():  # then its batches
             close_batch(session, batch)
 
 
@@ -405,16 +464,16 @@ def store_video_row(session: Session, sha256: str, content_type: str, size: int)
 
 
 def put_evaluation(session: Session, run: Run, step: int, queries: int, labels: int, sha256: str) -> Evaluation:
-    """The run's evaluation video at `step`: new, or replaced (a resumed run renders it again)."""
-    evaluation = session.scalars(
-        _for_update(session, select(Evaluation).where(Evaluation.run_id == run.id, Evaluation.step == step))).first()
-    if evaluation is None:
-        evaluation = Evaluation(run_id=run.id, step=step, queries=queries, labels=labels, video=sha256)
-        session.add(evaluation)
-    else:
-        evaluation.queries, evaluation.labels, evaluation.video = queries, labels, sha256
-    session.flush()
-    return evaluation
+    """The run's evaluation video at `step`: new, or replaced (a resumed run renders it again).
+
+    One upsert: a `SELECT ... FOR UPDATE` locks nothing while the row does not exist yet, so two
+    uploads of one step at once both inserted it and one hit `uq_evaluations_run_step`. The
+    second now waits for the first on the unique index and then replaces its row."""
+    dialect = session.get_bind().dialect.name
+    values = {"queries": queries, "labels": labels, "video": sha256}
+    stmt = _insert_for(dialect)(Evaluation).values(run_id=run.id, step=step, created_at=utcnow(), **values)
+    stmt = stmt.on_conflict_do_update(index_elements=["run_id", "step"], set_=values).returning(Evaluation)
+    return session.scalars(stmt, execution_options={"populate_existing": True}).one()
 
 
 def list_evaluations(session: Session, run: Run) -> list[Evaluation]:
@@ -729,9 +788,14 @@ class LabelRow:
 
 @functools.cache
 def _label_read_statement() -> Prepared:
-    """The query (row-locked on PostgreSQL), the caller's open lease of it, whether the caller
-    labelled it already, its batch's selection point, and (for SQLite, whose writer holds the
-    database) the run's last reported position."""
+    """The query, the caller's open lease of it, whether the caller labelled it already, its
+    batch's selection point, and (for SQLite, whose writer holds the database) the run's last
+    reported position.
+
+    PostgreSQL: row-locked, the run's row first and then the query's (the module's lock order;
+    the locking clauses lock each row of the join in the order they are written). A statement
+    that waited for a lock re-reads only the rows it locked: what it read of the caller's lease
+    and labels is from before the wait, and is checked again after it (`submit_label`)."""
     q, a, lab, b, r = _queries.c, _assignments.c, _labels.c, _batches.c, _runs.c
     caller = bindparam("caller")
     return Prepared(
@@ -743,7 +807,7 @@ def _label_read_statement() -> Prepared:
         .select_from(_queries.join(_batches, b.id == q.batch_id).join(_runs, r.id == q.run_id).outerjoin(
             _assignments, and_(a.query_id == q.id, a.annotator_id == caller, a.finished_at.is_(None))))
         .where(q.id == bindparam("query_id"))
-        .with_for_update(of=_queries)
+        .suffix_with("FOR NO KEY UPDATE OF runs FOR UPDATE OF queries", dialect="postgresql")
     )
 
 
@@ -788,22 +852,30 @@ def _label_postgresql_statements():
     """PostgreSQL: the same writes as `_label_update_statements`, in two statements.
 
     The first finishes the caller's assignment and updates the query (data-modifying CTEs) and
-    takes the run's row lock (its main SELECT). One statement sees one snapshot, so the query's
-    live-lease count leaves out the caller's assignment by id rather than by its `finished_at`.
+    takes the run's row lock again (its main SELECT: the read took it first). One statement sees
+    one snapshot, so the query's live-lease count leaves out the caller's assignment by id rather
+    than by its `finished_at`. It says whether it finished the assignment: not when the lease was
+    answered by a label that committed while the read waited for its locks (the same label
+    posted twice at once), which the read, from before the wait, could not see.
     The second completes the batch if this label was its last open query and inserts the label;
     it starts after the run's lock is held, so its snapshot sees every label of the run committed
     before (the reason the completion check follows the lock, see `submit_label`)."""
     q, a, r = _queries.c, _assignments.c, _runs.c
     now = bindparam("now", type_=UTCDateTime())
     assignment_id = bindparam("assignment_id", type_=Integer())
-    finish_assignment = update(_assignments).where(a.id == assignment_id).values(finished_at=now).returning(a.id)
+    finish_assignment = (update(_assignments).where(a.id == assignment_id, a.finished_at.is_(None))
+                         .values(finished_at=now).returning(a.id))
     final, open_ = _query_after_label(and_(_live(now), a.id != assignment_id))
-    # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
-    # label inserts within a run, and gives the trainer's last reported position
-    lock_run = (select(r.progress_step, r.progress_updates).where(r.id == bindparam("run_id"))
-                .with_for_update(key_share=True))
-    writes = [lock_run.add_cte(finish_assignment.cte("finished"), update_query.returning(q.id).cte("updated"))
-              for update_query in (final, open_)]
+
+    def write(update_query):
+        # the run's row lock (FOR NO KEY UPDATE; SQLite's writer holds the whole database) serialises
+        # label inserts within a run, and gives the trainer's last reported position
+        finished = finish_assignment.cte("finished")
+        answering = select(func.count()).select_from(finished).scalar_subquery().label("answering")
+        return (select(r.progress_step, r.progress_updates, answering).where(r.id == bindparam("run_id"))
+                .with_for_update(key_share=True).add_cte(finished, update_query.returning(q.id).cte("updated")))
+
+    writes = [write(update_query) for update_query in (final, open_)]
     insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
         _labels.c.id)
     b = _batches.c
@@ -847,8 +919,10 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
     # (PostgreSQL reads what was committed when each statement starts) and leave the batch open.
     if conn.dialect.name == "postgresql":
         write_final, write_open, insert_completing, insert_label = _label_postgresql_statements()
-        progress_step, progress_updates = (write_final if final else write_open).first(
+        progress_step, progress_updates, answering = (write_final if final else write_open).first(
             conn, {**written, "run_id": row.run_id})
+        if not answering:  # the lease was answered meanwhile; the caller rolls back what this wrote
+            raise Conflict(f"you have already labeled query {query_id}")
         if final:
             insert_label = insert_completing
     else:

@@ -90,9 +90,12 @@ class RestTeacher:
 
     def check_role(self) -> None:
         role = self.client.me()["role"]
-        if role not in ("teacher", "admin"):
+        # not an admin's either: the service takes an admin for a person, hands it the pairs of runs
+        # taught with no reward (which have no true rewards to answer by) and stores its labels as
+        # a person's
+        if role != "teacher":
             raise ServiceError(f"the token's role is {role!r}; a scripted teacher needs a 'teacher' token "
-                               f"(it reads the segments' true rewards)")
+                               f"(it reads the segments' true rewards, and its labels are stored as scripted)")
 
     def answer(self, query: dict) -> str:
         left, right = query["segments"]

@@ -43,7 +43,7 @@ def get_run(run_id: Id, caller: TrainerDep, session: ReadSession):
 
 @router.patch("/{run_id}", response_model=schemas.RunPublic, responses=RUN_ERRORS)
 def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session: WriteSession):
-    run = repo.get_run(session, caller, run_id)
+    run = repo.get_run(session, caller, run_id, lock="update")
     repo.set_run_status(session, run, data.status)
     session.commit()
     return repo.run_public(session, [run])[0]
@@ -53,7 +53,7 @@ def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session:
             responses=error_responses(401, 403, 404, 409, 422, 503))
 def put_progress(run_id: Id, data: schemas.ProgressIn, caller: TrainerDep, session: WriteSession):
     """Where the trainer is (env steps, SAC updates): each label records its query's age from it."""
-    run = repo.get_run(session, caller, run_id)
+    run = repo.get_run(session, caller, run_id, lock="update")  # its status, then the report
     now = utcnow()
     repo.set_progress(session, run, data.step, data.updates, now)
     session.commit()
@@ -99,8 +99,8 @@ def create_batch(
     response: Response,
     idempotency_key: Annotated[str | None, Header(max_length=64, min_length=1)] = None,
 ):
-    run = repo.get_run(session, caller, run_id)
-    if run.status != "running":
+    run = repo.get_run(session, caller, run_id, lock="update")  # checked under the lock: a run being finished
+    if run.status != "running":                                   # gets no batch after its close
         raise repo.Conflict(f"run {run_id} is {run.status}: it takes no new batches")
     batch, created = repo.create_batch(session, run, data, idempotency_key)
     withdrew = repo.withdrew(session, [batch.id])[batch.id]
@@ -228,7 +228,11 @@ def _store_evaluation(request: Request, caller, run_id: int, step: int, queries:
     sha256 = hashlib.sha256(data).hexdigest()
     media.save(data, content_type)
     with db.session(write=True) as session:
-        run = repo.get_run(session, caller, run_id)
+        # again, under the run's row lock (FOR SHARE): a run marked finished meanwhile takes no
+        # evaluation, and one being marked finished waits for this one to commit
+        run = repo.get_run(session, caller, run_id, lock="share")
+        if run.status != "running":
+            raise repo.Conflict(f"run {run_id} is {run.status}: it takes no more evaluations")
         repo.store_video_row(session, sha256, content_type, len(data))
         evaluation = repo.put_evaluation(session, run, step, queries, labels, sha256)
         media.save(data, content_type)  # as for a query's video: written again if a prune took it meanwhile
