@@ -39,14 +39,15 @@ class Child:
         return self.proc.poll() is None
 
 
-def ends_with_parent(parent_pid: int):
-    """A preexec_fn: the child gets SIGTERM when its parent dies, and does not start if it has.
-    prctl is looked up here, before the fork: the child between fork and exec should do no more
-    than call it (another thread of the parent may hold a loader lock at the fork)."""
+def ends_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
+    """A preexec_fn: the child gets `sig` (SIGTERM) when its parent dies, and does not start if it
+    has. prctl is looked up here, before the fork: the child between fork and exec should do no
+    more than call it (another thread of the parent may hold a loader lock at the fork). The
+    kernel signals the child when the parent's thread that forked it ends."""
     prctl = ctypes.CDLL(None, use_errno=True).prctl
 
     def arrange() -> None:
-        prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        prctl(PR_SET_PDEATHSIG, sig)
         if os.getppid() != parent_pid:
             os._exit(1)
     return arrange

@@ -26,6 +26,7 @@ import pytest
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
+from launcher.processes import ends_with_parent
 from server import migrate
 from server.db import Database, make_engine
 from server.models import Base
@@ -42,9 +43,13 @@ PR_SET_CHILD_SUBREAPER = 36  # linux/prctl.h
 def pytest_configure(config) -> None:
     """Start the session's own PostgreSQL cluster unless RLHF_TEST_POSTGRES_URL names a server.
     It runs before any test module is imported, so `from tests.conftest import POSTGRES_URL`
-    sees its address."""
+    sees its address. An xdist worker uses the cluster of the run that started it, whose
+    address comes in its `workerinput` (`pytest_configure_node`)."""
     global POSTGRES_URL
-    if POSTGRES_URL is not None or hasattr(config, "workerinput"):
+    if POSTGRES_URL is not None:
+        return
+    if hasattr(config, "workerinput"):
+        POSTGRES_URL = config.workerinput.get(_WORKER_URL)
         return
     from tests.pgcluster import Cluster
 
@@ -56,6 +61,12 @@ def pytest_configure(config) -> None:
     POSTGRES_URL = cluster.url
 
 
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node) -> None:
+    """pytest-xdist, in the run that starts the workers: each gets the cluster's address."""
+    node.workerinput[_WORKER_URL] = POSTGRES_URL
+
+
 def pytest_unconfigure(config) -> None:
     cluster = config.stash.get(_CLUSTER, None)
     if cluster is not None:
@@ -63,6 +74,7 @@ def pytest_unconfigure(config) -> None:
 
 
 _CLUSTER = pytest.StashKey()
+_WORKER_URL = "rlhf_postgres_url"
 
 
 # --- processes ----------------------------------------------------------------------------------
@@ -119,11 +131,12 @@ def wait_until_gone(pids: set[int], timeout_s: float) -> set[int]:
 
 
 @pytest.fixture(scope="session", autouse=True)
-def no_process_left_behind() -> Iterator[None]:
+def no_process_left_behind(pytestconfig) -> Iterator[None]:
     """The suite leaves no process running. Pytest becomes a child subreaper, so that a process
     orphaned during a test (a render worker whose trainer was killed, say) is re-parented to it
     rather than to init; at the end every process under it must have ended (after a grace for
-    the last ones): those left are named, killed, and fail the run."""
+    the last ones): those left are named, killed, and fail the run. The PostgreSQL cluster's
+    keeper and server are the session's (they end at `pytest_unconfigure`, after this)."""
     if sys.platform != "linux":
         yield
         return
@@ -132,7 +145,9 @@ def no_process_left_behind() -> Iterator[None]:
     from multiprocessing import resource_tracker
 
     own_tracker = getattr(resource_tracker._resource_tracker, "_pid", None)  # ends with pytest itself
-    left = wait_until_gone(descendants(os.getpid()) - {own_tracker}, timeout_s=15)
+    cluster = pytestconfig.stash.get(_CLUSTER, None)
+    sessions = set() if cluster is None else {cluster.keeper.pid} | descendants(cluster.keeper.pid)
+    left = wait_until_gone(descendants(os.getpid()) - {own_tracker} - sessions, timeout_s=15)
     described = [f"{pid}: {command_line(pid)[:200]}" for pid in sorted(left)]
     for pid in left:
         try:
@@ -237,7 +252,9 @@ class ServiceProcess:
             *self.extra_args,
         ]
         self.log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        # it ends with the test run, however that ends (a SIGKILLed pytest runs no teardown)
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
+                                     preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
