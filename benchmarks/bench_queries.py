@@ -23,6 +23,15 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
               rerun just before that seed's spread runs, so the two share a host
   best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
               that each task has a row for DUO's best variant; once all the variants' runs are in
+  methods     the paper's other baselines and their compositions with DUO (issue 37), with SAC's
+              numerics pinned to float32 (--no-bf16) so that a seed is the same run on every host:
+              per task (walker_walk, cheetah_run) and seed, duo and qpa at DUO's pace again in
+              float32 (the comparators), then surf, rune, mrn (each with disagreement selection,
+              as their code runs them), duo+surf and duo+rune; duo+mrn once MRN's five seeds beat
+              PEBBLE's three schemes' means on the task; qpa+X at DUO's pace for each X whose
+              composition lifted DUO's mean (so that QPA gets what helped DUO)
+  headline    seeds 5-9 on walker_walk of the best composition, duo and qpa at DUO's pace (float32),
+              once the compositions' five seeds are in: they join the methods part's cells
   quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
   drawer      the six on Meta-World's drawer-open, scored by success rate
 
@@ -83,12 +92,16 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "quadruped", "drawer")
+PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "methods", "headline", "quadruped", "drawer")
+METHODS = ("surf", "rune", "mrn")  # the paper's other baselines, each with its own code's selection
+COMPOSITIONS = ("duo+surf", "duo+rune")  # duo+mrn joins them once MRN beats PEBBLE's schemes (mrn_beats_pebble)
+METHOD_TASKS = ("walker_walk", "cheetah_run")
+HEADLINE_SEEDS = (5, 6, 7, 8, 9)
 # duo again, per task, on the host that runs what it is set beside (see plan): walker_walk's
 # seeds 1-2 for the variants, 3-4 for the spread runs; cheetah_run's five for its spread runs and
 # for the best variant, whose seeds 1-4 ran on another host than duo's
 CONTROL = {"walker_walk": (1, 2, 3, 4), "cheetah_run": (0, 1, 2, 3, 4)}
-BOOTSTRAP_REPS = 2000
+BOOTSTRAP_REPS = 10_000  # fewer make the endpoints of a five-seed interval move with the draw
 
 
 def say(line: str) -> None:
@@ -109,6 +122,7 @@ class Run:
     seed: int
     per_session: int = 0  # queries per session; 0: QUERIES_PER_SESSION
     rerun: bool = False  # the same run again (the control part), kept under a name of its own
+    pinned: bool = False  # SAC and DUO's log pi in float32 (--no-bf16): the same run on every host
 
     @property
     def queries_per_session(self) -> int:
@@ -119,7 +133,8 @@ class Run:
         if self.scheme == "sac":
             return f"sac-s{self.seed}"
         batch = f"-q{self.per_session}" if self.per_session else ""
-        return f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}" + ("-rerun" if self.rerun else "")
+        return (f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}" + ("-rerun" if self.rerun else "")
+                + ("-f32" if self.pinned else ""))
 
     @property
     def label(self) -> str:
@@ -127,15 +142,17 @@ class Run:
             return "SAC, true reward"
         teacher = "" if self.teacher == "oracle" else f", {self.teacher}"
         batch = f", {self.per_session} per session" if self.per_session else ""
-        return f"{self.scheme}{teacher}{batch}" + (", rerun" if self.rerun else "")
+        return f"{self.scheme}{teacher}{batch}" + (", rerun" if self.rerun else "") + (", float32" if self.pinned else "")
 
     @property
     def result(self) -> Path:
         return RESULTS / "runs" / self.env / f"{self.name}.csv"
 
     def command(self) -> list[str]:
-        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
+        scheme, *composed = self.scheme.split("+")  # duo+surf: --scheme duo --surf
+        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", scheme, "--seed", str(self.seed),
                "--threads", "1", "--no-progress", "--steps", str(TOTAL_STEPS)]
+        cmd += [f"--{name}" for name in composed] + (["--no-bf16"] if self.pinned else [])
         if self.scheme != "sac":
             cmd += ["--teacher", self.teacher, "--budget", str(self.budget),
                     "--queries-per-session", str(self.queries_per_session),
@@ -172,6 +189,60 @@ def best_variant(env: str = "walker_walk") -> str | None:
     return VARIANTS[int(np.argmax(means))]
 
 
+def method_run(env: str, scheme: str, seed: int) -> Run:
+    """A methods-part run: float32, QPA (alone or composed) at DUO's pace on the task."""
+    pace = duo_spread(env) if scheme.split("+")[0] == "qpa" else 0
+    return Run("methods", env, scheme, "oracle", BUDGET, seed, per_session=pace or 0, pinned=True)
+
+
+def cell_mean(env: str, scheme: str, seeds: tuple[int, ...] = SEEDS) -> float | None:
+    """The mean final score of a methods-part cell over `seeds`; None until all are in."""
+    members = [method_run(env, scheme, seed) for seed in seeds]
+    if not all(r.result.exists() for r in members):
+        return None
+    return float(np.mean(final_scores(members)))
+
+
+def mrn_beats_pebble(env: str) -> bool | None:
+    """Whether MRN's five seeds beat each of PEBBLE's three schemes' means on the task (the main
+    part's entropy, disagreement and uniform): the issue's condition for running duo+mrn; None
+    until all of them are in."""
+    mrn = cell_mean(env, "mrn")
+    part = next((p for p, e in TASKS.items() if e == env), None)
+    pebble = [Run(part, env, s, "oracle", BUDGET, seed) for s in ("entropy", "disagreement", "uniform") for seed in SEEDS]
+    if mrn is None or not all(r.result.exists() for r in pebble):
+        return None
+    return all(mrn > float(np.mean(final_scores(pebble[i:i + len(SEEDS)]))) for i in range(0, len(pebble), len(SEEDS)))
+
+
+def compositions(env: str) -> tuple[str, ...]:
+    """The DUO compositions the task runs: duo+surf and duo+rune, and duo+mrn where MRN earned it."""
+    return COMPOSITIONS + (("duo+mrn",) if mrn_beats_pebble(env) else ())
+
+
+def helped_duo(env: str) -> list[str]:
+    """The mechanisms whose composition lifted DUO's five-seed mean on the task: QPA at DUO's pace
+    gets them too, so that the comparison stays fair."""
+    duo = cell_mean(env, "duo")
+    helped = []
+    for composition in compositions(env):
+        mean = cell_mean(env, composition)
+        if duo is not None and mean is not None and mean > duo:
+            helped.append(composition.split("+", 1)[1])
+    return helped
+
+
+def best_composition(env: str = "walker_walk") -> str | None:
+    """The composition with the highest five-seed mean on the task (the headline cell's); None until
+    every composition the task runs has its five seeds and MRN's condition is decided."""
+    if mrn_beats_pebble(env) is None:
+        return None
+    means = {c: cell_mean(env, c) for c in compositions(env)}
+    if any(m is None for m in means.values()):
+        return None
+    return max(means, key=lambda c: means[c])
+
+
 def plan(parts: list[str], seeds: list[int]) -> list[Run]:
     runs: list[Run] = []
     for part in parts:
@@ -188,6 +259,17 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
             best = best_variant()
             if best is not None:  # waits for the variants
                 runs += [Run(part, "cheetah_run", best, "oracle", BUDGET, seed) for seed in seeds]
+        elif part == "methods":
+            for env in METHOD_TASKS:
+                if duo_spread(env) is None:  # QPA's pace is DUO's: waits for the task's duo runs
+                    continue
+                extra = [f"qpa+{x}" for x in helped_duo(env)]
+                runs += [method_run(env, s, seed) for seed in seeds
+                         for s in ("duo", "qpa", *METHODS, *compositions(env), *extra)]
+        elif part == "headline":
+            best = best_composition()
+            if best is not None:  # waits for the compositions' five seeds
+                runs += [method_run("walker_walk", s, seed) for seed in HEADLINE_SEEDS for s in (best, "duo", "qpa")]
         elif part == "spread":
             for env in TASKS.values():
                 per_session = duo_spread(env)
@@ -410,6 +492,11 @@ def saturation_lines(runs_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def heldout_rows(curve: list[dict]) -> bool:
+    """Whether a curve carries the held-out mechanism columns (runs from before issue 37 do not)."""
+    return any(np.isfinite(p["heldout_accuracy"]) for p in curve)
+
+
 def _float(value: str | None) -> float:
     return float(value) if value not in (None, "") else math.nan
 
@@ -419,7 +506,9 @@ def read_curve(path: Path) -> list[dict]:
         return [{"step": int(r["step"]), "eval_return": float(r["eval_return"]), "queries": int(r["queries"]),
                  "sessions": int(r.get("sessions") or 0), "success": _float(r.get("eval_success")),
                  "onpolicy_accuracy": _float(r.get("onpolicy_accuracy")),
-                 "onpolicy_rank_corr": _float(r.get("onpolicy_rank_corr"))}
+                 "onpolicy_rank_corr": _float(r.get("onpolicy_rank_corr")),
+                 "heldout_accuracy": _float(r.get("heldout_accuracy")),
+                 "heldout_rank_corr": _float(r.get("heldout_rank_corr"))}
                 for r in csv.DictReader(handle)]
 
 

@@ -83,11 +83,14 @@ class ReplayBuffer:
             raise IndexError("step no longer (or not yet) in the buffer")
         return t % self.capacity
 
-    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device) -> Batch:
-        return self._batch(rng.integers(0, self.size, size=batch_size), device)
+    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device,
+               spread_weight: float = 0.0) -> Batch:
+        """A uniform batch; with `spread_weight` > 0 its `critic_bonus` is that weight times the std
+        over ensemble members of each row's reward (RUNE), from the members the buffer keeps."""
+        return self._batch(rng.integers(0, self.size, size=batch_size), device, spread_weight)
 
     def sample_hybrid(self, batch_size: int, rng: np.random.Generator, device: torch.device, recent_episodes: int,
-                      recent_fraction: float) -> Batch:
+                      recent_fraction: float, spread_weight: float = 0.0) -> Batch:
         """QPA's hybrid experience replay: `recent_fraction` of the batch drawn uniformly from the
         steps since the start of the last `recent_episodes` finished episodes (the open episode's
         steps included), the rest uniformly from the whole buffer."""
@@ -96,16 +99,24 @@ class ReplayBuffer:
         num_recent = int(batch_size * recent_fraction)
         uniform = rng.integers(0, self.size, size=batch_size - num_recent)
         recent = self.rows(rng.integers(since, self.total, size=num_recent))
-        return self._batch(np.concatenate([uniform, recent]), device)
+        return self._batch(np.concatenate([uniform, recent]), device, spread_weight)
 
-    def _batch(self, index: np.ndarray, device: torch.device) -> Batch:
+    def _batch(self, index: np.ndarray, device: torch.device, spread_weight: float = 0.0) -> Batch:
         as_tensor = lambda a: torch.as_tensor(a[index], device=device)  # noqa: E731
+        bonus = None
+        if spread_weight > 0:
+            if not self.members_current or self.member_rewards.shape[1] < 2:
+                raise ValueError("the ensemble's spread needs every member's current reward of every row")
+            # numpy's std (ddof 0), as RUNE computes r_int
+            spread = self.member_rewards[index].std(axis=1, dtype=np.float64).astype(np.float32)
+            bonus = torch.as_tensor(spread_weight * spread, device=device).unsqueeze(-1)
         return Batch(
             obs=as_tensor(self.obs),
             actions=as_tensor(self.actions),
             rewards=as_tensor(self.rewards).unsqueeze(-1),
             next_obs=as_tensor(self.next_obs),
             not_done=as_tensor(self.not_done).unsqueeze(-1),
+            critic_bonus=bonus,
         )
 
     def relabel(self, reward_fn: Callable[[np.ndarray], np.ndarray], chunk: int = 100_000) -> int:

@@ -37,7 +37,10 @@ def _stops_on_signals(command):
 @_stops_on_signals
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
-    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90) or a DUO ablation: duo-no-o, duo-no-u, duo-no-d.")] = "entropy",
+    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90), a DUO ablation (duo-no-o, duo-no-u, duo-no-d), or the paper's other baselines as their code runs them: surf, rune, mrn (each with disagreement selection).")] = "entropy",
+    surf: Annotated[bool, typer.Option("--surf", help="Compose SURF's reward learning with the scheme: pseudo-labels on unlabelled pairs and temporal crops.")] = False,
+    rune: Annotated[bool, typer.Option("--rune", help="Compose RUNE's exploration with the scheme: the critic's target adds a decaying bonus of the reward ensemble's spread.")] = False,
+    mrn: Annotated[bool, typer.Option("--mrn", help="Compose MRN's bi-level reward update with the scheme: the reward is tuned by how the critic it trains orders the latest labels.")] = False,
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
     budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,
@@ -51,7 +54,7 @@ def train(
     checkpoint_every_steps: Annotated[Optional[int], typer.Option(help="Env steps between checkpoints.")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch threads (1 when running seeds side by side).")] = None,
-    bf16: Annotated[Optional[bool], typer.Option("--bf16/--no-bf16", help="SAC's network passes under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16).")] = None,
+    bf16: Annotated[Optional[bool], typer.Option("--bf16/--no-bf16", help="SAC's network passes, and DUO's log pi, under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16). --no-bf16 pins float32, so that a seed is the same run on any host.")] = None,
     fused_adam: Annotated[Optional[bool], typer.Option("--fused-adam/--no-fused-adam", help="SAC's Adam as torch's fused kernel (default: the preset's; cpu: on).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the run folder's last checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -98,8 +101,12 @@ def train(
             pretrain_steps=pretrain_steps, eval_every_steps=eval_every_steps,
             checkpoint_every_steps=checkpoint_every_steps, device=device, threads=threads,
         )
+        if surf or rune or mrn:
+            config = config_module.with_methods(config, surf=surf, rune=rune, mrn=mrn).validate()
         if not task_reward:
             config = dataclasses.replace(config, task_reward=False)
+        if bf16 is not None:  # DUO's log pi follows SAC's numerics when they are pinned
+            config = dataclasses.replace(config, onpolicy_bf16=bf16)
         sac_overrides = {k: v for k, v in {"bf16": bf16, "fused_adam": fused_adam}.items() if v is not None}
         if sac_overrides:
             config = dataclasses.replace(config, sac=dataclasses.replace(config.sac, **sac_overrides))

@@ -16,12 +16,59 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from .queries.schemes import SCHEMES
+from .queries.schemes import METHOD_SCHEMES, SCHEMES
 from .reward_model import RewardConfig
 from .sac import SACConfig
 
 Preset = Literal["cpu", "gpu"]
 TRAIN_SCHEMES = ("sac", *SCHEMES)
+
+
+@dataclass(frozen=True)
+class SurfConfig:
+    """SURF (Park et al. 2022; alinlab/SURF): semi-supervised reward learning with temporal crops.
+
+    Queries are cut `window` steps longer on each side than the segment the teacher judges; each
+    session adds `unlabelled_ratio` x (queries asked) uniform unlabelled pairs; every reward
+    gradient step takes a labelled batch and `mu` x as many unlabelled pairs, pseudo-labels those
+    a member is at least `threshold` sure of, and trains on crops of `segment_length` +- `crop_range`
+    steps. Gradient steps per fit: ceil(`update_multiplier` x labels / batch), no early stop.
+    Defaults are SURF's walker_walk command; `update_multiplier` is the fair profile's (the
+    training docs say why)."""
+
+    enabled: bool = False
+    threshold: float = 0.99
+    mu: int = 4
+    unlabelled_ratio: int = 100
+    lambda_u: float = 1.0
+    window: int = 5
+    crop_range: int = 5
+    update_multiplier: int = 50
+
+
+@dataclass(frozen=True)
+class RuneConfig:
+    """RUNE (Liang et al. 2022; rll-research/rune): the critic's target adds beta_t times the
+    ensemble's per-step reward std, beta_t = beta_init (1 - beta_decay)^t in the global env step.
+    `beta_decay` is RUNE's 1e-5 per step scaled by its session spacing over ours (10,000 / 2,000),
+    so that the bonus has decayed as far after each session as RUNE's does (the training docs)."""
+
+    enabled: bool = False
+    beta_init: float = 0.05
+    beta_decay: float = 5e-5
+
+
+@dataclass(frozen=True)
+class MrnConfig:
+    """MRN (Liu et al. 2022; RyanLiu112/MRN): every `every_steps` env steps while the budget lasts,
+    a bi-level step replaces SAC's update: the reward is moved so that the critic after one
+    unrolled SGD step orders the latest session's labelled pairs (by Q of each segment's first
+    step) as the labels do, with weight `outer_weight`. `every_steps` is MRN's walker 1000 per
+    20,000-step session spacing, at ours (2,000): 100."""
+
+    enabled: bool = False
+    every_steps: int = 100
+    outer_weight: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -55,12 +102,36 @@ class TrainConfig:
     # service, and the task's reward goes nowhere they would not have it (no true rewards sent,
     # no true-return or on-policy-accuracy figures); evaluation is by video and the learned return
     task_reward: bool = True
+    # the reward-learning mechanism measured on rollouts that never enter the buffer: the
+    # evaluation episodes plus this many stochastic episodes of the current policy
+    heldout_episodes: int = 5
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    # the paper's other baselines' mechanisms, each composable with any query scheme
+    surf: SurfConfig = field(default_factory=SurfConfig)
+    rune: RuneConfig = field(default_factory=RuneConfig)
+    mrn: MrnConfig = field(default_factory=MrnConfig)
 
     @property
     def uses_feedback(self) -> bool:
         return self.scheme != "sac"
+
+    @property
+    def selection_scheme(self) -> str:
+        """The query selection the scheme uses: `surf`, `rune` and `mrn` ask as their code does,
+        by ensemble disagreement (their run commands' feed_type 1)."""
+        return "disagreement" if self.scheme in METHOD_SCHEMES else self.scheme
+
+    @property
+    def method(self) -> str:
+        """The scheme and the mechanisms composed with it, e.g. `duo+surf`."""
+        extras = [name for name in METHOD_SCHEMES if getattr(self, name).enabled and name != self.scheme]
+        return "+".join([self.scheme, *extras])
+
+    @property
+    def query_length(self) -> int:
+        """Steps of a query's stored segments: SURF pads the judged segment by its window on each side."""
+        return self.reward.segment_length + (2 * self.surf.window if self.surf.enabled else 0)
 
     @property
     def feedback_starts_at(self) -> int:
@@ -77,6 +148,20 @@ class TrainConfig:
             raise ValueError("scheme sac trains on the task's reward: a run with no task reward needs a query scheme")
         if not 0.0 <= self.hybrid_replay_fraction <= 1.0 or self.hybrid_replay_episodes < 1:
             raise ValueError("hybrid_replay_fraction must be in [0, 1] and hybrid_replay_episodes >= 1")
+        if (self.surf.enabled or self.rune.enabled or self.mrn.enabled) and not self.uses_feedback:
+            raise ValueError("--surf, --rune and --mrn change how a reward is learnt from labels: scheme sac has none")
+        if self.surf.enabled and not (0.5 <= self.surf.threshold <= 1.0 and self.surf.mu >= 1
+                                      and self.surf.unlabelled_ratio >= 0 and self.surf.window >= 0
+                                      and 0 <= self.surf.crop_range <= self.reward.segment_length // 2
+                                      and self.surf.update_multiplier >= 1):
+            raise ValueError("SURF needs threshold in [0.5, 1], mu >= 1, unlabelled_ratio >= 0, window >= 0, "
+                             "crop_range in [0, segment_length / 2] and update_multiplier >= 1")
+        if self.rune.enabled and (self.rune.beta_init < 0 or not 0 <= self.rune.beta_decay < 1):
+            raise ValueError("RUNE needs beta_init >= 0 and beta_decay in [0, 1)")
+        if self.rune.enabled and self.reward.ensemble_size < 2:
+            raise ValueError("RUNE's bonus is the reward ensemble's spread: it needs at least 2 members")
+        if self.mrn.enabled and (self.mrn.every_steps < 1 or self.mrn.outer_weight < 0):
+            raise ValueError("MRN needs every_steps >= 1 and outer_weight >= 0")
         return self
 
 
@@ -91,7 +176,16 @@ def preset(name: str, env: str, scheme: str | None = None) -> TrainConfig:
     if scheme is None:
         return config
     config = replace(config, scheme=scheme)
+    if scheme in METHOD_SCHEMES:  # the named baseline is its mechanism with its own selection
+        config = with_methods(config, **{scheme: True})
     return with_qpa_settings(config) if scheme == "qpa" else config
+
+
+def with_methods(config: TrainConfig, surf: bool = False, rune: bool = False, mrn: bool = False) -> TrainConfig:
+    """`config` with SURF's, RUNE's and/or MRN's mechanism switched on (composed with its scheme)."""
+    return replace(config, surf=replace(config.surf, enabled=config.surf.enabled or surf),
+                   rune=replace(config.rune, enabled=config.rune.enabled or rune),
+                   mrn=replace(config.mrn, enabled=config.mrn.enabled or mrn))
 
 
 def with_qpa_settings(config: TrainConfig) -> TrainConfig:

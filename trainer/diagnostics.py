@@ -11,6 +11,12 @@ policy visits. The ensemble's accuracy on its own training labels cannot show th
   over the same transitions.
 
 Both use a random generator of their own, so measuring changes nothing in the run.
+
+The `onpolicy_*` pool is this evaluation's episodes and the last as many training episodes: the
+latter are in the buffer, where DUO and QPA draw their labelled segments from, so part of it
+scores the reward on transitions it was fitted to. The `heldout_*` figures (issue 37) are the same
+measures on a pool that no label or candidate can touch: the evaluation episodes and stochastic
+rollouts of the current policy (`TrainConfig.heldout_episodes`), none of which enter the buffer.
 """
 
 from __future__ import annotations
@@ -30,12 +36,14 @@ def reward_quality(
     segment_length: int,
     num_pairs: int,
     rng: np.random.Generator,
+    prefix: str = "onpolicy",
 ) -> dict[str, float]:
     """`episodes`: (inputs [T, obs+act], true rewards [T]) of each episode. NaN where nothing
-    can be measured (no episode long enough, or every pair tied)."""
+    can be measured (no episode long enough, or every pair tied). The figures are named
+    `{prefix}_accuracy` and `{prefix}_rank_corr`."""
     usable = [(x, r) for x, r in episodes if len(r) >= segment_length]
     if not usable:
-        return {"onpolicy_accuracy": math.nan, "onpolicy_rank_corr": math.nan}
+        return {f"{prefix}_accuracy": math.nan, f"{prefix}_rank_corr": math.nan}
     inputs = np.concatenate([x for x, _ in usable])
     true = np.concatenate([r for _, r in usable]).astype(np.float64)
     predicted = np.asarray(predict(inputs), dtype=np.float64)
@@ -52,4 +60,4 @@ def reward_quality(
         rank_corr = math.nan
     else:
         rank_corr = float(spearmanr(predicted, true).statistic)
-    return {"onpolicy_accuracy": accuracy, "onpolicy_rank_corr": rank_corr}
+    return {f"{prefix}_accuracy": accuracy, f"{prefix}_rank_corr": rank_corr}

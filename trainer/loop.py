@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, diagnostics
+from . import checkpoint, diagnostics, mrn, rune, surf
 from .buffer import ReplayBuffer
 from .config import TrainConfig
 from .envs import Env, make_env
 from .labels import LabelDataset, LabelSource, PendingQuery, ScriptedTeacher, SessionContext
 from .pretrain import RunningStd, state_entropy_reward
 from .queries import schemes
+from .queries.candidates import uniform_pairs
 from .reward_model import RewardEnsemble
 from .sac import SAC, fast_bf16
 from .stopping import signals_held
@@ -49,7 +50,7 @@ log = logging.getLogger("rlhf.trainer.loop")
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s", "wall_s"]
 EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
-               "onpolicy_accuracy", "onpolicy_rank_corr", "learned_return"]
+               "onpolicy_accuracy", "onpolicy_rank_corr", "learned_return", "heldout_accuracy", "heldout_rank_corr"]
 ONPOLICY_PAIRS = 1000  # fresh pairs per evaluation for the on-policy reward diagnostic
 
 
@@ -69,6 +70,8 @@ class Counters:
     next_eval_step: int = 0
     next_checkpoint_step: int = 0
     wall_s: float = 0.0  # seconds the trainer ran to reach this state, summed over its starts
+    mrn_updates: int = 0  # MRN's bi-level steps so far
+    mrn_s: float = 0.0  # seconds they took, with the relabel after each (what MRN costs a run)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -95,7 +98,10 @@ class Trainer:
         self.ensemble = RewardEnsemble(input_dim, config.reward, self.device)
         self.buffer = ReplayBuffer(config.steps, self.env.obs_dim, self.env.action_dim, self.env.sim_state_dim,
                                    reward_members=config.reward.ensemble_size)
-        self.labels = LabelDataset(config.reward.segment_length, input_dim)
+        self.labels = LabelDataset(config.query_length, input_dim)
+        # SURF's unlabelled pairs: the absolute start steps of their padded segments [U, 2] (the
+        # buffer keeps every step of a run: its capacity is the run's length)
+        self.unlabelled = np.zeros((0, 2), np.int64)
         self.label_source = label_source or ScriptedTeacher(config.teacher, np.random.default_rng([config.seed, 1]))
         self._tell_progress = getattr(self.label_source, "progress", None)
         bf16 = fast_bf16(self.device) if config.onpolicy_bf16 is None else config.onpolicy_bf16
@@ -154,7 +160,13 @@ class Trainer:
                     batch = batch._replace(
                         rewards=state_entropy_reward(batch.next_obs, observed, config.knn_k, self.entropy_stats)
                     )
+                meta = self._mrn_due()
+                if meta:  # MRN: the reward moves first, then SAC's update learns from the moved reward
+                    batch = self._mrn_step(batch)
                 self.agent.update(batch)
+                if meta:
+                    self.buffer.relabel(self.ensemble.predict_members)
+                    c.mrn_s += time.perf_counter() - meta
 
             sim_state = self.env.sim_state()
             result = self.env.step(action)
@@ -190,12 +202,46 @@ class Trainer:
         return c
 
     def _sac_batch(self):
-        """A uniform batch, or QPA's hybrid one (part from the last episodes) while the budget lasts."""
+        """A uniform batch, or QPA's hybrid one (part from the last episodes) while the budget lasts;
+        with RUNE, the critic's bonus beta_t times the members' spread on each row."""
         config, c = self.config, self.counters
+        spread_weight = 0.0
+        if config.rune.enabled and c.sessions > 0:
+            spread_weight = rune.bonus_weight(c.step, config.rune.beta_init, config.rune.beta_decay)
         if config.hybrid_replay_fraction > 0 and c.sessions > 0 and c.queries < config.budget:
             return self.buffer.sample_hybrid(config.sac.batch_size, self.rng, self.device,
-                                             config.hybrid_replay_episodes, config.hybrid_replay_fraction)
-        return self.buffer.sample(config.sac.batch_size, self.rng, self.device)
+                                             config.hybrid_replay_episodes, config.hybrid_replay_fraction,
+                                             spread_weight)
+        return self.buffer.sample(config.sac.batch_size, self.rng, self.device, spread_weight)
+
+    def _mrn_due(self) -> float:
+        """MRN's bi-level step is due every `every_steps` env steps while the budget lasts (MRN's
+        code: while total_feedback < max_feedback); returns the clock's reading then, else 0."""
+        config, c = self.config, self.counters
+        due = (config.mrn.enabled and c.sessions > 0 and c.queries < config.budget
+               and c.step % config.mrn.every_steps == 0 and self._latest_labels() is not None)
+        return time.perf_counter() if due else 0.0
+
+    def _latest_labels(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The first [s, a] of each segment of the latest session's labelled pairs (MRN's outer
+        loss uses the most recent `reward_batch` labels), skips left out, and their targets."""
+        keep = np.flatnonzero(~np.isnan(self.labels.answers[-self.config.queries_per_session:]))
+        if len(keep) == 0:
+            return None
+        keep += max(0, len(self.labels) - self.config.queries_per_session)
+        as_tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=self.device)
+        return (as_tensor(self.labels.first[keep, 0]), as_tensor(self.labels.second[keep, 0]),
+                as_tensor(self.labels.answers[keep]))
+
+    def _mrn_step(self, batch):
+        """MRN's step on the reward (trainer/mrn.py); the batch comes back relabelled by the moved reward."""
+        first, second, targets = self._latest_labels()
+        mrn.bilevel_update(self.agent, self.ensemble, batch, first, second, targets, self.config.mrn.outer_weight)
+        self.counters.mrn_updates += 1
+        inputs = torch.cat([batch.obs, batch.actions], dim=-1)
+        with torch.no_grad():
+            rewards = self.ensemble.member_rewards(inputs).mean(0).unsqueeze(-1)
+        return batch._replace(rewards=rewards)
 
     # feedback
 
@@ -244,32 +290,37 @@ class Trainer:
         Returns whether a session took place (none while the budget is spent or before the
         first episode has ended)."""
         config, c = self.config, self.counters
-        length = config.reward.segment_length
+        # what the teacher judges; the stored (and selected) segments are longer by SURF's window
+        length, stored, pad = config.reward.segment_length, config.query_length, config.surf.window
+        pad = pad if config.surf.enabled else 0
         num = min(config.queries_per_session, config.budget - c.queries, self._room())
         if num <= 0 or len(self.buffer.stored_episodes()[0]) == 0:
             return False
         selection = schemes.select(
-            scheme, self.buffer, self.ensemble, num, length, self.rng,
+            scheme, self.buffer, self.ensemble, num, stored, self.rng,
             recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
             log_prob=self.log_prob,
         )
         queries = []
         for first, second, record in zip(selection.first, selection.second, selection.records):
-            first_inputs = self.buffer.segment_inputs(np.array([first]), length)[0]
-            second_inputs = self.buffer.segment_inputs(np.array([second]), length)[0]
+            first, second = int(first) + pad, int(second) + pad  # the judged part's first steps
             queries.append(PendingQuery(
                 key=c.next_query_key,
-                first_start=int(first),
-                second_start=int(second),
-                first_inputs=first_inputs,
-                second_inputs=second_inputs,
+                first_start=first,
+                second_start=second,
+                first_inputs=self.buffer.segment_inputs(np.array([first - pad]), stored)[0],
+                second_inputs=self.buffer.segment_inputs(np.array([second - pad]), stored)[0],
                 first_true_rewards=self.buffer.segment_true_rewards(np.array([first]), length)[0],
                 second_true_rewards=self.buffer.segment_true_rewards(np.array([second]), length)[0],
                 selection={**record, "session": c.sessions},
-                first_sim_states=self.buffer.segment_sim_states(int(first), length),
-                second_sim_states=self.buffer.segment_sim_states(int(second), length),
+                first_sim_states=self.buffer.segment_sim_states(first, length),
+                second_sim_states=self.buffer.segment_sim_states(second, length),
             ))
             c.next_query_key += 1
+        if config.surf.enabled:  # SURF's unlabelled pairs of this session, uniform over the recent episodes
+            starts, lengths = self.buffer.stored_episodes(last=config.recent_episodes)
+            pairs = uniform_pairs(starts, lengths, len(queries) * config.surf.unlabelled_ratio, stored, self.rng)
+            self.unlabelled = np.concatenate([self.unlabelled, np.stack([pairs.first, pairs.second], axis=1)])
         self.pending.update((q.key, q) for q in queries)
         context = SessionContext(self._recent_step_reward(), length, c.step, self.agent.num_updates)
         self.label_source.submit(queries, context)
@@ -308,10 +359,26 @@ class Trainer:
             return False
         self.labels.add([q for q, _ in answered], [a for _, a in answered])
         self.counters.labels += len(answered)
-        fit = self.ensemble.fit(self.labels.first, self.labels.second, self.labels.answers, self.rng)
-        self.counters.reward_accuracy = fit.accuracy
+        self.counters.reward_accuracy = self._fit_reward().accuracy
         self.buffer.relabel(self.ensemble.predict_members)
         return True
+
+    def _fit_reward(self):
+        """PEBBLE's fit on every label, or SURF's semi-supervised one with its unlabelled pairs."""
+        config = self.config
+        if not config.surf.enabled:
+            return self.ensemble.fit(self.labels.first, self.labels.second, self.labels.answers, self.rng)
+        s, length = config.surf, config.query_length
+
+        def unlabelled(index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pairs = self.unlabelled[index.reshape(-1)]
+            inputs = [self.buffer.segment_inputs(pairs[:, j], length) for j in (0, 1)]
+            return tuple(x.reshape(*index.shape, *x.shape[1:]) for x in inputs)
+
+        return surf.fit_surf(self.ensemble, self.labels.first, self.labels.second, self.labels.answers, unlabelled,
+                             len(self.unlabelled), segment_length=config.reward.segment_length, window=s.window,
+                             threshold=s.threshold, mu=s.mu, lambda_u=s.lambda_u, crop_range=s.crop_range,
+                             update_multiplier=s.update_multiplier, rng=self.rng)
 
     def _recent_step_reward(self, episodes: int = 10) -> float:
         starts, lengths = self.buffer.stored_episodes(last=episodes)
@@ -331,24 +398,12 @@ class Trainer:
         video = getattr(self.label_source, "evaluation_video", None)
         states: list[np.ndarray] = []
         for episode in range(config.eval_episodes):
-            obs, total, success, done = env.reset(), 0.0, 0.0, False
-            inputs, rewards = [], []
-            record = video is not None and episode == 0
-            if record:
-                states.append(env.sim_state())
-            while not done:
-                action = self.agent.act(obs, deterministic=True)
-                result = env.step(action)
-                if record:
-                    states.append(env.sim_state())
-                inputs.append(np.concatenate([obs, action]))
-                rewards.append(result.reward)
-                total += result.reward
-                success = max(success, result.success) if env.has_success else math.nan
-                obs, done = result.obs, result.terminated or result.truncated
+            total, success, inputs, rewards = _rollout(
+                env, lambda obs: self.agent.act(obs, deterministic=True),
+                states if video is not None and episode == 0 else None)
             returns.append(total)
             successes.append(success)
-            episodes.append((np.asarray(inputs, np.float32), np.asarray(rewards)))
+            episodes.append((inputs, rewards))
         row = {
             "step": c.step,
             "eval_return": float(np.mean(returns)),
@@ -358,6 +413,7 @@ class Trainer:
             "reward_accuracy": c.reward_accuracy,
             "sessions": c.sessions,
             **self._onpolicy_reward_quality(episodes),
+            **self._heldout_reward_quality(episodes),
             # the return under the learned reward (its own scale, not the task's): what a run
             # taught with no reward can show besides its videos
             "learned_return": (float(np.mean([self.ensemble.predict(inputs).sum() for inputs, _ in episodes]))
@@ -365,7 +421,7 @@ class Trainer:
         }
         if not config.task_reward:  # figures from the task's reward mean nothing for the behaviour taught
             row.update(eval_return=math.nan, eval_success=math.nan, onpolicy_accuracy=math.nan,
-                       onpolicy_rank_corr=math.nan)
+                       onpolicy_rank_corr=math.nan, heldout_accuracy=math.nan, heldout_rank_corr=math.nan)
         self.eval_rows.append(row)
         _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
         report = getattr(self.label_source, "report", None)
@@ -387,6 +443,26 @@ class Trainer:
         rng = np.random.default_rng([config.seed, 2, self.counters.step])  # its own: the run's draws are untouched
         return diagnostics.reward_quality(self.ensemble.predict, eval_episodes + training,
                                           config.reward.segment_length, ONPOLICY_PAIRS, rng)
+
+    def heldout_pool(self, eval_episodes: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The held-out measure's episodes: this evaluation's, and `heldout_episodes` stochastic
+        rollouts of the current policy in an environment and with noise of their own. None of them
+        enters the buffer, so no labelled or candidate segment shares a transition with them, and
+        the run's own draws (its env, numpy and torch streams) are untouched."""
+        config, step = self.config, self.counters.step
+        env = make_env(config.env, config.seed + 200_000 + step)
+        noise = torch.Generator(device=self.device).manual_seed(config.seed * 1_000_003 + step)
+        act = functools.partial(self.agent.act, generator=noise)
+        return list(eval_episodes) + [_rollout(env, act)[2:] for _ in range(config.heldout_episodes)]
+
+    def _heldout_reward_quality(self, eval_episodes: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
+        """The reward's accuracy and rank correlation on the held-out pool (heldout_pool)."""
+        config = self.config
+        if not config.uses_feedback or not config.task_reward:
+            return {"heldout_accuracy": math.nan, "heldout_rank_corr": math.nan}
+        rng = np.random.default_rng([config.seed, 3, self.counters.step])
+        return diagnostics.reward_quality(self.ensemble.predict, self.heldout_pool(eval_episodes),
+                                          config.reward.segment_length, ONPOLICY_PAIRS, rng, prefix="heldout")
 
     def _log_train(self, episode_return: float, success: float, rate: float) -> None:
         c = self.counters
@@ -422,6 +498,7 @@ class Trainer:
             "entropy_stats": self.entropy_stats.state_dict(),
             "rng": self.rng.bit_generator.state,
             "label_source": self.label_source.state_dict() if hasattr(self.label_source, "state_dict") else None,
+            "unlabelled": self.unlabelled,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
             "env_rng": self.env.rng_state(),
@@ -445,6 +522,7 @@ class Trainer:
         self.agent.load_state_dict(state["agent"])
         self.ensemble.load_state_dict(state["ensemble"])
         self.labels.load_state(state["labels"])
+        self.unlabelled = state.get("unlabelled", np.zeros((0, 2), np.int64))
         self.pending = state["pending"]
         self._answers_outstanding = bool(self.pending)
         self.entropy_stats.load_state_dict(state["entropy_stats"])
@@ -485,7 +563,9 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
             close(wait=finished)
     summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending),
                # which numerics the run had: SAC's bf16 autocast is on only where the CPU has fast bf16
-               "machine": {"cpu": _cpu_model(), "sac_bf16": trainer.agent.bf16}}
+               "machine": {"cpu": _cpu_model(), "sac_bf16": trainer.agent.bf16,
+                           "onpolicy_bf16": trainer.log_prob.keywords["bf16"],
+                           "cpu_flags": _cpu_flags(), "torch": torch.__version__}}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters
 
@@ -523,6 +603,39 @@ def _cpu_model() -> str:
     import platform
 
     return platform.processor() or platform.machine()
+
+
+def _cpu_flags() -> str:
+    """The CPU features a seed's numerics depend on (fast bf16 and AMX, AVX-512): a run differs
+    between hosts that differ in them."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return " ".join(sorted(f for f in flags if f.startswith(("avx512", "amx", "avx2", "fma"))))
+    except OSError:
+        pass
+    return ""
+
+
+def _rollout(env: Env, act, states: list | None = None) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """One episode with `act(obs) -> action`: its return, its success (NaN where the task has none),
+    its inputs [T, obs+act] and true rewards [T]; `states` collects the simulator states."""
+    obs, total, success, done = env.reset(), 0.0, 0.0, False
+    inputs, rewards = [], []
+    if states is not None:
+        states.append(env.sim_state())
+    while not done:
+        action = act(obs)
+        result = env.step(action)
+        if states is not None:
+            states.append(env.sim_state())
+        inputs.append(np.concatenate([obs, action]))
+        rewards.append(result.reward)
+        total += result.reward
+        success = max(success, result.success) if env.has_success else math.nan
+        obs, done = result.obs, result.terminated or result.truncated
+    return total, success, np.asarray(inputs, np.float32), np.asarray(rewards)
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict], append: bool = False) -> None:

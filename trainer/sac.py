@@ -47,6 +47,9 @@ class Batch(NamedTuple):
     rewards: torch.Tensor  # [B, 1]
     next_obs: torch.Tensor
     not_done: torch.Tensor  # [B, 1]; 0 only where the episode truly terminated
+    # [B, 1] added to the reward in the critic's target only, never seen by the actor (RUNE's
+    # exploration bonus, trainer/rune.py); None: no bonus
+    critic_bonus: torch.Tensor | None = None
 
 
 def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -140,15 +143,19 @@ class SAC:
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     @torch.no_grad()
-    def act(self, obs, deterministic: bool = False):
-        return self.act_with_pre_tanh(obs, deterministic)[0]
+    def act(self, obs, deterministic: bool = False, generator: torch.Generator | None = None):
+        return self.act_with_pre_tanh(obs, deterministic, generator)[0]
 
     @torch.no_grad()
-    def act_with_pre_tanh(self, obs, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """An action a = tanh(u) and its pre-tanh sample u (the mean, when deterministic)."""
+    def act_with_pre_tanh(self, obs, deterministic: bool = False,
+                          generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """An action a = tanh(u) and its pre-tanh sample u (the mean, when deterministic);
+        `generator`: draw the noise from it, leaving torch's global stream (the run's) untouched."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         mean, log_std = self.actor.distribution_params(obs_t)
-        noise = torch.randn_like(mean)  # drawn either way, as Actor.sample does: one stream of draws
+        # drawn either way, as Actor.sample does: one stream of draws
+        noise = torch.randn_like(mean) if generator is None else torch.randn(
+            mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         pre_tanh = mean if deterministic else mean + log_std.exp() * noise
         return torch.tanh(pre_tanh)[0].cpu().numpy(), pre_tanh[0].cpu().numpy()
 
@@ -188,7 +195,8 @@ class SAC:
                 next_action, next_log_prob, _ = self.actor.sample(batch.next_obs)
             target_q = self.q_values(batch.next_obs, next_action, self.critic_target).min(0).values
             target_v = target_q - self.alpha * next_log_prob
-            target = batch.rewards + batch.not_done * config.discount * target_v
+            rewards = batch.rewards if batch.critic_bonus is None else batch.rewards + batch.critic_bonus
+            target = rewards + batch.not_done * config.discount * target_v
         current_q = self.q_values(batch.obs, batch.actions)
         critic_loss = F.mse_loss(current_q, target.unsqueeze(0).expand_as(current_q)) * 2  # sum of the twins' MSEs
         self.critic_optimizer.zero_grad(set_to_none=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 
 import numpy as np
@@ -61,3 +62,42 @@ def test_nothing_to_measure_is_nan():
     assert all(math.isnan(v) for v in measure(lambda x: x[:, 0], short).values())
     flat = [(np.ones((100, 3), np.float32), np.ones(100))]  # every pair tied, no variation
     assert all(math.isnan(v) for v in measure(lambda x: x[:, 0], flat).values())
+
+
+def test_the_heldout_pool_shares_no_transition_with_any_labelled_or_candidate_segment(tmp_path):
+    """Issue 37's measure: its pairs come from rollouts that never enter the buffer (where every
+    candidate and labelled segment is cut from), and measuring changes nothing in the run."""
+    from dataclasses import replace
+
+    from trainer.config import preset
+    from trainer.loop import Trainer
+
+    config = replace(preset("tiny", "walker_walk", "duo"), steps=1500, eval_every_steps=500)
+    for name in ("measured", "unmeasured"):
+        (tmp_path / name).mkdir()
+    trainer = Trainer(config, tmp_path / "measured")
+    pools, original = [], trainer.heldout_pool
+
+    def keep(eval_episodes):
+        pools.append(original(eval_episodes))
+        return pools[-1]
+
+    trainer.heldout_pool = keep
+    trainer.run(progress=False)
+    assert len(pools) == len(trainer.eval_rows) >= 3 and all(len(p) == config.eval_episodes + config.heldout_episodes for p in pools)
+    stored = trainer.buffer.size
+    buffer_rows = {row.tobytes() for row in np.concatenate([trainer.buffer.obs[:stored], trainer.buffer.actions[:stored]], 1)}
+    labelled_rows = {row.tobytes() for row in np.concatenate([trainer.labels.first, trainer.labels.second]).reshape(
+        -1, trainer.labels.first.shape[-1])}
+    assert labelled_rows and labelled_rows <= buffer_rows  # the labels are stretches of the buffer
+    pool_rows = {row.tobytes() for pool in pools for inputs, _ in pool for row in inputs}
+    assert len(pool_rows) > 1000 and not pool_rows & buffer_rows
+    rows = list(csv.DictReader(open(tmp_path / "measured" / "eval.csv")))
+    assert all(math.isfinite(float(r["heldout_accuracy"])) for r in rows if int(r["labels"]) > 0)
+    # the measure draws from streams of its own: without it the run is the same run
+    unmeasured = Trainer(replace(config, heldout_episodes=0), tmp_path / "unmeasured")
+    unmeasured.heldout_pool = lambda eval_episodes: list(eval_episodes)
+    unmeasured.run(progress=False)
+    other = list(csv.DictReader(open(tmp_path / "unmeasured" / "eval.csv")))
+    assert [r["eval_return"] for r in rows] == [r["eval_return"] for r in other]
+    assert [r["onpolicy_accuracy"] for r in rows] == [r["onpolicy_accuracy"] for r in other]

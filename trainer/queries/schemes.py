@@ -50,7 +50,11 @@ from .candidates import Pairs, onpolicy_priorities, uniform_pairs
 
 DUO_VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 DUO_ABLATIONS = ("duo-no-o", "duo-no-u", "duo-no-d")
-SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "qpa", "duo", *DUO_VARIANTS, *DUO_ABLATIONS)
+# the paper's other baselines by name: each its mechanism (trainer/surf.py, rune.py, mrn.py) with
+# the selection its own code's run commands use, ensemble disagreement (TrainConfig.selection_scheme)
+METHOD_SCHEMES = ("surf", "rune", "mrn")
+SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "qpa", "duo", *DUO_VARIANTS, *DUO_ABLATIONS,
+                            *METHOD_SCHEMES)
 log = logging.getLogger("rlhf.trainer.queries")
 # (obs [N, d], actions [N, a], pre_tanh=False) -> log pi(a|s) [N]; with pre_tanh=True the second
 # argument holds the pre-tanh samples u of a = tanh(u)
@@ -77,6 +81,8 @@ def select(
     uncertain_multiplier: int = 2,
     log_prob: LogProb | None = None,
 ) -> Selection:
+    if scheme in METHOD_SCHEMES:
+        scheme = "disagreement"
     if scheme.startswith("duo"):
         if scheme not in SCHEMES:
             raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
