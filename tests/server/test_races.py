@@ -279,3 +279,47 @@ def test_an_integrity_error_on_the_hot_path_is_a_409(api, http, database, monkey
     answer = http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"}, headers=auth(api.labeler))
     assert answer.status_code == 409, answer.text
     assert "conflicts with" in answer.json()["detail"]
+
+
+@pytest.mark.slow
+@postgresql_only
+def test_one_annotator_posting_each_label_8_times_at_once_over_two_workers(service_process, database):
+    """The issue's reproduction from outside: 12 queries, two labels wanted each, one annotator
+    posting the same label 8 times at once. Each query takes one label; the other 7 are 409s
+    (before the fix: 48 of 96 posts were answered 500)."""
+    import httpx
+
+    service_process.workers = 2
+    service = service_process.start()
+    trainer, person = make_token(database, "trainer", "trainer"), make_token(database, "labeler", "person")
+    with httpx.Client(base_url=service.url, timeout=30) as client:
+        run = client.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "labels_per_query": 2},
+                          headers=auth(trainer)).json()
+        queries = [{"segments": [{"start_step": i, "length": 5}, {"start_step": i + 50, "length": 5}]} for i in range(12)]
+        batch = client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": queries}, headers=auth(trainer)).json()
+        for query in batch["queries"]:
+            for side in ("left", "right"):
+                client.put(f"/api/v1/queries/{query['id']}/videos/{side}", content=fake_mp4("v"),
+                           headers={**auth(trainer), "Content-Type": "video/mp4"}).raise_for_status()
+        leased = []
+        while (got := client.get("/api/v1/queries/next", params={"run_id": run["id"], "exclude": leased[-20:]},
+                                 headers=auth(person))).status_code == 200 and len(leased) < 12:
+            leased.append(got.json()["id"])
+    assert len(leased) == 12
+    answers: dict[int, list[int]] = {query_id: [] for query_id in leased}
+    start = threading.Barrier(8)
+
+    def post(query_id: int) -> None:
+        with httpx.Client(base_url=service.url, timeout=30, headers=auth(person)) as client:
+            start.wait()
+            answers[query_id].append(client.post(f"/api/v1/queries/{query_id}/labels", json={"choice": "left"}).status_code)
+
+    for query_id in leased:
+        threads = [threading.Thread(target=post, args=(query_id,)) for _ in range(8)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
+    assert all(sorted(codes) == [201] + [409] * 7 for codes in answers.values()), answers
+    with database.session(write=False) as session:
+        assert session.scalar(select(func.count()).select_from(Label)) == 12
