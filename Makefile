@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats test-deploy clean
+.PHONY: setup test run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats bench-methods test-deploy clean
 
 setup:
 	@scripts/setup.sh
@@ -54,3 +54,6 @@ bench-parity: setup
 
 bench-first-pair: setup
 	.venv/bin/python benchmarks/bench_first_pair.py $(ARGS)
+
+bench-methods: setup
+	.venv/bin/python benchmarks/bench_methods.py $(ARGS)

@@ -608,16 +608,108 @@ def aggregate(runs: list[Run]) -> list[dict]:
             "onpolicy_accuracy_final": round(float(np.nanmean([c[-1]["onpolicy_accuracy"] for c in curves])), 4)
             if scheme != "sac" else "",
             "duo_p_improvement": "", "duo_p_low": "", "duo_p_high": "",
+            # the mechanism on pairs no label or candidate touched (issue 37; runs since then)
+            **{f"{key}_mean": mean_or_blank([run_accuracy(c, key=key) for c in curves]) if scheme != "sac" else ""
+               for key in ("onpolicy_rank_corr", "heldout_accuracy", "heldout_rank_corr")},
+            "p_over_duo": "", "p_over_duo_low": "", "p_over_duo_high": "",
+            "p_over_qpa": "", "p_over_qpa_low": "", "p_over_qpa_high": "",
         }
         duo = [m for (p, e, lab), m in grouped.items() if e == env and lab == "duo"]
         if scheme not in ("duo", "sac") and duo:  # DUO's probability of improvement over this row
             p, low, high = probability_of_improvement(final_scores(duo[0]), finals)
             row |= {"duo_p_improvement": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
+        if part == "methods":  # against the float32 comparators of the same part and task
+            for name, comparator in (("p_over_duo", "duo"), ("p_over_qpa", "qpa")):
+                other = grouped.get((part, env, method_run(env, comparator, 0).label), [])
+                if other and members[0].scheme != comparator:
+                    p, low, high = probability_of_improvement(finals, final_scores(other))
+                    row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
         summary.append(row)
     write_csv("summary.csv", summary, empty_header="part")
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(grouped)
     return summary
+
+
+def mean_or_blank(values: list[float]) -> float | str:
+    """The mean of the finite values, rounded; blank where there is none (runs from before a column)."""
+    finite = [v for v in values if np.isfinite(v)]
+    return round(float(np.mean(finite)), 4) if finite else ""
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (one method set against several):
+    the k-th smallest times (m - k + 1), made monotone, capped at 1; in the input's order."""
+    p = np.asarray(p_values, dtype=np.float64)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
+    out = np.empty_like(adjusted)
+    out[order] = adjusted
+    return [float(x) for x in out]
+
+
+def verdict(mean_difference: float, p_ahead: float, p_behind: float, alpha: float = 0.05) -> str:
+    """The word a comparison earns: resolved only where the corrected one-sided test says so."""
+    if p_ahead < alpha:
+        return "ahead (resolved)"
+    if p_behind < alpha:
+        return "behind (resolved)"
+    if mean_difference == 0:
+        return "no difference"
+    return "leans ahead" if mean_difference > 0 else "leans behind"
+
+
+def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """Each new method and composition of the methods part against its two comparators, DUO and
+    QPA at DUO's pace (float32 both, same part): seed by seed (the seeds share their first 5000
+    steps on one host), the mean difference, the seeds ahead, the one-sided sign-flip p of being
+    ahead and of being behind, both Holm-corrected over the two comparators, and the verdict
+    (`verdict`). A row decides the default only where it is ahead, resolved, of both."""
+    rows = []
+    for env in METHOD_TASKS:
+        comparators = {name: grouped.get(("methods", env, method_run(env, name, 0).label), []) for name in ("duo", "qpa")}
+        for (part, e, label), members in grouped.items():
+            if part != "methods" or e != env or members[0].scheme in comparators:
+                continue
+            row = {"env": env, "method": members[0].scheme, "seeds": len(members),
+                   "mean": round(float(np.mean(final_scores(members))), 1)}
+            found = {}
+            for name, other in comparators.items():
+                paired = paired_stats(members, other, env) if other else None
+                if paired is None:
+                    continue
+                d, stats = paired
+                found[name] = (d, stats, sign_flip_p(d), sign_flip_p(-d))
+            ahead = holm([f[2] for f in found.values()]) if found else []
+            behind = holm([f[3] for f in found.values()]) if found else []
+            for (name, (d, stats, _, _)), p_ahead, p_behind in zip(found.items(), ahead, behind):
+                row |= {f"{name}_seeds": stats["seeds"], f"{name}_differences": stats["differences"],
+                        f"{name}_mean_difference": stats["mean_difference"], f"{name}_wins": stats["wins"],
+                        f"{name}_first_5000_steps_shared": stats["first_5000_steps_shared"],
+                        f"{name}_holm_p_ahead": round(p_ahead, 4), f"{name}_holm_p_behind": round(p_behind, 4),
+                        f"{name}_verdict": verdict(float(d.mean()), p_ahead, p_behind)}
+            row["decides_default"] = all(row.get(f"{name}_verdict") == "ahead (resolved)" for name in comparators)
+            rows.append(row)
+    write_csv("methods.csv", rows, empty_header="env")
+    return rows
+
+
+def methods_lines(rows: list[dict]) -> str:
+    lines = ["| env | method | seeds | final return, mean | - DUO per seed | vs DUO (Holm) | - QPA at DUO's pace per seed "
+             "| vs QPA (Holm) | changes the default |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        cells = []
+        for name in ("duo", "qpa"):
+            if f"{name}_verdict" not in r:
+                cells += ["-", "-"]
+                continue
+            cells += [r[f"{name}_differences"], f"{r[f'{name}_verdict']}: mean {r[f'{name}_mean_difference']:+.0f}, "
+                      f"p ahead {r[f'{name}_holm_p_ahead']:.3f}, p behind {r[f'{name}_holm_p_behind']:.3f}"]
+        lines.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {r['mean']:.0f} | {' | '.join(cells)} | "
+                     f"{'yes' if r['decides_default'] else 'no'} |")
+    if not rows:
+        lines.append("| no method run has finished yet | | | | | | | | |")
+    return "\n".join(lines)
 
 
 def _seeds_text(seeds: tuple[int, ...]) -> str:
@@ -644,6 +736,11 @@ def status_lines(seeds: tuple[int, ...] = SEEDS) -> str:
             best = best_variant()
             rows.append((part, plan([part], list(seeds)), len(seeds),
                          f"{best} on cheetah_run" if best else "waits for all the variants' runs"))
+        elif part == "headline":
+            best = best_composition()
+            rows.append((part, plan([part], list(seeds)), 3 * len(HEADLINE_SEEDS),
+                         f"seeds 5-9 of {best}, duo and qpa on walker_walk" if best
+                         else "waits for the compositions' five seeds on walker_walk"))
         else:
             runs = plan([part], list(seeds))
             rows.append((part, runs, len(runs), ""))
@@ -962,22 +1059,28 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
                      "ci_high": round(float(np.percentile(draws, 97.5)), 3),
                      "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
                      "first_5000_steps_shared": ""})
+    for env in dict.fromkeys(r["env"] for r in rows):  # DUO is set against several baselines: Holm per task
+        family = [r for r in rows if r["env"] == env]
+        for r, adjusted in zip(family, holm([r["sign_flip_p"] for r in family])):
+            r["holm_p"] = round(adjusted, 4)
     write_csv("paired.csv", rows, empty_header="env")
     return rows
 
 
 def paired_lines(rows: list[dict]) -> str:
     lines = ["| env | baseline | seeds | first 5000 steps shared | DUO - baseline per seed | mean [95% CI] | "
-             "DUO better on | sign-flip p (one-sided) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "DUO better on | sign-flip p (one-sided) | Holm-corrected over the task's baselines |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         shared = {True: "yes", False: "no", "": ""}[r["first_5000_steps_shared"]]
         pooled = r["env"].startswith("all")
         lines.append(f"| {r['env']} | {r['baseline']} | {r['seeds']} | {shared} | {r['differences'] or '-'} | "
                      f"{r['mean_difference']:.{2 if pooled else 0}f} [{r['ci_low']:.{2 if pooled else 0}f}, "
                      f"{r['ci_high']:.{2 if pooled else 0}f}]{' of SAC' if pooled else ''} | "
-                     f"{r['duo_wins']} of {r['seeds']} | {r['sign_flip_p']:.3f} |")
+                     f"{r['duo_wins']} of {r['seeds']} | {r['sign_flip_p']:.3f} | {r['holm_p']:.3f} "
+                     f"({'resolved' if r['holm_p'] < 0.05 else 'leans'}) |")
     if not rows:
-        lines.append("| no pair of runs yet | | | | | | | |")
+        lines.append("| no pair of runs yet | | | | | | | | |")
     return "\n".join(lines)
 
 
@@ -1110,10 +1213,11 @@ def variant_lines(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_accuracy(curve: list[dict], until_step: int | None = None) -> float:
-    """A run's mean on-policy accuracy over its evaluations after its first label (up to
-    `until_step`), as the summary's `onpolicy_accuracy_mean`; nan where it has none."""
-    values = [p["onpolicy_accuracy"] for p in curve if p["queries"] > 0 and np.isfinite(p["onpolicy_accuracy"])
+def run_accuracy(curve: list[dict], until_step: int | None = None, key: str = "onpolicy_accuracy") -> float:
+    """A run's mean on-policy accuracy (or another mechanism column, `key`) over its evaluations
+    after its first label (up to `until_step`), as the summary's `onpolicy_accuracy_mean`; nan
+    where it has none."""
+    values = [p[key] for p in curve if p["queries"] > 0 and np.isfinite(p[key])
               and (until_step is None or p["step"] <= until_step)]
     return float(np.mean(values)) if values else math.nan
 
@@ -1158,7 +1262,10 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
         final = np.array([score(c[-1]) for _, c in runs])
         at_half = np.array([next((score(p) for p in c if p["step"] >= half), math.nan) for _, c in runs])
         row = {"env": env, "runs": len(runs), "metric": "success rate" if metaworld else "return"}
+        heldout_acc = np.array([run_accuracy(c, key="heldout_accuracy") for _, c in runs])
+        row["heldout_runs"] = int(np.isfinite(heldout_acc).sum())
         for name, x, y in (("mean_accuracy_vs_final", mean_acc, final),
+                           ("heldout_accuracy_vs_final", heldout_acc, final),
                            ("early_accuracy_vs_final", early_acc, final),
                            ("early_accuracy_vs_half_time", early_acc, at_half)):
             keep = np.isfinite(x) & np.isfinite(y)
@@ -1209,12 +1316,14 @@ def mechanism_lines(rows: list[dict]) -> str:
             f"{rho:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}], p {row[f'{name}_p']:.2g}")
 
     lines = ["| env | preference runs | mean on-policy accuracy vs final | first-half accuracy vs final | "
-             "first-half accuracy vs half-time | mean accuracy vs final within each scheme's seeds |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "first-half accuracy vs half-time | mean accuracy vs final within each scheme's seeds | "
+             "held-out accuracy vs final (runs with it) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for row in rows:
         lines.append(f"| {row['env']} | {row['runs']} | {cell(row, 'mean_accuracy_vs_final')} | "
                      f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} | "
-                     f"{row['within_schemes'] or '-'} |")
+                     f"{row['within_schemes'] or '-'} | {cell(row, 'heldout_accuracy_vs_final')} "
+                     f"({row['heldout_runs']}) |")
     return "\n".join(lines)
 
 
@@ -1236,8 +1345,8 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
         if part in ("variants", "control", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [(label, m) for (p, e, label), m in grouped.items()
                                if e == env and p in TASKS and (label == "duo" or part == "spread")]
-        fig, axes = plt.subplots(3, 2, figsize=(13, 13))
-        (by_steps, by_queries), (accuracy, rank_corr), (accuracy_by_steps, spending) = axes
+        fig, axes = plt.subplots(4, 2, figsize=(13, 17))
+        (by_steps, by_queries), (accuracy, rank_corr), (accuracy_by_steps, spending), (heldout, heldout_rank) = axes
         for label, members in series:
             curves = [read_curve(r.result) for r in members]
             steps = np.array([p["step"] for p in curves[0]])
@@ -1253,7 +1362,8 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
             by_queries.plot(queries, returns.mean(0), **style)
             spending.plot(steps[:n], queries, **style)
             for ax, x, key in ((accuracy, queries, "onpolicy_accuracy"), (rank_corr, queries, "onpolicy_rank_corr"),
-                               (accuracy_by_steps, steps[:n], "onpolicy_accuracy")):
+                               (accuracy_by_steps, steps[:n], "onpolicy_accuracy"),
+                               (heldout, queries, "heldout_accuracy"), (heldout_rank, queries, "heldout_rank_corr")):
                 values = np.array([[p[key] for p in c][:n] for c in curves])
                 if np.isfinite(values).any():
                     ax.plot(x, np.nanmean(values, 0), **style)
@@ -1270,6 +1380,10 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
                               title="the same accuracy against steps: how the reward ages")
         spending.set(xlabel="environment steps", ylabel="queries asked so far (mean over seeds)",
                      title="when the budget is spent")
+        heldout.set(xlabel="queries asked so far", ylabel="accuracy on held-out pairs",
+                    title="held out: pairs from rollouts no label or candidate touched (runs since issue 37)")
+        heldout_rank.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
+                         title="held out: predicted against true per-step reward")
         for ax in axes.flat:
             ax.grid(alpha=0.3)
         by_steps.legend(fontsize=8)
@@ -1324,6 +1438,8 @@ PAIRED_START = "<!-- bench-queries paired: written by `benchmarks/bench_queries.
 PAIRED_END = "<!-- end of bench-queries paired -->"
 CONTROL_START = "<!-- bench-queries control: written by `benchmarks/bench_queries.py --readme` -->"
 CONTROL_END = "<!-- end of bench-queries control -->"
+METHODS_START = "<!-- bench-queries methods: written by `benchmarks/bench_queries.py --readme` -->"
+METHODS_END = "<!-- end of bench-queries methods -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
@@ -1393,6 +1509,8 @@ def main() -> None:
     print(paired_lines(paired))
     control = control_comparison(groups(everything))
     print(control_lines(control))
+    methods = methods_comparison(groups(everything))
+    print(methods_lines(methods))
     print(status_lines())
     if args.readme:
         write_readme(status_lines(), STATUS_START, STATUS_END)
@@ -1403,6 +1521,7 @@ def main() -> None:
         write_readme(across_lines(across), ACROSS_START, ACROSS_END)
         write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
         write_readme(control_lines(control), CONTROL_START, CONTROL_END)
+        write_readme(methods_lines(methods), METHODS_START, METHODS_END)
     print(f"results: {RESULTS}")
 
 

@@ -179,7 +179,7 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
         else:
             # the pacing settings go with the configuration, for the dashboard
             pacing = {"wait": wait, "max_unanswered": max_unanswered, "withdraw_superseded": withdraw_superseded}
-            run = client.create_run(config.env, config.scheme, run_name, {**asdict(config), **pacing},
+            run = client.create_run(config.env, config.method, run_name, {**asdict(config), **pacing},
                                     labels_per_query=labels_per_query, max_skips=max_skips,
                                     task_reward=config.task_reward)
             Path(out).mkdir(parents=True, exist_ok=True)

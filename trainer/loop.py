@@ -561,7 +561,8 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
         close = getattr(trainer.label_source, "close", None)
         if close is not None:  # a run cut short (stopped, failed) does not wait for its uploads
             close(wait=finished)
-    summary = {**asdict(counters), "final_eval": trainer.eval_rows[-1], "pending": len(trainer.pending),
+    summary = {**asdict(counters), "method": config.method, "final_eval": trainer.eval_rows[-1],
+               "pending": len(trainer.pending),
                # which numerics the run had: SAC's bf16 autocast is on only where the CPU has fast bf16
                "machine": {"cpu": _cpu_model(), "sac_bf16": trainer.agent.bf16,
                            "onpolicy_bf16": trainer.log_prob.keywords["bf16"],

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from . import checkpoint
-from .config import TrainConfig
+from .config import MrnConfig, RuneConfig, SurfConfig, TrainConfig
 from .envs import Env, make_env
 from .reward_model import RewardConfig, RewardEnsemble
 from .sac import SAC, SACConfig
@@ -31,7 +31,7 @@ def config_from_dict(values: dict) -> TrainConfig:
     unknown = sorted(set(values) - fields)
     if unknown:
         raise ValueError(f"not a run configuration: unknown fields {', '.join(unknown)}")
-    nested = {"sac": SACConfig, "reward": RewardConfig}
+    nested = {"sac": SACConfig, "reward": RewardConfig, "surf": SurfConfig, "rune": RuneConfig, "mrn": MrnConfig}
     kwargs = {}
     for key, value in values.items():
         if key in nested:

@@ -83,7 +83,8 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
     assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
     assert (tmp_path / "mechanism-walker_walk.png").stat().st_size > 0
     assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in bench_queries.mechanism_lines(rows)
-    assert bench_queries.mechanism_lines([row]).endswith("| duo 1.00; uniform -1.00 |")
+    # the held-out column stays empty for runs from before it (none here has it)
+    assert bench_queries.mechanism_lines([row]).endswith("| duo 1.00; uniform -1.00 | - (0) |")
 
 
 def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatch):
@@ -143,7 +144,9 @@ def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tm
     assert (tmp_path / "walker-walker_walk.png").stat().st_size > 0
     [fig] = saved
     axes = {ax.get_title(): ax for ax in fig.axes}
-    assert len(fig.axes) == 6
+    assert len(fig.axes) == 8
+    # the held-out mechanism's row: these curves (from before it) have no such column, so nothing is drawn
+    assert not axes["held out: pairs from rollouts no label or candidate touched (runs since issue 37)"].get_lines()
     spending, aging = axes["when the budget is spent"], axes["the same accuracy against steps: how the reward ages"]
     # one line per preference scheme (SAC asks nothing), the mean over seeds against env steps
     assert [list(line.get_ydata()) for line in spending.get_lines()] == [[0, 50, 100], [0, 100, 100]]
@@ -696,3 +699,85 @@ def test_saturation_counts_the_steps_where_atanh_of_the_stored_action_misses_its
     table = bench_queries.saturation_lines(tmp_path)
     assert "| cheetah_run | duo-oracle-b100-s0 | 2 | 6 | 11.0 |" in table
     assert "no run checkpoint" in bench_queries.saturation_lines(tmp_path / "none")
+
+
+def test_holm_adjusts_a_family_step_down_and_keeps_its_order():
+    assert bench_queries.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert bench_queries.holm([0.5]) == [0.5]
+    assert bench_queries.holm([0.2, 0.9]) == pytest.approx([0.4, 0.9])  # monotone, capped at 1
+    assert bench_queries.verdict(10.0, 0.03, 0.99) == "ahead (resolved)"
+    assert bench_queries.verdict(10.0, 0.06, 0.99) == "leans ahead"
+    assert bench_queries.verdict(-3.0, 0.9, 0.2) == "leans behind"
+    assert bench_queries.verdict(-3.0, 0.99, 0.01) == "behind (resolved)"
+
+
+def test_method_runs_are_float32_and_compose_by_name():
+    run = bench_queries.Run("methods", "walker_walk", "duo+surf", "oracle", 100, 3, pinned=True)
+    command = run.command()
+    assert command[command.index("--scheme") + 1] == "duo" and "--surf" in command and "--no-bf16" in command
+    assert run.name == "duo+surf-oracle-b100-s3-f32" and run.label == "duo+surf, float32"
+    plain = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 3)
+    assert "--no-bf16" not in plain.command() and plain.name == "duo-oracle-b100-s3"  # old runs keep their names
+
+
+def _five(env: str, scheme: str, finals: list[float], part: str = "methods", **kw) -> list:
+    runs = []
+    for seed, final in enumerate(finals):
+        run = (bench_queries.method_run(env, scheme, seed) if part == "methods"
+               else bench_queries.Run(part, env, scheme, "oracle", 100, seed, **kw))
+        _curve(run.result, [0, 5000, 60_000], [0, 0, 100], [0.5, 0.5, 0.6], [1.0, 50.0 + seed, final], sessions=14)
+        runs.append(run)
+    return runs
+
+
+def test_the_methods_part_waits_for_duos_pace_and_adds_mrn_and_qpa_compositions_by_their_rules(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    assert bench_queries.plan(["methods"], [0]) == []  # QPA's pace is DUO's: no duo runs, no pace
+    _five("walker_walk", "duo", [100] * 5, part="walker")  # 14 sessions to spend 100: 7 a session
+    planned = {r.name for r in bench_queries.plan(["methods"], [0])}
+    assert planned == {"duo-oracle-b100-s0-f32", "qpa-oracle-b100-q7-s0-f32", "surf-oracle-b100-s0-f32",
+                       "rune-oracle-b100-s0-f32", "mrn-oracle-b100-s0-f32", "duo+surf-oracle-b100-s0-f32",
+                       "duo+rune-oracle-b100-s0-f32"}
+    for scheme in ("entropy", "disagreement", "uniform"):
+        _five("walker_walk", scheme, [200, 210, 220, 230, 240], part="walker")
+    _five("walker_walk", "mrn", [100, 100, 100, 100, 100])
+    assert bench_queries.mrn_beats_pebble("walker_walk") is False and "duo+mrn" not in bench_queries.compositions("walker_walk")
+    _five("walker_walk", "mrn", [300, 300, 300, 300, 300])
+    assert bench_queries.mrn_beats_pebble("walker_walk") is True
+    assert "duo+mrn-oracle-b100-s0-f32" in {r.name for r in bench_queries.plan(["methods"], [0])}
+    assert bench_queries.best_composition() is None  # waits for every composition's five seeds
+    _five("walker_walk", "duo", [100] * 5)
+    _five("walker_walk", "duo+surf", [150] * 5)
+    _five("walker_walk", "duo+rune", [90] * 5)
+    _five("walker_walk", "duo+mrn", [120] * 5)
+    assert bench_queries.helped_duo("walker_walk") == ["surf", "mrn"]  # rune lowered DUO's mean: QPA does not get it
+    names = {r.name for r in bench_queries.plan(["methods"], [0])}
+    assert {"qpa+surf-oracle-b100-q7-s0-f32", "qpa+mrn-oracle-b100-q7-s0-f32"} <= names
+    assert "qpa+rune-oracle-b100-q7-s0-f32" not in names
+    assert bench_queries.best_composition() == "duo+surf"
+    headline = bench_queries.plan(["headline"], [0])
+    assert {(r.scheme, r.seed) for r in headline} == {(s, seed) for s in ("duo+surf", "duo", "qpa") for seed in range(5, 10)}
+    assert all(r.part == "methods" and r.pinned for r in headline)  # they join the five-seed cells
+
+
+def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    _five("walker_walk", "duo", [100] * 5, part="walker")
+    runs = (_five("walker_walk", "duo", [100, 110, 120, 130, 140]) + _five("walker_walk", "qpa", [150, 160, 170, 180, 190])
+            + _five("walker_walk", "surf", [200, 210, 220, 230, 240]) + _five("walker_walk", "rune", [101, 109, 121, 129, 141]))
+    rows = bench_queries.methods_comparison(bench_queries.groups(runs))
+    by = {r["method"]: r for r in rows}
+    assert set(by) == {"surf", "rune"}  # the comparators are not rows of their own
+    surf = by["surf"]
+    assert surf["duo_differences"] == "100 100 100 100 100" and surf["duo_wins"] == 5
+    # five of five ahead: one-sided p 1/32, Holm over the two comparators: 2/32
+    assert surf["duo_holm_p_ahead"] == pytest.approx(0.0625) and surf["duo_verdict"] == "leans ahead"
+    assert surf["qpa_holm_p_ahead"] == pytest.approx(0.0625) and surf["decides_default"] is False
+    assert by["rune"]["qpa_verdict"] == "leans behind"
+    lines = bench_queries.methods_lines(rows)
+    assert "leans ahead: mean +100" in lines and lines.count("\n") == len(rows) + 1
+    summary = bench_queries.aggregate(runs)
+    surf_row = next(r for r in summary if r["label"] == "surf, float32")
+    assert surf_row["p_over_duo"] == 1.0 and surf_row["p_over_qpa"] == 1.0
+    duo_row = next(r for r in summary if r["label"] == "duo, float32")
+    assert duo_row["p_over_duo"] == "" and duo_row["p_over_qpa"] == 0.0
