@@ -367,6 +367,8 @@ def record_machine(out: Path, run: Run) -> None:
     with open(out / "train.csv") as handle:
         rows = list(csv.DictReader(handle))
     machine = dict(summary.get("machine", {}))
+    # what the run's mechanisms cost it (issue 37): seconds in reward fits and in MRN's bi-level steps
+    machine.update({key: summary[key] for key in ("method", "reward_fit_s", "mrn_updates", "mrn_s") if key in summary})
     timed = [(int(r["step"]), float(r["wall_s"])) for r in rows if r.get("wall_s")]
     if len(timed) >= 2:
         rates = [(b[0] - a[0]) / (b[1] - a[1]) for a, b in zip(timed, timed[1:]) if b[1] > a[1]]

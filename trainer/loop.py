@@ -72,6 +72,7 @@ class Counters:
     wall_s: float = 0.0  # seconds the trainer ran to reach this state, summed over its starts
     mrn_updates: int = 0  # MRN's bi-level steps so far
     mrn_s: float = 0.0  # seconds they took, with the relabel after each (what MRN costs a run)
+    reward_fit_s: float = 0.0  # seconds in reward fits (PEBBLE's, or SURF's semi-supervised one)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -359,7 +360,9 @@ class Trainer:
             return False
         self.labels.add([q for q, _ in answered], [a for _, a in answered])
         self.counters.labels += len(answered)
+        started = time.perf_counter()
         self.counters.reward_accuracy = self._fit_reward().accuracy
+        self.counters.reward_fit_s += time.perf_counter() - started
         self.buffer.relabel(self.ensemble.predict_members)
         return True
 

@@ -328,6 +328,13 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     bench_queries.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_since_last_start": 52.0}
+    # a run since issue 37 also keeps what its mechanisms cost it
+    (out / "summary.json").write_text(json.dumps({"machine": {"cpu": "AMD EPYC"}, "method": "duo+mrn",
+                                                  "reward_fit_s": 31.5, "mrn_updates": 300, "mrn_s": 80.2}))
+    bench_queries.record_machine(out, run)
+    kept = json.loads(run.result.with_suffix(".machine.json").read_text())
+    assert kept["method"] == "duo+mrn" and kept["mrn_updates"] == 300 and kept["mrn_s"] == 80.2
+    assert kept["reward_fit_s"] == 31.5
 
 
 def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_for(tmp_path, monkeypatch):
