@@ -134,7 +134,7 @@ class Database:
         # at a time, and each transaction more that waits for it costs PostgreSQL CPU (waking,
         # re-checking the row) and the server a thread switch, and adds no throughput: with 32
         # clients, 4 writers instead of 20 cut PostgreSQL's CPU per label by 15-20% and the label
-        # p99 by 40% (README, "Writers on PostgreSQL"). Requests beyond them wait in the executor's
+        # p99 by 40% (docs/benchmarks/service.md, "Writers on PostgreSQL"). Requests beyond them wait in the executor's
         # queue, which costs nothing. A plain executor also costs less per call than the
         # thread pool FastAPI uses for sync endpoints.
         size = getattr(engine.pool, "size", None)  # a QueuePool's connections (others: a few threads)

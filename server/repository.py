@@ -708,10 +708,30 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
                exclude: Sequence[int] = (), *, with_truth: bool = True) -> Lease | None:
     """Lease the oldest query this annotator may label; the same one again while its lease holds.
 
-    `exclude`: queries the caller holds but does not want back yet (the web UI's answer that
-    is still within its undo window). `with_truth=False` leaves the segments' true rewards out
-    (callers who may not see them). One statement on PostgreSQL, which needs no transaction
-    around it; on SQLite four for a new lease and two for a held one, in the writer's transaction."""
+    What `GET /api/v1/queries/next` answers (docs/api.md, "Leases"). One statement on
+    PostgreSQL, which needs no transaction around it; on SQLite four for a new lease and two for
+    a held one, in the writer's transaction.
+
+    Args:
+        db: A session or connection; on SQLite inside the writer's transaction, which the caller
+            commits.
+        caller: The annotator asking (a `labeler`, `teacher` or `admin`). A `teacher` is never
+            handed a query of a run with no task reward.
+        run_id: Only this run's queries; None for any run's.
+        lease_s: How long a new lease holds (the service's `RLHF_LEASE_S`).
+        exclude: Queries the caller holds but does not want back yet (the web UI's answer that
+            is still within its undo window).
+        with_truth: False leaves the segments' true rewards out (callers who may not see them).
+
+    Returns:
+        The lease (the query in the order the caller is shown it, with its assignment, whether
+        the sides are swapped and when the lease expires), or None when nothing is ready for
+        this caller.
+
+    Raises:
+        NotFound: `run_id` names no run.
+        Forbidden: A scripted teacher asked for a run with no task reward.
+    """
     conn = _connection(db)
     now = utcnow()
     by_run, excluding = run_id is not None, bool(exclude)
@@ -892,6 +912,31 @@ _LABEL_FIELDS = ("query_id", "run_id", "batch_id", "annotator_id", "assignment_i
 
 
 def submit_label(db: Session | Connection, caller: Principal, query_id: int, data: schemas.LabelIn) -> LabelRow:
+    """Store an annotator's answer to a query it holds, and make the query final when it has enough.
+
+    What `POST /api/v1/queries/{query_id}/labels` does (docs/api.md). The answer's `choice` is as
+    the caller saw the pair; the stored `outcome` is relative to the segments as posted. A skip
+    returns the query to the pool until the run's `max_skips`; the batch is completed with its
+    last query. On PostgreSQL the run's row is locked before the label's insert, so label ids
+    commit in id order within a run (the label feed's cursor relies on it).
+
+    Args:
+        db: A session or connection inside a write transaction, which the caller commits (or
+            rolls back on an exception).
+        caller: The annotator answering (a `labeler`, `teacher` or `admin`).
+        query_id: The query, as `next` handed it out.
+        data: The answer: `choice` (`left`, `right`, `equal` or `skip`) and `response_ms`.
+
+    Returns:
+        The stored label, with its canonical outcome, whether the sides were swapped, and the
+        query's age at the answer (env steps, policy updates, seconds).
+
+    Raises:
+        NotFound: No such query.
+        Forbidden: A scripted teacher answered a run with no task reward.
+        Conflict: The caller already labelled the query, the query takes no labels (final,
+            withdrawn, or its videos not all there), it was never leased to the caller, or the lease ran out and someone else holds it now.
+    """
     conn = _connection(db)
     now = utcnow()
     final_update, open_update, finish_assignment, others_live, insert_label = _label_update_statements()

@@ -6,9 +6,9 @@
 
 `tiny` exists for tests: every phase of a run within seconds.
 
-`cpu` is sized for a 2-core machine (see README, "The cpu profile"): 2x256 networks with
+`cpu` is sized for a 2-core machine (docs/training.md, "Presets"): 2x256 networks with
 batch 256 (one update ~8 ms instead of ~250 ms), shorter pre-training, and evaluation every
-5000 steps. Measured choices are in the README.
+5000 steps. Measured choices are in docs/benchmarks/trainer.md.
 """
 
 from __future__ import annotations
@@ -193,8 +193,8 @@ def with_qpa_settings(config: TrainConfig) -> TrainConfig:
     episodes, hybrid replay of half of every SAC batch from the last 10 episodes while the budget
     lasts, one reward network, temporal-crop augmentation x20 on dm_control (not Meta-World),
     reward training until 0.98 accuracy (0.97 on Meta-World, as its Meta-World scripts). The
-    run's budget, sessions, networks and reward epochs stay the preset's (see the README's QPA
-    section for where that departs from QPA's scripts)."""
+    run's budget, sessions, networks and reward epochs stay the preset's (see docs/training.md's QPA
+    paragraph for where that departs from QPA's scripts)."""
     metaworld = _is_metaworld(config.env)
     reward = replace(config.reward, ensemble_size=1, accuracy_stop=0.97 if metaworld else 0.98,
                      crop_repeats=0 if metaworld else 20)

@@ -82,7 +82,24 @@ class RunResult:
 
 
 def load_run(run_dir: str | Path, device: str = "cpu") -> RunResult:
-    """The learned reward ensemble and policy of a run folder (its `checkpoint/state.pt`)."""
+    """The learned reward ensemble and policy of a run folder (its `checkpoint/state.pt`).
+
+    Nothing of the service or the replay buffer is needed: the checkpoint's config, agent,
+    reward ensemble and counters are enough (docs/training.md, "Loading a result").
+
+    Args:
+        run_dir: A run folder written by `rlhf train --out` (it holds `checkpoint/`).
+        device: Where the networks are loaded ("cpu", or e.g. "cuda").
+
+    Returns:
+        The run's config, reward ensemble and policy as of its last checkpoint, with the env
+        steps, queries asked and labels trained on by then. `reward(obs, action)` is r̂(s, a) on
+        the scale it was trained on (tanh outputs in [-1, 1]), `act(obs)` the deterministic
+        action in [-1, 1], `make_env(seed)` the run's task.
+
+    Raises:
+        FileNotFoundError: `run_dir` holds no checkpoint.
+    """
     path = checkpoint.state_path(run_dir)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: is {run_dir} a run folder with a checkpoint?")

@@ -1,6 +1,6 @@
 """The trainer's side of the labeling service: an HTTP client, a render worker, a label source.
 
-`ServiceClient` speaks the REST contract (api.md) with httpx and retries with back-off while
+`ServiceClient` speaks the REST contract (docs/api.md) with httpx and retries with back-off while
 the service is unreachable or answers 502/503/504; every call it retries is safe to repeat
 (the batch POST carries an Idempotency-Key, video PUTs store by content hash, the label feed
 is read by cursor). A 4xx is a `ServiceError` naming the call and the service's detail.

@@ -81,6 +81,42 @@ def select(
     uncertain_multiplier: int = 2,
     log_prob: LogProb | None = None,
 ) -> Selection:
+    """Choose one feedback session's pairs of segments by the named query scheme.
+
+    `uniform` and `qpa` draw random pairs from the last `recent_episodes` episodes (QPA's
+    window is set by its caller); `disagreement` and `entropy` keep the `num_queries` most
+    uncertain of a uniform pool; `duo` and its variants and ablations run DUO's
+    xi_D(xi_U(xi_O(B))) (`select_duo`); `surf`, `rune` and `mrn` select by disagreement, as
+    their code's run commands do. docs/training.md, "Query schemes", says what each does.
+
+    Args:
+        scheme: One of `SCHEMES`.
+        buffer: The replay buffer the segments are cut from (with each stored trajectory's
+            simulator states, actions and the members' rewards of the last relabel).
+        ensemble: The reward ensemble whose members' predictions score the candidates.
+        num_queries: How many pairs to ask (the batch). DUO may return fewer: its elbow picks
+            K <= `num_queries` clusters.
+        segment_length: Steps per segment (50 on the presets).
+        rng: The session's random generator; the same state gives the same pairs.
+        recent_episodes: How many of the latest finished episodes the candidates of `uniform`,
+            `qpa`, `disagreement` and `entropy` come from (BPref's 100); DUO draws from every
+            episode still wholly in the buffer.
+        pool_multiplier: The candidate pool's size as a multiple of `num_queries`
+            (disagreement, entropy and DUO's xi_O).
+        uncertain_multiplier: How many of DUO's candidates xi_U keeps, as a multiple of
+            `num_queries`.
+        log_prob: log pi(a|s) of the current policy, for DUO's on-policy step (required by
+            `duo` and every variant but `duo-no-o`).
+
+    Returns:
+        The chosen pairs as absolute start steps of the first and second segments, and one
+        selection record per pair (the scheme, its scores, the members' predictions; DUO's
+        O', interval length, cluster and K, and any fallback it took), which every asked query
+        carries to the service.
+
+    Raises:
+        ValueError: `scheme` is not one of `SCHEMES`.
+    """
     if scheme in METHOD_SCHEMES:
         scheme = "disagreement"
     if scheme.startswith("duo"):
