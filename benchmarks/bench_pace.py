@@ -23,7 +23,7 @@ benchmarks/results/pace/runs/<env>/<run>.json, its eval.csv beside it as <run>.e
 run again; an interrupted run resumes
 from its checkpoint under --runs-dir, with its service's database kept there. Every call
 aggregates what is finished into summary.csv and the Markdown table (`--readme` writes it into
-the README). `--preset tiny --steps 6000 --seeds 0 --arms cap` checks the whole path in a few
+docs/benchmarks/pace.md). `--preset tiny --steps 6000 --seeds 0 --arms cap` checks the whole path in a few
 minutes (its results go under --results, the default's only with the default preset).
 """
 
@@ -267,8 +267,11 @@ README_START = "<!-- bench-pace table: written by `benchmarks/bench_pace.py --re
 README_END = "<!-- end of bench-pace table -->"
 
 
+PACE_PAGE = ROOT / "docs" / "benchmarks" / "pace.md"
+
+
 def write_readme(table: str) -> None:
-    bench_queries.write_readme(table, README_START, README_END)
+    bench_queries.write_readme(table, README_START, README_END, PACE_PAGE)
 
 
 def main() -> None:
@@ -284,7 +287,7 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=None,
                         help="where results go (default: benchmarks/results/pace with the cpu preset, else runs-dir/results)")
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
-    parser.add_argument("--readme", action="store_true", help="also write the table into README.md")
+    parser.add_argument("--readme", action="store_true", help="also write the table into docs/benchmarks/pace.md")
     args = parser.parse_args()
     arms = args.arms.split(",")
     unknown = [a for a in arms if a not in ARMS]

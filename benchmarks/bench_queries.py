@@ -1,7 +1,7 @@
 """`make bench-queries`: does DUO's query selection buy a better policy per label (issue 16)?
 
-The fair profile (the `cpu` preset with the budget, spacing and length below; the README says
-why): every preference run spends its whole budget B = 100 before it ends, DUO included. DUO's
+The fair profile (the `cpu` preset with the budget, spacing and length below; docs/benchmarks/queries.md
+says why): every preference run spends its whole budget B = 100 before it ends, DUO included. DUO's
 elbow keeps 4-8 of the 20 pairs a session offers (measured on the earlier budget-400 profile:
 4.7-7.3 a session after the first), so with a session every 2000 steps from step 5000 the
 slowest DUO seed measured there would spend 100 by about 37k of the 60k steps.
@@ -48,7 +48,7 @@ the spread runs against the same schemes at 20 a session (spread.csv), each DUO 
 decision by the rule in `variant_decisions` (variants.csv), the schemes over all tasks
 at once as fractions of SAC's return (across.csv), DUO against each baseline seed by seed
 (paired.csv: the seeds share their first 5000 steps), and the Markdown
-tables for the README.
+tables for docs/benchmarks/queries.md and methods.md (`--readme`).
 
 Runs go `--jobs` at a time with one torch thread each. The final return is the last evaluation
 (5 deterministic episodes at 60k steps). Results of the earlier budget-400 profile (three seeds,
@@ -1444,9 +1444,13 @@ METHODS_START = "<!-- bench-queries methods: written by `benchmarks/bench_querie
 METHODS_END = "<!-- end of bench-queries methods -->"
 
 
-def write_readme(table: str, start: str = README_START, end: str = README_END) -> None:
-    """Put `table` between the README's two marker lines (bench-pace writes its own this way)."""
-    path = ROOT / "README.md"
+# the pages the tables are written into (between their marker lines), by `--readme`
+QUERIES_PAGE = ROOT / "docs" / "benchmarks" / "queries.md"
+METHODS_PAGE = ROOT / "docs" / "benchmarks" / "methods.md"
+
+
+def write_readme(table: str, start: str = README_START, end: str = README_END, path: Path = QUERIES_PAGE) -> None:
+    """Put `table` between a docs page's two marker lines (bench-pace writes its own this way)."""
     text = path.read_text()
     head, rest = text.split(start, 1)
     _, tail = rest.split(end, 1)
@@ -1462,7 +1466,8 @@ def main() -> None:
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-queries")
     parser.add_argument("--aggregate-only", action="store_true")
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
-    parser.add_argument("--readme", action="store_true", help="also write the table into README.md")
+    parser.add_argument("--readme", action="store_true",
+                        help="also write the tables into docs/benchmarks/queries.md and methods.md")
     parser.add_argument("--saturation", action="store_true",
                         help="count, in each run checkpoint under --runs-dir, the steps whose stored action is "
                              "too near the tanh's bounds for atanh to recover its sample (duo against "
@@ -1523,7 +1528,7 @@ def main() -> None:
         write_readme(across_lines(across), ACROSS_START, ACROSS_END)
         write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
         write_readme(control_lines(control), CONTROL_START, CONTROL_END)
-        write_readme(methods_lines(methods), METHODS_START, METHODS_END)
+        write_readme(methods_lines(methods), METHODS_START, METHODS_END, METHODS_PAGE)
     print(f"results: {RESULTS}")
 
 
