@@ -182,8 +182,15 @@ def preset(name: str, env: str, scheme: str | None = None) -> TrainConfig:
 
 
 def with_methods(config: TrainConfig, surf: bool = False, rune: bool = False, mrn: bool = False) -> TrainConfig:
-    """`config` with SURF's, RUNE's and/or MRN's mechanism switched on (composed with its scheme)."""
-    return replace(config, surf=replace(config.surf, enabled=config.surf.enabled or surf),
+    """`config` with SURF's, RUNE's and/or MRN's mechanism switched on (composed with its scheme).
+
+    RUNE's bonus is the spread of a reward ensemble, so with QPA's single network it brings RUNE's
+    own three members. With SURF, SURF's fit (its crops and pseudo-labels) replaces the scheme's
+    (QPA's crop-repeated one)."""
+    reward = config.reward
+    if (rune or config.rune.enabled) and reward.ensemble_size < 2:
+        reward = replace(reward, ensemble_size=3)
+    return replace(config, reward=reward, surf=replace(config.surf, enabled=config.surf.enabled or surf),
                    rune=replace(config.rune, enabled=config.rune.enabled or rune),
                    mrn=replace(config.mrn, enabled=config.mrn.enabled or mrn))
 

@@ -281,5 +281,9 @@ def test_methods_compose_with_any_scheme_and_name_themselves():
     assert preset("cpu", "walker_walk", "mrn").method == "mrn"
     with pytest.raises(ValueError, match="scheme sac"):
         with_methods(preset("cpu", "walker_walk", "sac"), rune=True).validate()
-    with pytest.raises(ValueError, match="2 members"):  # QPA's one network has no spread
-        with_methods(preset("cpu", "walker_walk", "qpa"), rune=True).validate()
+    # QPA's one network has no spread: composed with RUNE it takes RUNE's three members
+    assert with_methods(preset("cpu", "walker_walk", "qpa"), rune=True).validate().reward.ensemble_size == 3
+    assert preset("cpu", "walker_walk", "qpa").reward.ensemble_size == 1
+    with pytest.raises(ValueError, match="2 members"):  # a config built by hand gets a clear error
+        replace(preset("cpu", "walker_walk", "qpa"), rune=replace(preset("cpu", "walker_walk").rune,
+                                                                  enabled=True)).validate()
