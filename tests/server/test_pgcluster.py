@@ -16,6 +16,10 @@ from sqlalchemy.engine import make_url
 from tests import conftest, pgcluster
 from tests.pgcluster import Cluster
 
+# One after another, on one xdist worker: a cluster start removes every stale cluster folder, and
+# the keeper test makes one stale on purpose and must find it still there.
+pytestmark = pytest.mark.xdist_group("pgcluster")
+
 
 def postmasters_of(directory: Path) -> list[int]:
     """Processes whose command line names the data directory (the postmaster runs with -D)."""
