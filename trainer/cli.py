@@ -37,7 +37,7 @@ def _stops_on_signals(command):
 @_stops_on_signals
 def train(
     env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
-    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90), a DUO ablation (duo-no-o, duo-no-u, duo-no-d), or the paper's other baselines as their code runs them: surf, rune, mrn (each with disagreement selection).")] = "entropy",
+    scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90), a DUO ablation (duo-no-o, duo-no-u, duo-no-d), or the paper's other baselines as their code runs them: surf, rune, mrn (each with disagreement selection). The default, duo, is the benchmarks' pick (docs/benchmarks/queries.md, \"The answer\").")] = "duo",
     surf: Annotated[bool, typer.Option("--surf", help="Compose SURF's reward learning with the scheme: pseudo-labels on unlabelled pairs and temporal crops.")] = False,
     rune: Annotated[bool, typer.Option("--rune", help="Compose RUNE's exploration with the scheme: the critic's target adds a decaying bonus of the reward ensemble's spread.")] = False,
     mrn: Annotated[bool, typer.Option("--mrn", help="Compose MRN's bi-level reward update with the scheme: the reward is tuned by how the critic it trains orders the latest labels.")] = False,
