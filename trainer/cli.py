@@ -42,6 +42,7 @@ def train(
     rune: Annotated[bool, typer.Option("--rune", help="Compose RUNE's exploration with the scheme: the critic's target adds a decaying bonus of the reward ensemble's spread.")] = False,
     mrn: Annotated[bool, typer.Option("--mrn", help="Compose MRN's bi-level reward update with the scheme: the reward is tuned by how the critic it trains orders the latest labels.")] = False,
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
+    objective: Annotated[Optional[str], typer.Option(help="A hidden objective in the task reward's place, a stand-in for a person teaching a behaviour no task rewards: walker-backward, cheetah-backward, quadruped-raise-leg. The scripted teacher (with its noise model) judges by it, the evaluation scores it (return and success rate), and the learned reward sees it only through labels.")] = None,
     budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,
     seed: Annotated[int, typer.Option(help="Seeds the environment, networks and every random choice.")] = 0,
@@ -101,6 +102,8 @@ def train(
             pretrain_steps=pretrain_steps, eval_every_steps=eval_every_steps,
             checkpoint_every_steps=checkpoint_every_steps, device=device, threads=threads,
         )
+        if objective is not None:
+            config = dataclasses.replace(config, objective=objective).validate()
         if surf or rune or mrn:
             config = config_module.with_methods(config, surf=surf, rune=rune, mrn=mrn).validate()
         if not task_reward:

@@ -102,6 +102,9 @@ class TrainConfig:
     # service, and the task's reward goes nowhere they would not have it (no true rewards sent,
     # no true-return or on-policy-accuracy figures); evaluation is by video and the learned return
     task_reward: bool = True
+    # a hidden objective in the task reward's place (trainer/objectives.py): the scripted teacher
+    # judges by it, the evaluation scores it, and the learned reward sees it only through labels
+    objective: str | None = None
     # the reward-learning mechanism measured on rollouts that never enter the buffer: the
     # evaluation episodes plus this many stochastic episodes of the current policy
     heldout_episodes: int = 5
@@ -144,6 +147,10 @@ class TrainConfig:
             raise ValueError("budget must be >= 0, queries_per_session and session_every_steps >= 1")
         if self.steps < 1 or self.random_steps < 0 or self.pretrain_steps < 0:
             raise ValueError("steps must be >= 1; random_steps and pretrain_steps >= 0")
+        if self.objective is not None:
+            from .objectives import objective_for
+
+            objective_for(self.objective, self.env)  # a clear error for an unknown or mismatched one
         if not self.task_reward and not self.uses_feedback:
             raise ValueError("scheme sac trains on the task's reward: a run with no task reward needs a query scheme")
         if not 0.0 <= self.hybrid_replay_fraction <= 1.0 or self.hybrid_replay_episodes < 1:

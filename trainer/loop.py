@@ -37,7 +37,8 @@ import torch
 from . import checkpoint, diagnostics, mrn, rune, surf
 from .buffer import ReplayBuffer
 from .config import TrainConfig
-from .envs import Env, make_env
+from .envs import Env
+from .objectives import make_task_env
 from .labels import LabelDataset, LabelSource, PendingQuery, ScriptedTeacher, SessionContext
 from .pretrain import RunningStd, state_entropy_reward
 from .queries import schemes
@@ -93,7 +94,7 @@ class Trainer:
             torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.env: Env = make_env(config.env, config.seed)
+        self.env: Env = make_task_env(config.env, config.seed, config.objective)
         input_dim = self.env.obs_dim + self.env.action_dim
         self.agent = SAC(self.env.obs_dim, self.env.action_dim, config.sac, self.device)
         self.ensemble = RewardEnsemble(input_dim, config.reward, self.device)
@@ -394,7 +395,7 @@ class Trainer:
 
     def evaluate(self) -> dict:
         config, c = self.config, self.counters
-        env = make_env(config.env, config.seed + 100_000 + c.step)
+        env = make_task_env(config.env, config.seed + 100_000 + c.step, config.objective)
         returns, successes, episodes = [], [], []
         # the first episode's simulator states, for the service's policy video (rendered by the
         # render worker, never here)
@@ -453,7 +454,7 @@ class Trainer:
         enters the buffer, so no labelled or candidate segment shares a transition with them, and
         the run's own draws (its env, numpy and torch streams) are untouched."""
         config, step = self.config, self.counters.step
-        env = make_env(config.env, config.seed + 200_000 + step)
+        env = make_task_env(config.env, config.seed + 200_000 + step, config.objective)
         noise = torch.Generator(device=self.device).manual_seed(config.seed * 1_000_003 + step)
         act = functools.partial(self.agent.act, generator=noise)
         return list(eval_episodes) + [_rollout(env, act)[2:] for _ in range(config.heldout_episodes)]

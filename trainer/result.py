@@ -21,6 +21,7 @@ import torch
 from . import checkpoint
 from .config import MrnConfig, RuneConfig, SurfConfig, TrainConfig
 from .envs import Env, make_env
+from .objectives import make_task_env
 from .reward_model import RewardConfig, RewardEnsemble
 from .sac import SAC, SACConfig
 
@@ -78,7 +79,7 @@ class RunResult:
 
     def make_env(self, seed: int = 0) -> Env:
         """The run's task, for rolling the policy out."""
-        return make_env(self.config.env, seed)
+        return make_task_env(self.config.env, seed, self.config.objective)
 
 
 def load_run(run_dir: str | Path, device: str = "cpu") -> RunResult:
