@@ -47,7 +47,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import bench_queries  # noqa: E402  (this folder is on the path when run as a script)
+from queries import curves, report, runner  # noqa: E402  (this folder is on the path when run as a script)
 from launcher.processes import Child, admin_token, make_token, spawn, stop, wait_healthy  # noqa: E402
 from trainer.stopping import Stopped, stop_on_signals  # noqa: E402
 
@@ -191,12 +191,12 @@ def _accuracy(eval_csv: Path) -> float | None:
     where the run's eval.csv was not kept (results from before it was)."""
     if not eval_csv.exists():
         return None
-    value = bench_queries.run_accuracy(bench_queries.read_curve(eval_csv))
+    value = curves.run_accuracy(curves.read_curve(eval_csv))
     return None if math.isnan(value) else round(value, 4)
 
 
 def progress(train_csv: Path) -> str:
-    return bench_queries.progress(train_csv, total=None)
+    return runner.progress(train_csv, total=None)
 
 
 def aggregate(results: Path, env: str) -> list[dict]:
@@ -271,7 +271,7 @@ PACE_PAGE = ROOT / "docs" / "benchmarks" / "pace.md"
 
 
 def write_readme(table: str) -> None:
-    bench_queries.write_readme(table, README_START, README_END, PACE_PAGE)
+    report.write_readme(table, README_START, README_END, PACE_PAGE)
 
 
 def main() -> None:

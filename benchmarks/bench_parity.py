@@ -37,7 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_queries import ROOT, execute, read_curve
+from queries.curves import read_curve
+from queries.paths import ROOT
+from queries.runner import execute
 
 RESULTS = ROOT / "benchmarks" / "results"
 OLD_RUNS = RESULTS / "queries-b400" / "runs"  # bench-queries' runs of the budget-400 profile

@@ -13,34 +13,34 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-import bench_queries  # noqa: E402
+from queries import compare, curves, paths, plots, report, runner, stats  # noqa: E402
 
 
 def test_probability_of_improvement_counts_pairs_and_ties():
-    above = bench_queries.probability_of_improvement(np.array([5.0, 6, 7]), np.array([1.0, 2, 3]))
+    above = stats.probability_of_improvement(np.array([5.0, 6, 7]), np.array([1.0, 2, 3]))
     assert above[0] == 1.0 and above[1] == 1.0  # every resample is above too
-    tied = bench_queries.probability_of_improvement(np.array([1.0, 2, 3]), np.array([1.0, 2, 3]))
+    tied = stats.probability_of_improvement(np.array([1.0, 2, 3]), np.array([1.0, 2, 3]))
     assert tied[0] == pytest.approx(0.5) and tied[1] < 0.5 < tied[2]
-    p, low, high = bench_queries.probability_of_improvement(np.array([3.0, 4, 5, 6, 7]), np.array([0.0, 1, 2, 3, 4]))
+    p, low, high = stats.probability_of_improvement(np.array([3.0, 4, 5, 6, 7]), np.array([0.0, 1, 2, 3, 4]))
     assert p == pytest.approx(23 / 25) and low < p <= high  # 22 pairs above, 2 ties, of 25
 
 
 def test_intervals_hold_the_statistic_and_iqm_resists_an_outlier():
-    mean, low, high = bench_queries.interval(np.array([1.0, 2, 3, 4, 5]), "mean")
+    mean, low, high = stats.interval(np.array([1.0, 2, 3, 4, 5]), "mean")
     assert mean == 3.0 and 1.0 <= low < 3.0 < high <= 5.0
-    iqm, _, _ = bench_queries.interval(np.array([1.0, 2, 3, 4, 500]), "iqm")
+    iqm, _, _ = stats.interval(np.array([1.0, 2, 3, 4, 500]), "iqm")
     assert iqm < 5.0  # the middle half: one wild seed does not carry it
-    one = bench_queries.interval(np.array([7.0]), "mean")
+    one = stats.interval(np.array([7.0]), "mean")
     assert one[0] == 7.0 and math.isnan(one[1])  # one seed: no interval
-    assert bench_queries.interval(np.array([0.0] * 5), "mean") == (0.0, 0.0, 0.0)  # five alike: a point
+    assert stats.interval(np.array([0.0] * 5), "mean") == (0.0, 0.0, 0.0)  # five alike: a point
 
 
 def test_rank_correlation_orders_and_refuses_too_few_pairs():
     x = np.arange(8.0)
-    rho, low, high, p = bench_queries.rank_correlation(x, x ** 3)
+    rho, low, high, p = stats.rank_correlation(x, x ** 3)
     assert rho == pytest.approx(1.0) and low == pytest.approx(1.0) and high == pytest.approx(1.0) and p < 0.01
-    assert bench_queries.rank_correlation(x, -x)[0] == pytest.approx(-1.0)
-    assert all(math.isnan(v) for v in bench_queries.rank_correlation(x[:3], x[:3]))
+    assert stats.rank_correlation(x, -x)[0] == pytest.approx(-1.0)
+    assert all(math.isnan(v) for v in stats.rank_correlation(x[:3], x[:3]))
 
 
 def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float],
@@ -53,12 +53,12 @@ def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[floa
 
 
 def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
     runs = []
     for seed in range(5):
         for scheme, base in (("duo", 0.6), ("uniform", 0.5)):
-            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            run = runner.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
             accuracy = base + 0.02 * seed
             # before the first label the accuracy does not count (counted, it would reverse the
             # order); half time's return is the opposite order of the final one, so the third
@@ -66,9 +66,9 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
             _curve(run.result, steps, [0, 50, 100], [0.95 - 0.1 * seed, accuracy, accuracy],
                    [0, 100 - 10 * accuracy, 1000 * accuracy])
             runs.append(run)
-    sac = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)  # no learned reward: left out
+    sac = runner.Run("walker", "walker_walk", "sac", "oracle", 100, 0)  # no learned reward: left out
     _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
-    rows = bench_queries.mechanism_vs_outcome(bench_queries.groups([*runs, sac]))
+    rows = compare.mechanism_vs_outcome(curves.groups([*runs, sac]))
     [row] = rows
     assert row["env"] == "walker_walk" and row["runs"] == 10
     assert row["mean_accuracy_vs_final_rho"] == 1.0 and row["early_accuracy_vs_final_rho"] == 1.0
@@ -78,54 +78,54 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
     for run in runs[1::2]:
         _curve(run.result, steps, [0, 50, 100], [0.95, 0.5 + 0.02 * run.seed, 0.5 + 0.02 * run.seed],
                [0, 0, 500 - 10 * run.seed])
-    [row] = bench_queries.mechanism_vs_outcome(bench_queries.groups([*runs, sac]))
+    [row] = compare.mechanism_vs_outcome(curves.groups([*runs, sac]))
     assert row["within_schemes"] == "duo 1.00; uniform -1.00"
     assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
     assert (tmp_path / "mechanism-walker_walk.png").stat().st_size > 0
-    assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in bench_queries.mechanism_lines(rows)
+    assert "| walker_walk | 10 | 1.00 [1.00, 1.00]" in report.mechanism_lines(rows)
     # the held-out column stays empty for runs from before it (none here has it)
-    assert bench_queries.mechanism_lines([row]).endswith("| duo 1.00; uniform -1.00 | - (0) |")
+    assert report.mechanism_lines([row]).endswith("| duo 1.00; uniform -1.00 | - (0) |")
 
 
 def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
     for seed, sessions in zip(range(4), (10, 12, 14, 16), strict=True):
-        run = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
+        run = runner.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
         _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions)
-    assert bench_queries.duo_spread("walker_walk") is None  # seed 4 is not finished
-    assert not [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS)) if r.env == "walker_walk"]
-    last = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 4)
+    assert runner.duo_spread("walker_walk") is None  # seed 4 is not finished
+    assert not [r for r in runner.plan(["spread"], list(runner.SEEDS)) if r.env == "walker_walk"]
+    last = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 4)
     _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], 8)
-    assert bench_queries.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
-    spread = [r for r in bench_queries.plan(["spread"], list(bench_queries.SEEDS))
+    assert runner.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
+    spread = [r for r in runner.plan(["spread"], list(runner.SEEDS))
               if r.env == "walker_walk" and r.part == "spread"]
     assert len(spread) == 20 and {r.per_session for r in spread} == {8} and spread[0].name.endswith("-q8-s0")
 
 
 def test_the_best_variant_runs_on_cheetah_once_every_variant_has_five_seeds(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
     finals = {"duo-sign": 200, "duo-pretanh": 260, "duo-kq": 250, "duo-ev90": 100}
-    variants = [bench_queries.Run("variants", "walker_walk", scheme, "oracle", 100, seed)
-                for scheme in bench_queries.VARIANTS for seed in bench_queries.SEEDS]
+    variants = [runner.Run("variants", "walker_walk", scheme, "oracle", 100, seed)
+                for scheme in runner.VARIANTS for seed in runner.SEEDS]
     for run in variants[:-1]:
         _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, finals[run.scheme] + run.seed])
-    assert bench_queries.best_variant() is None and bench_queries.plan(["best"], list(bench_queries.SEEDS)) == []
+    assert runner.best_variant() is None and runner.plan(["best"], list(runner.SEEDS)) == []
     last = variants[-1]
     _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 1000])  # lifts duo-ev90 to a mean of 281
-    assert bench_queries.best_variant() == "duo-ev90"  # above duo-pretanh's 262
+    assert runner.best_variant() == "duo-ev90"  # above duo-pretanh's 262
     last.result.unlink()
     _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 104])
-    assert bench_queries.best_variant() == "duo-pretanh"
-    best = bench_queries.plan(["best"], list(bench_queries.SEEDS))
-    assert [(r.env, r.scheme, r.seed) for r in best] == [("cheetah_run", "duo-pretanh", s) for s in bench_queries.SEEDS]
+    assert runner.best_variant() == "duo-pretanh"
+    best = runner.plan(["best"], list(runner.SEEDS))
+    assert [(r.env, r.scheme, r.seed) for r in best] == [("cheetah_run", "duo-pretanh", s) for s in runner.SEEDS]
 
 
 def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     saved = []
     real_savefig = matplotlib.figure.Figure.savefig
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
@@ -133,14 +133,14 @@ def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tm
     steps = [0, 30_000, 60_000]
     runs = []
     for seed in range(2):
-        duo = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
+        duo = runner.Run("walker", "walker_walk", "duo", "oracle", 100, seed)
         _curve(duo.result, steps, [0, 40 + 20 * seed, 100], [0.5, 0.7, 0.6 + 0.1 * seed], [0, 100, 200])
-        uniform = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 100, seed)
+        uniform = runner.Run("walker", "walker_walk", "uniform", "oracle", 100, seed)
         _curve(uniform.result, steps, [0, 100, 100], [0.5, 0.7, 0.5], [0, 100, 150])
         runs += [duo, uniform]
-    sac = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
+    sac = runner.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
     _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
-    bench_queries.plot(bench_queries.groups([*runs, sac]))
+    plots.plot(curves.groups([*runs, sac]))
     assert (tmp_path / "walker-walker_walk.png").stat().st_size > 0
     [fig] = saved
     axes = {ax.get_title(): ax for ax in fig.axes}
@@ -155,17 +155,17 @@ def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tm
 
 
 def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
 
     def runs(part: str, env: str, scheme: str, finals: list[float], accuracy: float = 0.6) -> None:
         for seed, final in enumerate(finals):
-            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            run = runner.Run(part, env, scheme, "oracle", 100, seed)
             _curve(run.result, steps, [0, 100, 100], [0.5, accuracy, accuracy], [0, 1, final])
 
     def decisions() -> dict[str, dict]:
-        plan = bench_queries.plan(["walker", "cheetah", "variants", "best"], list(bench_queries.SEEDS))
-        return {r["variant"]: r for r in bench_queries.variant_decisions(bench_queries.groups(plan))}
+        plan = runner.plan(["walker", "cheetah", "variants", "best"], list(runner.SEEDS))
+        return {r["variant"]: r for r in compare.variant_decisions(curves.groups(plan))}
 
     runs("walker", "walker_walk", "duo", [100, 101, 102, 103], accuracy=0.6)
     runs("variants", "walker_walk", "duo-sign", [200] * 5, accuracy=0.7)
@@ -175,7 +175,7 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
     for seed in (2, 3, 4):
         (tmp_path / "runs" / "walker_walk").joinpath(f"duo-sign-oracle-b100-s{seed}.csv").unlink()  # one seed: a mean, no interval yet
     assert "| duo-sign | 1 | 200 | - | 0.700 (0.600) | 0 | - | - | waits: 1 of 5 seeds on walker_walk |" in \
-        bench_queries.variant_lines(list(decisions().values()))
+        report.variant_lines(list(decisions().values()))
     runs("variants", "walker_walk", "duo-sign", [200, 201, 202, 203, 204], accuracy=0.7)
     runs("variants", "walker_walk", "duo-pretanh", [150] * 5)
     runs("variants", "walker_walk", "duo-kq", [90] * 5)
@@ -197,12 +197,12 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
     rows = decisions()
     assert rows["duo-sign"]["decision"].startswith("becomes the default")
     assert rows["duo-sign"]["cheetah_seeds"] == 5 and rows["duo-sign"]["cheetah_p"] == 1.0
-    assert "| duo-sign | 5 | 202 | 1.00 [1.00, 1.00] | 0.700 (0.600) | 5 | 122 |" in bench_queries.variant_lines(list(rows.values()))
+    assert "| duo-sign | 5 | 202 | 1.00 [1.00, 1.00] | 0.700 (0.600) | 5 | 122 |" in report.variant_lines(list(rows.values()))
     # the best variant only a little ahead of duo on walker: below the bar, duo stays the default
     runs("variants", "walker_walk", "duo-sign", [99, 103, 105, 100, 106])
     runs("variants", "walker_walk", "duo-pretanh", [98] * 5)
     row = decisions()["duo-sign"]
-    assert row["walker_p"] < bench_queries.ADOPT_P and row["decision"].startswith("stays a named variant: P(> duo)")
+    assert row["walker_p"] < compare.ADOPT_P and row["decision"].startswith("stays a named variant: P(> duo)")
     assert (tmp_path / "variants.csv").read_text().count("\n") == 5
 
 
@@ -245,26 +245,26 @@ def test_bench_pace_keeps_a_finished_runs_curve_and_accuracy(tmp_path):
 
 
 def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_duo(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 5000, 60_000]
-    for seed in bench_queries.SEEDS:
+    for seed in runner.SEEDS:
         for part, scheme, per_session, final, accuracy in (("walker", "duo", 0, 300 + seed, 0.66),
                                                            ("walker", "uniform", 0, 100 + 3 * seed, 0.55),
                                                            ("spread", "uniform", 7, 200 + seed, 0.62)):
-            run = bench_queries.Run(part, "walker_walk", scheme, "oracle", 100, seed, per_session=per_session)
+            run = runner.Run(part, "walker_walk", scheme, "oracle", 100, seed, per_session=per_session)
             # duo spent its 100 in 14 sessions: the spread runs ask 100 / 14, 7 a session; a seed's
             # runs share their first 5000 steps
             _curve(run.result, steps, [0, 0, 100], [0.5, accuracy, accuracy], [0, seed, final], sessions=14)
-    plan = bench_queries.plan(["walker", "spread"], list(bench_queries.SEEDS))
+    plan = runner.plan(["walker", "spread"], list(runner.SEEDS))
     # each seed's spread runs follow duo's rerun of the seed where the task has one, so the two
     # run on one host; a rerun that the control part names too is planned once
     spread = [(r.part, r.scheme, r.seed) for r in plan if r.part != "walker"]
-    assert spread[:4] == [("spread", s, 0) for s in bench_queries.BASELINES]  # walker_walk's seed 0 has no rerun
-    assert spread[14:19] == [("control", "duo", 3)] + [("spread", s, 3) for s in bench_queries.BASELINES]
-    both = bench_queries.plan(["spread", "control"], [3])
-    assert len(spread) == 20 + 4 and both == bench_queries.plan(["spread"], [3]) + [bench_queries.control_run("cheetah_run", 3)]
-    assert bench_queries.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | | | |")
-    [row] = bench_queries.spread_comparison(bench_queries.groups(plan))
+    assert spread[:4] == [("spread", s, 0) for s in runner.BASELINES]  # walker_walk's seed 0 has no rerun
+    assert spread[14:19] == [("control", "duo", 3)] + [("spread", s, 3) for s in runner.BASELINES]
+    both = runner.plan(["spread", "control"], [3])
+    assert len(spread) == 20 + 4 and both == runner.plan(["spread"], [3]) + [runner.control_run("cheetah_run", 3)]
+    assert report.spread_lines([]).endswith("| no spread run has finished yet | | | | | | | | | | | |")
+    [row] = compare.spread_comparison(curves.groups(plan))
     assert (row["env"], row["scheme"], row["per_session"], row["seeds"]) == ("walker_walk", "uniform", 7, 5)
     assert (row["burst_mean"], row["spread_mean"], row["duo_mean"]) == (106, 202, 302)
     assert row["spread_p"] == 1.0 and row["duo_p"] == 1.0  # spreading lifts uniform, DUO still ahead
@@ -275,42 +275,42 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     assert row["duo_minus_spread_sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
     assert row["spread_minus_burst_first_5000_steps_shared"] is True
     assert ("| walker_walk | uniform | 7 | 5 | 106 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
-            "1.00 [1.00, 1.00] | 100 98 96 94 92 (p 0.031) | 100 100 100 100 100 (p 0.031) |") in bench_queries.spread_lines([row])
+            "1.00 [1.00, 1.00] | 100 98 96 94 92 (p 0.031) | 100 100 100 100 100 (p 0.031) |") in report.spread_lines([row])
     assert (tmp_path / "spread.csv").read_text().count("\n") == 2
     # one seed in, on another host than the run it is set beside: no p, and the host said
-    other_host = bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, 0, per_session=7)
+    other_host = runner.Run("spread", "walker_walk", "uniform", "oracle", 100, 0, per_session=7)
     for seed in range(1, 5):
-        bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, seed, per_session=7).result.unlink()
+        runner.Run("spread", "walker_walk", "uniform", "oracle", 100, seed, per_session=7).result.unlink()
     _curve(other_host.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 99, 150], sessions=14)
-    [one] = bench_queries.spread_comparison(bench_queries.groups(plan))
+    [one] = compare.spread_comparison(curves.groups(plan))
     assert one["seeds"] == 1 and math.isnan(one["duo_p"])
-    assert "| - | 50* | 150* |" in bench_queries.spread_lines([one])
+    assert "| - | 50* | 150* |" in report.spread_lines([one])
     # seed 1's spread run ran on a later host, where duo's control rerun of seed 1 also ran: DUO's
     # side of that seed is the rerun (the run that shared its start), not duo's own run
-    rerun = bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True)
+    rerun = runner.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True)
     _curve(rerun.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 400], sessions=14)
-    later = bench_queries.Run("spread", "walker_walk", "uniform", "oracle", 100, 1, per_session=7)
+    later = runner.Run("spread", "walker_walk", "uniform", "oracle", 100, 1, per_session=7)
     _curve(later.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 250], sessions=14)
-    [two] = bench_queries.spread_comparison(bench_queries.groups(bench_queries.plan(
-        ["walker", "spread", "control"], list(bench_queries.SEEDS))))
+    [two] = compare.spread_comparison(curves.groups(runner.plan(
+        ["walker", "spread", "control"], list(runner.SEEDS))))
     assert two["duo_minus_spread_differences"] == "150 150"  # 300 - 150 on seed 0, 400 - 250 (not 301 - 250) on 1
     assert two["spread_minus_burst_differences"] == "50 147" and two["duo_minus_spread_first_5000_steps_shared"] is False
     # the pair on one host is told from the one that crossed: seed 1's spread run shares the
     # rerun's start, not the start of seed 1 at 20 a session
-    assert "| 50* 147* (p 0.250) | 150* 150 (p 0.250; one host: 1 of 1 ahead) |" in bench_queries.spread_lines([two])
+    assert "| 50* 147* (p 0.250) | 150* 150 (p 0.250; one host: 1 of 1 ahead) |" in report.spread_lines([two])
     # the figure's points: each seed's difference, filled where its pair shared the start
-    points = {(p["comparison"], p["seed"]): (p["difference"], p["same_start"]) for p in bench_queries.spread_points([two])}
+    points = {(p["comparison"], p["seed"]): (p["difference"], p["same_start"]) for p in plots.spread_points([two])}
     assert points == {("duo_minus_spread", 0): (150.0, False), ("duo_minus_spread", 1): (150.0, True),
                       ("spread_minus_burst", 0): (50.0, False), ("spread_minus_burst", 1): (147.0, False)}
-    bench_queries.plot_spread([two])
+    plots.plot_spread([two])
     assert (tmp_path / "spread-pairs.png").stat().st_size > 10_000
     # a Meta-World task's success rates keep their two digits
     drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
-    assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in bench_queries.spread_lines([drawer])
+    assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in report.spread_lines([drawer])
 
 
 def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     out = tmp_path / "out"
     out.mkdir()
     (out / "summary.json").write_text(json.dumps({"step": 4000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
@@ -318,33 +318,33 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     # the third episode held a 1000-second pause: the median rate over episodes does not see it
     (out / "train.csv").write_text(f"{header},wall_s\n1000,1,5,nan,0,0,nan,60.0,20.0\n2000,2,6,nan,0,0,nan,55.0,40.0\n"
                                    "3000,3,7,nan,0,0,nan,2.9,1040.0\n4000,4,7,nan,0,0,nan,3.8,1065.0\n")
-    run = bench_queries.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
+    run = runner.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
     run.result.parent.mkdir(parents=True)
-    bench_queries.record_machine(out, run)
+    runner.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "wall_s": 1065.0, "steps_per_s_median": 40.0}
     # a train.csv from before wall_s keeps the old figure, named as what it is
     (out / "train.csv").write_text(f"{header}\n1000,1,5,nan,0,0,nan,60.0\n2000,2,6,nan,0,0,nan,52.0\n")
-    bench_queries.record_machine(out, run)
+    runner.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_since_last_start": 52.0}
     # a run since issue 37 also keeps what its mechanisms cost it
     (out / "summary.json").write_text(json.dumps({"machine": {"cpu": "AMD EPYC"}, "method": "duo+mrn",
                                                   "reward_fit_s": 31.5, "mrn_updates": 300, "mrn_s": 80.2}))
-    bench_queries.record_machine(out, run)
+    runner.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept["method"] == "duo+mrn" and kept["mrn_updates"] == 300 and kept["mrn_s"] == 80.2
     assert kept["reward_fit_s"] == 31.5
 
 
 def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_for(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
     for scheme, seeds in (("duo", range(5)), ("entropy", range(2)), ("sac", [0, 2])):
         for seed in seeds:
-            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            run = runner.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
             _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions=14)
-    rows = {line.split(" | ")[0].lstrip("| "): line for line in bench_queries.status_lines().splitlines()[2:]}
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in runner.status_lines().splitlines()[2:]}
     assert rows["walker"] == "| walker | 9 of 30 | seeds 0-4 of duo; seeds 0-1 of entropy; seeds 0, 2 of SAC |"
     assert rows["spread, walker_walk"] == "| spread, walker_walk | 0 of 20 | 7 a session |"
     assert rows["spread, cheetah_run"] == "| spread, cheetah_run | 0 of 20 | waits for the task's five duo runs |"
@@ -354,8 +354,8 @@ def test_the_status_counts_each_parts_finished_runs_and_says_what_a_part_waits_f
     # the control part reruns duo on two tasks: its finished seeds are named task by task
     for env, seeds in (("walker_walk", (1, 2, 3, 4)), ("cheetah_run", (0,))):
         for seed in seeds:
-            _curve(bench_queries.control_run(env, seed).result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions=14)
-    rows = {line.split(" | ")[0].lstrip("| "): line for line in bench_queries.status_lines().splitlines()[2:]}
+            _curve(runner.control_run(env, seed).result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], sessions=14)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in runner.status_lines().splitlines()[2:]}
     assert rows["control"] == "| control | 5 of 9 | seeds 1-4 of duo on walker_walk; seed 0 of duo on cheetah_run |"
 
 
@@ -364,10 +364,10 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
     variant has ended, start as soon as it has, on the core it freed; a failed run starts no more."""
     import threading
 
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     finals = {"duo-sign": 200, "duo-pretanh": 260, "duo-kq": 250, "duo-ev90": 100}
     lock, going, log = threading.Lock(), set(), []
-    slow = bench_queries.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 0)
+    slow = runner.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 0)
     release_slow = threading.Event()
 
     def fake_execute(run, runs_dir):
@@ -389,9 +389,9 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
             release_slow.set()
         return True
 
-    started = bench_queries.run_all(["variants", "best"], list(bench_queries.SEEDS), 2, None, tmp_path / "runs",
+    started = runner.run_all(["variants", "best"], list(runner.SEEDS), 2, None, tmp_path / "runs",
                                     execute_run=fake_execute)
-    assert started == 25 and all(r.result.exists() for r in bench_queries.plan(["variants", "best"], [0, 1, 2, 3, 4]))
+    assert started == 25 and all(r.result.exists() for r in runner.plan(["variants", "best"], [0, 1, 2, 3, 4]))
     starts = [(run, busy) for event, run, busy in log if event == "start"]
     assert len(starts) == 25 and len({run for run, _ in starts}) == 25  # each run once
     assert max(busy for _, busy in starts) == 2
@@ -414,24 +414,24 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
         time.sleep(0.5)  # the one beside it ends after the failure is seen
         return True
 
-    assert bench_queries.run_all(["variants"], [0], 2, None, tmp_path / "runs", execute_run=failing) == 2
-    assert bench_queries.run_all(["variants"], [0], 2, 1, tmp_path / "runs", execute_run=failing) == 1
+    assert runner.run_all(["variants"], [0], 2, None, tmp_path / "runs", execute_run=failing) == 2
+    assert runner.run_all(["variants"], [0], 2, 1, tmp_path / "runs", execute_run=failing) == 1
 
     # interrupted runs go on first, then the plan's order: here the plan's third and fourth
-    for run in bench_queries.plan(["variants"], [0])[2:]:
+    for run in runner.plan(["variants"], [0])[2:]:
         (tmp_path / "runs" / run.env / run.name / "checkpoint").mkdir(parents=True)
         (tmp_path / "runs" / run.env / run.name / "checkpoint" / "state.pt").write_bytes(b"")
     log.clear()
-    assert bench_queries.run_all(["variants"], [0], 1, 2, tmp_path / "runs", execute_run=failing) == 1
-    assert log == [bench_queries.plan(["variants"], [0])[2]]
+    assert runner.run_all(["variants"], [0], 1, 2, tmp_path / "runs", execute_run=failing) == 1
+    assert log == [runner.plan(["variants"], [0])[2]]
 
 
 def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
 
     def finish(part: str, env: str, scheme: str, seed: int, machine: dict | None) -> None:
-        run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+        run = runner.Run(part, env, scheme, "oracle", 100, seed)
         _curve(run.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
         if machine is not None:
             run.result.with_suffix(".machine.json").write_text(json.dumps(machine))
@@ -442,26 +442,26 @@ def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp
     finish("walker", "walker_walk", "duo", 2, {"steps_per_s_since_last_start": 50.0})
     finish("walker", "walker_walk", "duo", 3, None)  # kept no record: not counted
     finish("cheetah", "cheetah_run", "duo", 0, {"wall_s": 600.0, "steps_per_s_median": 100.0})
-    runs = bench_queries.plan(["walker"], list(bench_queries.SEEDS))  # 30 runs, 4 finished
+    runs = runner.plan(["walker"], list(runner.SEEDS))  # 30 runs, 4 finished
     # 26 walker runs at the median 1200 s, two at a time: 26 * 1200 / 2 s = 4.33 h; cheetah's
     # finished run counts for nothing here since no cheetah run is asked
-    assert bench_queries.time_left(runs, 2) == \
+    assert runner.time_left(runs, 2) == \
         "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3))"
-    runs = bench_queries.plan(["cheetah", "quadruped"], [0])  # cheetah: 5 left at 600 s; quadruped untimed
-    assert bench_queries.time_left(runs, 1) == ("11 runs to go: about 0.8 h at --jobs 1 (cheetah_run 10 min a run "
+    runs = runner.plan(["cheetah", "quadruped"], [0])  # cheetah: 5 left at 600 s; quadruped untimed
+    assert runner.time_left(runs, 1) == ("11 runs to go: about 0.8 h at --jobs 1 (cheetah_run 10 min a run "
                                                 "(median of 1)); 6 more on quadruped_walk, not yet timed")
-    for r in bench_queries.plan(["cheetah"], [0]):
+    for r in runner.plan(["cheetah"], [0]):
         _curve(r.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
-    assert bench_queries.time_left(bench_queries.plan(["cheetah"], [0]), 2) == "nothing left to run"
+    assert runner.time_left(runner.plan(["cheetah"], [0]), 2) == "nothing left to run"
 
 
 def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_probability(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
 
     def finish(scheme: str, finals: list[float], asked: int = 100, bf16: list[bool | None] | None = None) -> None:
         for seed, final in enumerate(finals):
-            run = bench_queries.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
+            run = runner.Run("walker", "walker_walk", scheme, "oracle", 100, seed)
             _curve(run.result, steps, [0, asked, asked], [0.5, 0.7, 0.7], [0, 1, final], sessions=5 + seed)
             if bf16 is not None and bf16[seed] is not None:
                 run.result.with_suffix(".machine.json").write_text(json.dumps({"cpu": "x", "sac_bf16": bf16[seed]}))
@@ -469,7 +469,7 @@ def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_proba
     finish("duo", [200, 210, 220, 230, 240], bf16=[True, True, False, None, None])
     finish("uniform", [100, 110, 120, 130, 240])  # one tie with duo's best seed
     finish("entropy", [150, 150, 150, 150, 150], asked=60)  # stopped short of its budget
-    summary = {r["label"]: r for r in bench_queries.aggregate(bench_queries.plan(["walker"], list(bench_queries.SEEDS)))}
+    summary = {r["label"]: r for r in compare.aggregate(runner.plan(["walker"], list(runner.SEEDS)))}
     assert set(summary) == {"duo", "uniform", "entropy"}  # no cell for the runs that have not finished
     duo, uniform, entropy = summary["duo"], summary["uniform"], summary["entropy"]
     assert duo["seeds"] == 5 and duo["final_mean"] == 220 and duo["final_ci_low"] < 220 < duo["final_ci_high"]
@@ -479,24 +479,24 @@ def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_proba
     assert uniform["duo_p_improvement"] == pytest.approx(20.5 / 25)  # 20 pairs above, one tie, four below
     assert entropy["budget_spent"] is False and entropy["queries_asked_max"] == 60
     assert entropy["duo_p_improvement"] == 1.0 and entropy["final_ci_low"] == entropy["final_ci_high"] == 150
-    table = bench_queries.markdown(list(summary.values()))
+    table = report.markdown(list(summary.values()))
     assert "| walker | walker_walk | entropy | 5 | 150 [150, 150] | 150 [150, 150] | 60 | 0.700 | 1.00 [1.00, 1.00] |" in table
     written = (tmp_path / "summary.csv").read_text().splitlines()
     assert len(written) == 4 and "sac_float32_runs" in written[0]
 
 
 def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probability(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
 
     def finish(part: str, env: str, scheme: str, finals: list[float]) -> None:
         for seed, final in enumerate(finals):
-            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            run = runner.Run(part, env, scheme, "oracle", 100, seed)
             _curve(run.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, final])
 
     def rows() -> dict[str, dict]:
-        plan = bench_queries.plan(["walker", "cheetah", "variants", "best"], list(bench_queries.SEEDS))
-        return {r["scheme"]: r for r in bench_queries.across_tasks(bench_queries.groups(plan))}
+        plan = runner.plan(["walker", "cheetah", "variants", "best"], list(runner.SEEDS))
+        return {r["scheme"]: r for r in compare.across_tasks(curves.groups(plan))}
 
     # walker's SAC mean is 100, cheetah's 200: a return of 50 on walker and of 100 on cheetah are both 0.5
     for part, env, scale in (("walker", "walker_walk", 1), ("cheetah", "cheetah_run", 2)):
@@ -506,7 +506,7 @@ def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probabi
             finish(part, env, scheme, [scale * x for x in (10, 20, 30, 40, 50)])  # one seed ties duo's
         if part == "walker":
             finish(part, env, "qpa", [60] * 5)  # above duo on walker
-    assert bench_queries.across_tasks(bench_queries.groups(bench_queries.plan(["walker"], [0]))) == []
+    assert compare.across_tasks(curves.groups(runner.plan(["walker"], [0]))) == []
     assert set(rows()["duo"]["tasks"].split(",")) == {"walker_walk"}  # cheetah lacks qpa: not counted yet
     finish("cheetah", "cheetah_run", "qpa", [40] * 5)  # below duo on cheetah (0.2 of its SAC)
     got = rows()
@@ -516,9 +516,9 @@ def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probabi
     assert got["qpa"]["mean"] == pytest.approx(0.4) and got["qpa"]["duo_p"] == 0.5  # 0 on walker, 1 on cheetah
     assert got["qpa"]["duo_p_low"] == got["qpa"]["duo_p_high"] == 0.5  # no spread within a task: none to resample
     assert "| qpa | walker_walk, cheetah_run | 10 | 0.40 [0.40, 0.40] | 0.40 [0.40, 0.40] | 0.50 [0.50, 0.50] |" \
-        in bench_queries.across_lines(list(got.values()))
+        in report.across_lines(list(got.values()))
     # DUO's best variant joins once chosen, over the tasks it ran on
-    for scheme in bench_queries.VARIANTS:
+    for scheme in runner.VARIANTS:
         finish("variants", "walker_walk", scheme, [70 if scheme == "duo-kq" else 30] * 5)
     finish("best", "cheetah_run", "duo-kq", [100] * 5)
     variant = rows()["duo-kq (DUO's best variant)"]
@@ -551,41 +551,41 @@ def test_execute_keeps_a_finished_runs_curve_answers_and_machine_and_nothing_of_
     the trainer leaves in its folder; the trainer itself is tested in test_loop): a finished run's
     curve, answers and machine are kept beside each other with nothing half-written left; a
     failed one keeps nothing and says so."""
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(paths, "RESULTS", tmp_path / "results")
     fake = tmp_path / "python"
     fake.write_text(FAKE_TRAINER.format(python=sys.executable))
     fake.chmod(0o755)
-    monkeypatch.setattr(bench_queries.sys, "executable", str(fake))
-    run = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 5, 0)
-    assert bench_queries.execute(run, tmp_path / "runs")
-    assert bench_queries.read_curve(run.result)[-1]["queries"] == 5
-    assert json.loads(bench_queries.answers_path(run).read_text()) == {
+    monkeypatch.setattr(sys, "executable", str(fake))
+    run = runner.Run("walker", "walker_walk", "uniform", "oracle", 5, 0)
+    assert runner.execute(run, tmp_path / "runs")
+    assert curves.read_curve(run.result)[-1]["queries"] == 5
+    assert json.loads(runner.answers_path(run).read_text()) == {
         "answers": 5, "skip": 1, "equal": 1, "first": 1, "second": 2}
     assert json.loads(run.result.with_suffix(".machine.json").read_text()) == {
         "cpu": "fake", "sac_bf16": False, "wall_s": 100.0, "steps_per_s_median": 50.0}
     assert sorted(p.name for p in run.result.parent.iterdir()) == [
         f"{run.name}.answers.json", f"{run.name}.csv", f"{run.name}.machine.json"]
-    failed = bench_queries.Run("walker", "walker_walk", "uniform", "oracle", 5, 1)
-    assert not bench_queries.execute(failed, tmp_path / "runs")
+    failed = runner.Run("walker", "walker_walk", "uniform", "oracle", 5, 1)
+    assert not runner.execute(failed, tmp_path / "runs")
     assert not failed.result.exists() and len(list(run.result.parent.iterdir())) == 3
 
 
 def test_sign_flip_p_counts_the_sign_patterns_at_least_as_favourable():
-    assert bench_queries.sign_flip_p(np.array([1.0, 2.0, 3.0])) == 1 / 8  # only the observed signs
-    assert bench_queries.sign_flip_p(np.array([1.0, -1.0])) == 3 / 4  # means 0, 1, 0 of four are >= 0
-    assert bench_queries.sign_flip_p(np.array([5.0, 4.0, 3.0, 2.0, -1.0])) == 2 / 32  # flipping the -1 too
+    assert stats.sign_flip_p(np.array([1.0, 2.0, 3.0])) == 1 / 8  # only the observed signs
+    assert stats.sign_flip_p(np.array([1.0, -1.0])) == 3 / 4  # means 0, 1, 0 of four are >= 0
+    assert stats.sign_flip_p(np.array([5.0, 4.0, 3.0, 2.0, -1.0])) == 2 / 32  # flipping the -1 too
     # beyond 16 pairs, sampled patterns: twenty wins is far out, a symmetric set sits at the middle
-    assert bench_queries.sign_flip_p(np.ones(20)) < 1e-3
-    assert 0.45 < bench_queries.sign_flip_p(np.array([1.0, -1.0] * 10)) < 0.65
+    assert stats.sign_flip_p(np.ones(20)) < 1e-3
+    assert 0.45 < stats.sign_flip_p(np.array([1.0, -1.0] * 10)) < 0.65
 
 
 def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_baseline(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 5000, 60_000]
 
     def finish(part: str, env: str, scheme: str, finals: list[float], at_5000: list[float]) -> None:
         for seed, (final, early) in enumerate(zip(finals, at_5000)):
-            run = bench_queries.Run(part, env, scheme, "oracle", 100, seed)
+            run = runner.Run(part, env, scheme, "oracle", 100, seed)
             _curve(run.result, steps, [0, 0, 100], [0.5, 0.5, 0.6], [0, early, final])
 
     shared = [10, 20, 30, 40, 50]  # one seed's first 5000 steps are the same whatever the scheme
@@ -596,8 +596,8 @@ def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_basel
     finish("cheetah", "cheetah_run", "duo", [100] * 5, shared)
     finish("cheetah", "cheetah_run", "uniform", [150] * 5, shared)
     finish("cheetah", "cheetah_run", "sac", [500] * 5, [0] * 5)
-    plan = bench_queries.plan(["walker", "cheetah"], list(bench_queries.SEEDS))
-    rows = {(r["env"], r["baseline"]): r for r in bench_queries.paired_comparison(bench_queries.groups(plan))}
+    plan = runner.plan(["walker", "cheetah"], list(runner.SEEDS))
+    rows = {(r["env"], r["baseline"]): r for r in compare.paired_comparison(curves.groups(plan))}
     uniform = rows[("walker_walk", "uniform")]
     assert uniform["differences"] == "100 10 100 120 160" and uniform["mean_difference"] == 98
     assert uniform["duo_wins"] == 5 and uniform["sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
@@ -608,85 +608,85 @@ def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_basel
     pooled = rows[("all: walker_walk, cheetah_run", "uniform")]
     assert pooled["seeds"] == 10 and pooled["mean_difference"] == pytest.approx((0.098 - 0.1) / 2, abs=1e-3)
     assert pooled["duo_wins"] == 5 and ("all: walker_walk, cheetah_run", "qpa") not in rows  # qpa: one task only
-    table = bench_queries.paired_lines(list(rows.values()))
+    table = report.paired_lines(list(rows.values()))
     assert "| walker_walk | uniform | 5 | yes | 100 10 100 120 160 | 98 [" in table and "| 5 of 5 | 0.031 |" in table
 
 
 def test_list_names_the_step_an_unfinished_run_resumes_from(tmp_path, monkeypatch):
     import torch
 
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path / "results")
-    run = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 2)
-    assert bench_queries.checkpoint_note(run, tmp_path / "runs") == ""  # none: it starts from the beginning
+    monkeypatch.setattr(paths, "RESULTS", tmp_path / "results")
+    run = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 2)
+    assert runner.checkpoint_note(run, tmp_path / "runs") == ""  # none: it starts from the beginning
     state = tmp_path / "runs" / "walker_walk" / run.name / "checkpoint" / "state.pt"
     state.parent.mkdir(parents=True)
     torch.save({"counters": {"step": 15_000, "queries": 60}}, state)
-    assert bench_queries.checkpoint_note(run, tmp_path / "runs") == "  (resumes from step 15,000)"
+    assert runner.checkpoint_note(run, tmp_path / "runs") == "  (resumes from step 15,000)"
     state.write_bytes(b"not a checkpoint")
-    assert "does not read" in bench_queries.checkpoint_note(run, tmp_path / "runs")
+    assert "does not read" in runner.checkpoint_note(run, tmp_path / "runs")
 
 
 def test_the_control_part_runs_duo_again_under_names_of_its_own(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
-    control = bench_queries.plan(["control"], list(bench_queries.SEEDS))
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    control = runner.plan(["control"], list(runner.SEEDS))
     assert [(r.env, r.scheme, r.seed) for r in control] == [("walker_walk", "duo", s) for s in (1, 2, 3, 4)] + [
         ("cheetah_run", "duo", s) for s in range(5)]
-    duo = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 1)
+    duo = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 1)
     assert control[0].command() == duo.command()  # the same run, again
     assert control[0].name == "duo-oracle-b100-s1-rerun" and control[0].result != duo.result
     _curve(duo.result, [0, 60_000], [0, 100], [0.5, 0.6], [0, 250])
     assert not control[0].result.exists()  # duo's finished run does not count as its rerun
-    assert set(bench_queries.groups([duo, *control])) == {("walker", "walker_walk", "duo")}
+    assert set(curves.groups([duo, *control])) == {("walker", "walker_walk", "duo")}
     _curve(control[0].result, [0, 60_000], [0, 100], [0.5, 0.6], [0, 150])
-    assert ("control", "walker_walk", "duo, rerun") in bench_queries.groups(control)
+    assert ("control", "walker_walk", "duo, rerun") in curves.groups(control)
 
 
 def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_host(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 5000, 60_000]
 
-    def finish(run: bench_queries.Run, at_5000: float, final: float) -> None:
+    def finish(run: runner.Run, at_5000: float, final: float) -> None:
         _curve(run.result, steps, [0, 0, 100], [0.5, 0.5, 0.6], [0, at_5000, final])
 
-    for seed in bench_queries.SEEDS:
-        finish(bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, seed), 98.0, 300 + seed)
-    runs = bench_queries.plan(["walker", "variants", "control"], list(bench_queries.SEEDS))
-    assert bench_queries.control_comparison(bench_queries.groups(runs)) == []  # no rerun yet
-    finish(bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True), 160.0, 180)
-    finish(bench_queries.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 1), 160.0, 190)  # the rerun's host
-    finish(bench_queries.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 1), 120.0, 150)  # another host
-    [row] = bench_queries.control_comparison(bench_queries.groups(runs))
+    for seed in runner.SEEDS:
+        finish(runner.Run("walker", "walker_walk", "duo", "oracle", 100, seed), 98.0, 300 + seed)
+    runs = runner.plan(["walker", "variants", "control"], list(runner.SEEDS))
+    assert compare.control_comparison(curves.groups(runs)) == []  # no rerun yet
+    finish(runner.Run("control", "walker_walk", "duo", "oracle", 100, 1, rerun=True), 160.0, 180)
+    finish(runner.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 1), 160.0, 190)  # the rerun's host
+    finish(runner.Run("variants", "walker_walk", "duo-sign", "oracle", 100, 1), 120.0, 150)  # another host
+    [row] = compare.control_comparison(curves.groups(runs))
     assert (row["seed"], row["duo"], row["duo_rerun"], row["rerun_shares_duos_start"]) == (1, 301, 180, False)
     assert row["duo-kq_shares_duos_start"] and not row["duo-sign_shares_duos_start"]
-    assert bench_queries.control_lines([row]).splitlines()[-1] == \
+    assert report.control_lines([row]).splitlines()[-1] == \
         "| walker_walk | 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
     # a seed with no rerun: its variants are set beside duo's own run, and one whose curve is
     # duo's byte for byte says so
-    finish(bench_queries.Run("variants", "walker_walk", "duo-ev90", "oracle", 100, 4), 98.0, 250)
-    pretanh = bench_queries.Run("variants", "walker_walk", "duo-pretanh", "oracle", 100, 4)
-    pretanh.result.write_bytes(bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 4).result.read_bytes())
-    finish(bench_queries.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 4), 120.0, 200)
-    one, four = bench_queries.control_comparison(bench_queries.groups(runs))
+    finish(runner.Run("variants", "walker_walk", "duo-ev90", "oracle", 100, 4), 98.0, 250)
+    pretanh = runner.Run("variants", "walker_walk", "duo-pretanh", "oracle", 100, 4)
+    pretanh.result.write_bytes(runner.Run("walker", "walker_walk", "duo", "oracle", 100, 4).result.read_bytes())
+    finish(runner.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 4), 120.0, 200)
+    one, four = compare.control_comparison(curves.groups(runs))
     assert (one["seed"], four["seed"]) == (1, 4) and math.isnan(four["duo_rerun"])
     assert four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
-    assert bench_queries.control_lines([four]).splitlines()[-1] == \
+    assert report.control_lines([four]).splitlines()[-1] == \
         "| walker_walk | 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
     # a rerun of seed 4 on a third host: duo-kq shares its start; the variants that share duo's
     # own start are still set beside duo's own run
-    finish(bench_queries.Run("control", "walker_walk", "duo", "oracle", 100, 4, rerun=True), 120.0, 220)
-    _, four = bench_queries.control_comparison(bench_queries.groups(runs))
-    assert bench_queries.control_lines([four]).splitlines()[-1] == \
+    finish(runner.Run("control", "walker_walk", "duo", "oracle", 100, 4, rerun=True), 120.0, 220)
+    _, four = compare.control_comparison(curves.groups(runs))
+    assert report.control_lines([four]).splitlines()[-1] == \
         "| walker_walk | 4 | 304 | 220 | - | 304 (= duo) | 200 | 250 |"
     # cheetah_run: its best variant beside duo's rerun of the seed, on the variant's host
-    for seed in bench_queries.SEEDS:
-        finish(bench_queries.Run("cheetah", "cheetah_run", "duo", "oracle", 100, seed), 8.0, 140 + seed)
-    best = bench_queries.Run("best", "cheetah_run", "duo-pretanh", "oracle", 100, 2)
+    for seed in runner.SEEDS:
+        finish(runner.Run("cheetah", "cheetah_run", "duo", "oracle", 100, seed), 8.0, 140 + seed)
+    best = runner.Run("best", "cheetah_run", "duo-pretanh", "oracle", 100, 2)
     finish(best, 17.0, 90)
-    finish(bench_queries.Run("control", "cheetah_run", "duo", "oracle", 100, 2, rerun=True), 17.0, 120)
-    runs = bench_queries.plan(["walker", "variants", "control", "cheetah"], list(bench_queries.SEEDS)) + [best]
-    cheetah = [r for r in bench_queries.control_comparison(bench_queries.groups(runs)) if r["env"] == "cheetah_run"]
+    finish(runner.Run("control", "cheetah_run", "duo", "oracle", 100, 2, rerun=True), 17.0, 120)
+    runs = runner.plan(["walker", "variants", "control", "cheetah"], list(runner.SEEDS)) + [best]
+    cheetah = [r for r in compare.control_comparison(curves.groups(runs)) if r["env"] == "cheetah_run"]
     assert [r["seed"] for r in cheetah] == [2]
-    assert bench_queries.control_lines(cheetah).splitlines()[-1] == "| cheetah_run | 2 | 142 | 120 | - | 90 | - | - |"
+    assert report.control_lines(cheetah).splitlines()[-1] == "| cheetah_run | 2 | 142 | 120 | - | 90 | - | - |"
 
 
 def test_saturation_counts_the_steps_where_atanh_of_the_stored_action_misses_its_sample(tmp_path):
@@ -702,77 +702,77 @@ def test_saturation_counts_the_steps_where_atanh_of_the_stored_action_misses_its
     run = tmp_path / "cheetah_run" / "duo-oracle-b100-s0" / "checkpoint"
     run.mkdir(parents=True)
     buffer.save(run / "buffer.npz")
-    assert bench_queries.saturated_steps(run / "buffer.npz") == (2, 6, pytest.approx(11.0))
-    table = bench_queries.saturation_lines(tmp_path)
+    assert runner.saturated_steps(run / "buffer.npz") == (2, 6, pytest.approx(11.0))
+    table = runner.saturation_lines(tmp_path)
     assert "| cheetah_run | duo-oracle-b100-s0 | 2 | 6 | 11.0 |" in table
-    assert "no run checkpoint" in bench_queries.saturation_lines(tmp_path / "none")
+    assert "no run checkpoint" in runner.saturation_lines(tmp_path / "none")
 
 
 def test_holm_adjusts_a_family_step_down_and_keeps_its_order():
-    assert bench_queries.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
-    assert bench_queries.holm([0.5]) == [0.5]
-    assert bench_queries.holm([0.2, 0.9]) == pytest.approx([0.4, 0.9])  # monotone, capped at 1
-    assert bench_queries.verdict(10.0, 0.03, 0.99) == "ahead (resolved)"
-    assert bench_queries.verdict(10.0, 0.06, 0.99) == "leans ahead"
-    assert bench_queries.verdict(-3.0, 0.9, 0.2) == "leans behind"
-    assert bench_queries.verdict(-3.0, 0.99, 0.01) == "behind (resolved)"
+    assert stats.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert stats.holm([0.5]) == [0.5]
+    assert stats.holm([0.2, 0.9]) == pytest.approx([0.4, 0.9])  # monotone, capped at 1
+    assert stats.verdict(10.0, 0.03, 0.99) == "ahead (resolved)"
+    assert stats.verdict(10.0, 0.06, 0.99) == "leans ahead"
+    assert stats.verdict(-3.0, 0.9, 0.2) == "leans behind"
+    assert stats.verdict(-3.0, 0.99, 0.01) == "behind (resolved)"
 
 
 def test_method_runs_are_float32_and_compose_by_name():
-    run = bench_queries.Run("methods", "walker_walk", "duo+surf", "oracle", 100, 3, pinned=True)
+    run = runner.Run("methods", "walker_walk", "duo+surf", "oracle", 100, 3, pinned=True)
     command = run.command()
     assert command[command.index("--scheme") + 1] == "duo" and "--surf" in command and "--no-bf16" in command
     assert run.name == "duo+surf-oracle-b100-s3-f32" and run.label == "duo+surf, float32"
-    plain = bench_queries.Run("walker", "walker_walk", "duo", "oracle", 100, 3)
+    plain = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 3)
     assert "--no-bf16" not in plain.command() and plain.name == "duo-oracle-b100-s3"  # old runs keep their names
 
 
 def _five(env: str, scheme: str, finals: list[float], part: str = "methods", **kw) -> list:
     runs = []
     for seed, final in enumerate(finals):
-        run = (bench_queries.method_run(env, scheme, seed) if part == "methods"
-               else bench_queries.Run(part, env, scheme, "oracle", 100, seed, **kw))
+        run = (runner.method_run(env, scheme, seed) if part == "methods"
+               else runner.Run(part, env, scheme, "oracle", 100, seed, **kw))
         _curve(run.result, [0, 5000, 60_000], [0, 0, 100], [0.5, 0.5, 0.6], [1.0, 50.0 + seed, final], sessions=14)
         runs.append(run)
     return runs
 
 
 def test_the_methods_part_waits_for_duos_pace_and_adds_mrn_and_qpa_compositions_by_their_rules(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
-    assert bench_queries.plan(["methods"], [0]) == []  # QPA's pace is DUO's: no duo runs, no pace
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    assert runner.plan(["methods"], [0]) == []  # QPA's pace is DUO's: no duo runs, no pace
     _five("walker_walk", "duo", [100] * 5, part="walker")  # 14 sessions to spend 100: 7 a session
-    planned = {r.name for r in bench_queries.plan(["methods"], [0])}
+    planned = {r.name for r in runner.plan(["methods"], [0])}
     assert planned == {"duo-oracle-b100-s0-f32", "qpa-oracle-b100-q7-s0-f32", "surf-oracle-b100-s0-f32",
                        "rune-oracle-b100-s0-f32", "mrn-oracle-b100-s0-f32", "duo+surf-oracle-b100-s0-f32",
                        "duo+rune-oracle-b100-s0-f32"}
     for scheme in ("entropy", "disagreement", "uniform"):
         _five("walker_walk", scheme, [200, 210, 220, 230, 240], part="walker")
     _five("walker_walk", "mrn", [100, 100, 100, 100, 100])
-    assert bench_queries.mrn_beats_pebble("walker_walk") is False and "duo+mrn" not in bench_queries.compositions("walker_walk")
+    assert runner.mrn_beats_pebble("walker_walk") is False and "duo+mrn" not in runner.compositions("walker_walk")
     _five("walker_walk", "mrn", [300, 300, 300, 300, 300])
-    assert bench_queries.mrn_beats_pebble("walker_walk") is True
-    assert "duo+mrn-oracle-b100-s0-f32" in {r.name for r in bench_queries.plan(["methods"], [0])}
-    assert bench_queries.best_composition() is None  # waits for every composition's five seeds
+    assert runner.mrn_beats_pebble("walker_walk") is True
+    assert "duo+mrn-oracle-b100-s0-f32" in {r.name for r in runner.plan(["methods"], [0])}
+    assert runner.best_composition() is None  # waits for every composition's five seeds
     _five("walker_walk", "duo", [100] * 5)
     _five("walker_walk", "duo+surf", [150] * 5)
     _five("walker_walk", "duo+rune", [90] * 5)
     _five("walker_walk", "duo+mrn", [120] * 5)
-    assert bench_queries.helped_duo("walker_walk") == ["surf", "mrn"]  # rune lowered DUO's mean: QPA does not get it
-    names = {r.name for r in bench_queries.plan(["methods"], [0])}
+    assert runner.helped_duo("walker_walk") == ["surf", "mrn"]  # rune lowered DUO's mean: QPA does not get it
+    names = {r.name for r in runner.plan(["methods"], [0])}
     assert {"qpa+surf-oracle-b100-q7-s0-f32", "qpa+mrn-oracle-b100-q7-s0-f32"} <= names
     assert "qpa+rune-oracle-b100-q7-s0-f32" not in names
-    assert bench_queries.best_composition() == "duo+surf"
-    headline = bench_queries.plan(["headline"], [0])
+    assert runner.best_composition() == "duo+surf"
+    headline = runner.plan(["headline"], [0])
     assert {(r.scheme, r.seed) for r in headline} == {(s, seed) for s in ("duo+surf", "duo", "qpa") for seed in range(5, 10)}
     assert all(r.part == "methods" and r.pinned for r in headline)  # they join the five-seed cells
 
 
 def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_queries, "RESULTS", tmp_path)
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
     _five("walker_walk", "duo", [100] * 5, part="walker")
     runs = (_five("walker_walk", "duo", [100, 110, 120, 130, 140]) + _five("walker_walk", "qpa", [150, 160, 170, 180, 190])
             + _five("walker_walk", "surf", [200, 210, 220, 230, 240]) + _five("walker_walk", "rune", [101, 109, 121, 129, 141]))
-    rows = bench_queries.methods_comparison(bench_queries.groups(runs))
+    rows = compare.methods_comparison(curves.groups(runs))
     by = {r["method"]: r for r in rows}
     assert set(by) == {"surf", "rune"}  # the comparators are not rows of their own
     surf = by["surf"]
@@ -781,9 +781,9 @@ def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_pat
     assert surf["duo_holm_p_ahead"] == pytest.approx(0.0625) and surf["duo_verdict"] == "leans ahead"
     assert surf["qpa_holm_p_ahead"] == pytest.approx(0.0625) and surf["decides_default"] is False
     assert by["rune"]["qpa_verdict"] == "leans behind"
-    lines = bench_queries.methods_lines(rows)
+    lines = report.methods_lines(rows)
     assert "leans ahead: mean +100" in lines and lines.count("\n") == len(rows) + 1
-    summary = bench_queries.aggregate(runs)
+    summary = compare.aggregate(runs)
     surf_row = next(r for r in summary if r["label"] == "surf, float32")
     assert surf_row["p_over_duo"] == 1.0 and surf_row["p_over_qpa"] == 1.0
     duo_row = next(r for r in summary if r["label"] == "duo, float32")
