@@ -143,6 +143,8 @@ def test_labelling_page(world, page):
     page.wait_for_timeout(400)
     assert page.evaluate("document.getElementById('left').currentTime") != t0  # time moves
     page.wait_for_selector("#status:has-text('waiting in the queue')")  # filled in by its own request
+    # the pair on screen is counted as the labeller's own, not as "0 waiting" beside it
+    page.wait_for_selector("#status:has-text('this pair on screen')")
     page.screenshot(path=str(ARTIFACTS / "label-page.png"))
 
     # keyboard and click answers, stored with the canonical outcome whichever side was shown where
@@ -266,7 +268,7 @@ def test_dashboard(world, page):
         query = http.get("/api/v1/queries/next").json()
         http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left", "response_ms": 1200})
     log_in(page, f"{world.service.url}/admin", world.labeler)
-    page.wait_for_selector("#login-error:has-text('needs a admin token')")
+    page.wait_for_selector("#login-error:has-text('is a labeler token; this page needs an admin token')")
     page.fill("#token", world.admin)
     page.click("#login-form button[type=submit]")
     page.wait_for_selector("text=browser-run")

@@ -62,7 +62,9 @@ export async function session({ roles, onLogout, beforeLogout }) {
   if (notice) { sessionStorage.removeItem(NOTICE_KEY); error.textContent = notice; }
   const accept = (me) => {
     if (!roles.includes(me.role)) {
-      error.textContent = `This token is a ${me.role} token; this page needs a ${roles.join(" or ")} token.`;
+      const article = (word) => (/^[aeiou]/i.test(word) ? "an" : "a");
+      error.textContent = `This token is ${article(me.role)} ${me.role} token; this page needs ` +
+        `${article(roles[0])} ${roles.join(" or ")} token.`;
       return false;
     }
     $("who").textContent = `${me.name} (${me.role})`;

@@ -66,7 +66,9 @@ async function refreshStatus() {
       api("GET", "/api/v1/queries/waiting" + (RUN_ID ? `?run_id=${RUN_ID}` : "")),
       RUN_ID ? api("GET", "/api/v1/queries/waiting") : null,
     ]);
-    waiting = ` · ${w.ready} waiting in the queue`;
+    // the pair on screen is this labeller's, not the queue's: say so rather than "0 waiting" beside it
+    waiting = current ? ` · this pair on screen, ${w.ready} more waiting in the queue`
+      : ` · ${w.ready} waiting in the queue`;
     if (document.activeElement !== $("run")) fillRuns(w.runs, (all ?? w).ready);
   } catch { /* the banner reports connection problems */ }
   const pending = outbox().length;
