@@ -1,5 +1,5 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test docs run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats bench-methods test-deploy clean
+.PHONY: setup test docs run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats bench-methods bench-teach test-deploy clean
 
 setup:
 	@scripts/setup.sh
@@ -61,3 +61,6 @@ bench-methods: setup
 # The documentation site (mkdocs.yml, docs/) into site/; --strict: a broken link or a missing page fails
 docs: setup
 	.venv/bin/mkdocs build --strict
+
+bench-teach: setup
+	.venv/bin/python benchmarks/bench_teach.py $(ARGS)

@@ -35,6 +35,7 @@ nav:
       - bench-queries: benchmarks/queries.md
       - bench-methods: benchmarks/methods.md
       - bench-pace: benchmarks/pace.md
+      - bench-teach: benchmarks/teach.md
       - bench-learning: benchmarks/learning.md
       - bench-trainer, parity, first-pair, selection: benchmarks/trainer.md
       - bench-render, bench-webui: benchmarks/render.md
