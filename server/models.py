@@ -166,7 +166,7 @@ class Query(Base):
         CheckConstraint(_in("status", QUERY_STATUSES), name="status"),
         Index("ix_queries_status_id", "status", "id"),
         Index("ix_queries_run_status_id", "run_id", "status", "id"),
-        # the leasable queries in id order, for `next` (repository._lease_update): without them
+        # the leasable queries in id order, for `next` (leases._lease_update): without them
         # its candidate scan walked the primary key past every query already labelled
         Index("ix_queries_leasable_run_id", "run_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),
         Index("ix_queries_leasable_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),

@@ -8,7 +8,7 @@ from datetime import datetime, timedelta
 
 import pytest
 
-from server import repository
+from server import leases, repository
 from server.models import utcnow
 from server.repository import canonical_outcome
 from tests.server.conftest import WEBM_HEAD, auth, fake_mp4, segments
@@ -148,8 +148,9 @@ def test_next_returns_the_held_query_again(api):
 
 
 class Clock:
-    """The service's clock (`repository.utcnow`), moved only by the test: a lease's expiry then
-    does not depend on how fast a starved machine runs the requests in between."""
+    """The service's clock (`repository.utcnow`, and `leases.utcnow` for next and label), moved only
+    by the test: a lease's expiry then does not depend on how fast a starved machine runs the
+    requests in between."""
 
     def __init__(self) -> None:
         self.now = utcnow()
@@ -165,6 +166,7 @@ class Clock:
 def clock(monkeypatch) -> Clock:
     clock = Clock()
     monkeypatch.setattr(repository, "utcnow", clock)
+    monkeypatch.setattr(leases, "utcnow", clock)
     return clock
 
 

@@ -19,7 +19,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import event, func, insert, select, text
 from sqlalchemy.orm import Session
 
-from server import repository, schemas
+from server import leases, repository, schemas
 from server.auth import Principal, lookup
 from server.media import MediaStore
 from server.models import Annotator, Batch, Evaluation, Label, Query, Run
@@ -180,8 +180,8 @@ def test_a_label_while_the_run_is_marked_finished_is_no_deadlock(api, http, data
     run = api.create_run()
     batch = api.ready_batch(run["id"], 2)
     leased = api.next(api.labeler).json()["id"]
-    pause = Pause(repository._label_read_statement())
-    monkeypatch.setattr(repository, "_label_read_statement", lambda: pause)
+    pause = Pause(leases._label_read_statement())
+    monkeypatch.setattr(leases, "_label_read_statement", lambda: pause)
     labelling, label = in_thread(lambda: http.post(f"/api/v1/queries/{leased}/labels", json={"choice": "left"},
                                                    headers=auth(api.labeler)))
     assert pause.reached.wait(30)
