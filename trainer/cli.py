@@ -36,7 +36,7 @@ def _stops_on_signals(command):
 
 @_stops_on_signals
 def train(
-    env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...) or Meta-World v3 task (drawer-open, ...).")] = "walker_walk",
+    env: Annotated[str, typer.Option(help="dm_control task (walker_walk, cheetah_run, ...), Meta-World v3 task (drawer-open, ...), or a Gymnasium id (Hopper-v5, HalfCheetah-v5, ...; module:EnvId imports module first, which registers the id).")] = "walker_walk",
     scheme: Annotated[str, typer.Option(help="sac (true reward), uniform, disagreement, entropy, qpa, duo, a DUO variant (duo-sign, duo-pretanh, duo-kq, duo-ev90), a DUO ablation (duo-no-o, duo-no-u, duo-no-d), or the paper's other baselines as their code runs them: surf, rune, mrn (each with disagreement selection). The default, duo, is the benchmarks' pick (docs/benchmarks/queries.md, \"The answer\").")] = "duo",
     surf: Annotated[bool, typer.Option("--surf", help="Compose SURF's reward learning with the scheme: pseudo-labels on unlabelled pairs and temporal crops.")] = False,
     rune: Annotated[bool, typer.Option("--rune", help="Compose RUNE's exploration with the scheme: the critic's target adds a decaying bonus of the reward ensemble's spread.")] = False,
@@ -93,7 +93,7 @@ def train(
         typer.echo("note: --labels-per-query, --max-skips and --video-size apply only with --server; ignored", err=True)
     if (server is None or wait) and (max_unanswered is not None or withdraw_superseded):
         typer.echo("note: --max-unanswered and --withdraw-superseded apply only with --server --no-wait; ignored", err=True)
-    check_task(env, seed)
+    check_task(env, seed, render=server is not None)
     try:
         base = config_module.preset(preset, env, scheme)
         config = config_module.with_overrides(
@@ -142,12 +142,17 @@ def _log_progress_notes() -> None:
     logging.getLogger("rlhf.trainer").setLevel(logging.INFO)
 
 
-def check_task(env: str, seed: int = 0) -> None:
-    """An unknown task is a CLI error naming --env, before anything is written or started."""
+def check_task(env: str, seed: int = 0, render: bool = False) -> None:
+    """An unknown task (or, with `render`, one whose pairs cannot be rendered for people) is a CLI
+    error naming --env, before anything is written or started."""
     from .envs import make_env
 
     try:
-        make_env(env, seed)
+        task = make_env(env, seed)
+        if render:
+            from .render import check_renderable
+
+            check_renderable(task)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--env") from exc
 

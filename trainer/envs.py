@@ -1,4 +1,4 @@
-"""Environments by name: dm_control suite tasks and Meta-World v3 tasks, one small interface.
+"""Environments by name: dm_control suite tasks, Meta-World v3 tasks and Gymnasium ids, one small interface.
 
 Observations are flattened to float32 and actions live in [-1, 1]. Every step also returns
 the simulator state (`sim_state()`), which the replay buffer keeps so that a segment chosen
@@ -8,6 +8,8 @@ later can be re-rendered without rendering during training.
 from __future__ import annotations
 
 import os
+import re
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # off-screen rendering; must precede MuJoCo's import
 
@@ -23,7 +25,7 @@ METAWORLD_TASKS = ("sweep-into", "drawer-open", "door-open", "window-open")
 class StepResult:
     obs: np.ndarray
     reward: float
-    terminated: bool  # a true end of the episode (none of these tasks has one; kept for SAC's target)
+    terminated: bool  # a true end of the episode (Gymnasium's fallen robot; dm_control and Meta-World have none)
     truncated: bool  # the time limit
     success: float  # Meta-World's success flag; NaN for dm_control
 
@@ -188,9 +190,172 @@ class MetaWorldEnv:
         self._env.np_random.bit_generator.state = state
 
 
+class GymnasiumEnv:
+    """A Gymnasium environment by id (`Hopper-v5`), or `module:EnvId`, whose module Gymnasium
+    imports first (how a user's package registers its own robot).
+
+    The reward and the episode's end are the environment's: `terminated` (the robot fell, for Gym's
+    locomotion tasks) stays apart from `truncated` (the time limit), so SAC bootstraps through the
+    one and not the other. Actions live in [-1, 1] and are mapped onto the Box's bounds; observations
+    are flattened to float32. The simulator state of a MuJoCo environment is its qpos and qvel (and
+    its actuator activations, where it has any), which `set_sim_state` puts back for rendering;
+    an environment that is not MuJoCo-based keeps no state (`sim_state_dim` 0) and trains, but
+    cannot be rendered (`renderable`). `render_size` makes it with `render_mode="rgb_array"` at
+    that size, for the renderer.
+    """
+
+    def __init__(self, name: str, seed: int, render_size: tuple[int, int] | None = None) -> None:
+        import gymnasium as gym
+
+        self.name = name
+        env_id = _gym_id(name)
+        kwargs = {} if render_size is None else {"render_mode": "rgb_array", "width": render_size[0],
+                                                  "height": render_size[1]}
+        try:
+            self._env = gym.make(env_id, **kwargs)
+        except TypeError:  # an environment that takes no size: it renders at its own
+            self._env = gym.make(env_id, render_mode="rgb_array") if render_size else gym.make(env_id)
+        except gym.error.Error as exc:
+            raise ValueError(f"Gymnasium cannot make {name!r}: {exc}") from None
+        action_space, observation_space = self._env.action_space, self._env.observation_space
+        if not isinstance(action_space, gym.spaces.Box):
+            raise ValueError(f"{name!r} has a {type(action_space).__name__} action space; the trainer (SAC) needs a "
+                             "continuous Box action space")
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise ValueError(f"{name!r} has a {type(observation_space).__name__} observation space; the trainer needs "
+                             "a Box (flatten it with a gymnasium.wrappers.FlattenObservation in the registration)")
+        if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+            raise ValueError(f"{name!r}'s action space is unbounded; the trainer's actions live in [-1, 1]")
+        self._action_low = action_space.low.astype(np.float64)
+        self._action_high = action_space.high.astype(np.float64)
+        self.action_dim = int(np.prod(action_space.shape))
+        self.obs_dim = int(np.prod(observation_space.shape))
+        spec = self._env.spec
+        self.max_episode_steps = int(spec.max_episode_steps) if spec and spec.max_episode_steps else 1000
+        self.has_success = False
+        self._seed, self._first_reset = seed, True
+        self.renderable = self.unwrapped_data is not None and hasattr(self._env.unwrapped, "set_state")
+        self.sim_state_dim = int(self.sim_state().shape[0])
+
+    @property
+    def unwrapped_data(self):
+        return getattr(self._env.unwrapped, "data", None)
+
+    @property
+    def model(self):
+        return self._env.unwrapped.model
+
+    @property
+    def data(self):
+        return self._env.unwrapped.data
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step."""
+        unwrapped = self._env.unwrapped
+        return float(getattr(unwrapped, "dt", None) or 1.0 / self._env.metadata.get("render_fps", 30))
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self._env.reset(seed=self._seed if self._first_reset else None)
+        self._first_reset = False
+        return np.asarray(obs, dtype=np.float32).ravel()
+
+    def step(self, action: np.ndarray) -> StepResult:
+        unit = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        scaled = self._action_low + (unit + 1.0) * 0.5 * (self._action_high - self._action_low)
+        obs, reward, terminated, truncated, info = self._env.step(scaled.astype(self._env.action_space.dtype))
+        success = float(info["success"]) if "success" in info else float("nan")
+        return StepResult(np.asarray(obs, dtype=np.float32).ravel(), float(reward), bool(terminated), bool(truncated),
+                          success)
+
+    def sim_state(self) -> np.ndarray:
+        data = self.unwrapped_data
+        if data is None or not hasattr(self._env.unwrapped, "set_state"):  # not MuJoCo-based: no state kept
+            return np.zeros(0)
+        return np.concatenate([data.qpos, data.qvel, data.act]).astype(np.float64)
+
+    def set_sim_state(self, state: np.ndarray) -> None:
+        if not self.renderable:
+            raise ValueError(f"{self.name!r} is not MuJoCo-based: it keeps no simulator state to render from")
+        import mujoco
+
+        model, data = self.model, self.data
+        data.qpos[:] = state[: model.nq]
+        data.qvel[:] = state[model.nq : model.nq + model.nv]
+        data.act[:] = state[model.nq + model.nv :]
+        mujoco.mj_forward(model, data)
+
+    def render(self) -> np.ndarray:
+        return self._env.render()
+
+    def rng_state(self) -> object:
+        return self._env.unwrapped.np_random.bit_generator.state
+
+    def set_rng_state(self, state: object) -> None:
+        self._env.unwrapped.np_random.bit_generator.state = state
+        self._first_reset = False
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def _gym_id(name: str) -> str:
+    """The Gymnasium id of `name`, after importing `module` of `module:EnvId` (a CLI error names
+    what is missing)."""
+    import importlib
+
+    import gymnasium as gym
+
+    module, _, env_id = name.rpartition(":")
+    if module:
+        try:
+            try:
+                importlib.import_module(module)
+            except ModuleNotFoundError:  # a module of the working directory, as `python -m` would find it
+                if os.getcwd() in sys.path:
+                    raise
+                sys.path.append(os.getcwd())
+                importlib.import_module(module)
+        except ImportError as exc:
+            raise ValueError(f"cannot import {module!r} for {name!r} ({exc}); install the package that registers "
+                             f"{env_id!r}, or put it on PYTHONPATH") from None
+    if env_id not in gym.registry:
+        import difflib
+
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise ValueError(f"unknown Gymnasium id {env_id!r}{hint} (MuJoCo tasks need gymnasium[mujoco]: "
+                         f"pip install 'gymnasium[mujoco]')")
+    return env_id
+
+
+def is_gymnasium(name: str) -> bool:
+    """Gymnasium's names: `module:EnvId`, or an id with a version (`Hopper-v5`) in its registry."""
+    if ":" in name:
+        return True
+    if not re.fullmatch(r"[A-Za-z0-9_./-]+-v\d+", name) or name.removesuffix("-v3") in _metaworld_names():
+        return False
+    import gymnasium as gym
+
+    return name in gym.registry
+
+
+def _metaworld_names() -> set[str]:
+    try:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+    except ImportError:  # pragma: no cover - installed with the trainer
+        return set()
+    return {k.removesuffix("-v3-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE}
+
+
 def make_env(name: str, seed: int) -> Env:
-    """`walker_walk`, `cheetah_run`, ... (dm_control) or `drawer-open`, ... (Meta-World v3)."""
+    """`walker_walk`, `cheetah_run`, ... (dm_control), `drawer-open`, ... (Meta-World v3), or a
+    Gymnasium id (`Hopper-v5`, `module:EnvId`)."""
+    if is_gymnasium(name):
+        return GymnasiumEnv(name, seed)
     if "-" in name:
+        if re.fullmatch(r"[A-Z].*-v\d+", name):  # a Gymnasium-style id that is not registered
+            return GymnasiumEnv(name, seed)  # (its error names the id)
         return MetaWorldEnv(name, seed)
     return DMControlEnv(name, seed)
 

@@ -296,7 +296,7 @@ class Trainer:
         length, stored, pad = config.reward.segment_length, config.query_length, config.surf.window
         pad = pad if config.surf.enabled else 0
         num = min(config.queries_per_session, config.budget - c.queries, self._room())
-        if num <= 0 or len(self.buffer.stored_episodes()[0]) == 0:
+        if num <= 0 or len(self.buffer.stored_episodes(min_length=stored)[0]) == 0:
             return False
         selection = schemes.select(
             scheme, self.buffer, self.ensemble, num, stored, self.rng,
@@ -320,7 +320,7 @@ class Trainer:
             ))
             c.next_query_key += 1
         if config.surf.enabled:  # SURF's unlabelled pairs of this session, uniform over the recent episodes
-            starts, lengths = self.buffer.stored_episodes(last=config.recent_episodes)
+            starts, lengths = self.buffer.stored_episodes(last=config.recent_episodes, min_length=stored)
             pairs = uniform_pairs(starts, lengths, len(queries) * config.surf.unlabelled_ratio, stored, self.rng)
             self.unlabelled = np.concatenate([self.unlabelled, np.stack([pairs.first, pairs.second], axis=1)])
         self.pending.update((q.key, q) for q in queries)

@@ -23,6 +23,9 @@ from stored states) and has no sensors: collisions use the convex hulls (`mesh_g
 are not touched, and the per-face bounding-volume tree (`mesh_bvh`), now stale, is read only by
 ray casts (`mj_ray`), which nothing here does.
 
+Gymnasium environments render through their own `render_mode="rgb_array"` at the video's size,
+with their own camera (MuJoCo-based ones only: the frames come from saved states).
+
 Cameras. dm_control: the domain's tracking camera (`side` for walker and cheetah, camera 0
 elsewhere). Meta-World: `corner`, which sees the gripper and the object; Meta-World's corner
 cameras come out upside down, so their frames are turned 180 degrees.
@@ -40,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envs import DMControlEnv, MetaWorldEnv, make_env
+from .envs import DMControlEnv, GymnasiumEnv, MetaWorldEnv, is_gymnasium, make_env
 
 TRACKING_CAMERAS = {"walker": "side", "cheetah": "side", "hopper": "cam0", "humanoid": "side", "quadruped": "x"}
 METAWORLD_CAMERA = "corner"
@@ -61,6 +64,8 @@ def video_fps(env, max_fps: int = VideoSpec.max_fps) -> int:
     """Frames per second of a segment's video: the task's real-time rate, at most `max_fps`."""
     if isinstance(env, DMControlEnv):
         timestep = env._env.control_timestep()
+    elif isinstance(env, GymnasiumEnv):
+        timestep = env.dt
     else:
         timestep = env.model.opt.timestep * env._env.frame_skip
     return int(min(max_fps, max(1, round(1.0 / timestep))))
@@ -106,8 +111,22 @@ class SegmentRenderer:
         import mujoco
 
         self.spec = spec
-        self.env = make_env(env_name, seed=0)
         self._flip = False
+        if is_gymnasium(env_name):  # through the environment's own render_mode="rgb_array", at the video's size
+            self.env = GymnasiumEnv(env_name, 0, render_size=(spec.width, spec.height))
+            check_renderable(self.env)
+            self.env.reset()  # Gymnasium renders only after a reset
+            self.env.render()  # its viewer is made at the first render: then its scene is made plain
+            self._plain_scene()
+            self.camera = None
+            self._model, self._data = self.env.model, self.env.data
+            self.fps = video_fps(self.env, spec.max_fps)
+            self.step_rate = video_fps(self.env, max_fps=10_000)
+            self._model.vis.quality.offsamples = 0  # before the environment's renderer makes its context
+            self.triangles = simplify_meshes(self._model) if simplify else (int(self._model.mesh_facenum.sum()),) * 2
+            self._renderer = None
+            return
+        self.env = make_env(env_name, seed=0)
         if isinstance(self.env, DMControlEnv):
             physics = self.env.physics
             self._model, self._data = physics.model.ptr, physics.data.ptr
@@ -132,6 +151,11 @@ class SegmentRenderer:
     def frames(self, sim_states: np.ndarray) -> np.ndarray:
         """[H, height, width, 3] uint8 frames, one per simulator state."""
         out = np.empty((len(sim_states), self.spec.height, self.spec.width, 3), np.uint8)
+        if isinstance(self.env, GymnasiumEnv):
+            for i, state in enumerate(sim_states):
+                self.env.set_sim_state(state)
+                out[i] = _fit(np.asarray(self.env.render()), self.spec)
+            return out
         for i, state in enumerate(sim_states):
             self.env.set_sim_state(state)
             self._renderer.update_scene(self._data, camera=self.camera)
@@ -141,16 +165,51 @@ class SegmentRenderer:
             out[i] = frame[::-1, ::-1] if self._flip else frame
         return out
 
+    def _plain_scene(self) -> None:
+        """No shadows or reflections in the Gymnasium environment's own viewer (made at its first render)."""
+        viewer = getattr(getattr(self.env._env.unwrapped, "mujoco_renderer", None), "viewer", None)
+        scene = getattr(viewer, "scn", None)
+        if scene is not None:
+            import mujoco
+
+            scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
     def close(self) -> None:
         renderer, self._renderer = getattr(self, "_renderer", None), None
         if renderer is not None:
             renderer.close()
+        if isinstance(getattr(self, "env", None), GymnasiumEnv):
+            self.env.close()
 
     def __enter__(self) -> SegmentRenderer:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_renderable(env) -> None:
+    """A clear error, before anything is asked, for an environment whose segments cannot be rendered
+    from their saved states (a Gymnasium environment not built on MuJoCo, or without rgb_array)."""
+    if not isinstance(env, GymnasiumEnv):
+        return
+    if not env.renderable:
+        raise ValueError(f"{env.name!r} is not MuJoCo-based: its pairs cannot be rendered from saved states. Train it "
+                         "with the in-process teacher (no --server), or bring a MuJoCo environment "
+                         "(gymnasium.envs.mujoco.MujocoEnv)")
+    modes = env._env.metadata.get("render_modes", [])
+    if "rgb_array" not in modes:
+        raise ValueError(f"{env.name!r} cannot render off-screen: its render modes are {modes}, not rgb_array")
+
+
+def _fit(frame: np.ndarray, spec: VideoSpec) -> np.ndarray:
+    """A frame at the video's size (nearest pixel), for an environment that renders at its own."""
+    if frame.shape[:2] == (spec.height, spec.width):
+        return frame[..., :3]
+    rows = (np.arange(spec.height) * frame.shape[0] / spec.height).astype(int)
+    columns = (np.arange(spec.width) * frame.shape[1] / spec.width).astype(int)
+    return frame[rows][:, columns, :3]
 
 
 def encode_mp4(frames: np.ndarray, fps: int) -> bytes:

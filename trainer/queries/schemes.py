@@ -130,7 +130,7 @@ def select(
             k_range="kept" if scheme == "duo-kq" else "batch", elbow_rule="ev90" if scheme == "duo-ev90" else "chord",
             name=scheme,
         )
-    starts, lengths = buffer.stored_episodes(last=recent_episodes)
+    starts, lengths = buffer.stored_episodes(last=recent_episodes, min_length=segment_length)
     if scheme in ("uniform", "qpa"):
         pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng)
         return Selection(pairs.first, pairs.second, [{"scheme": scheme, "window_episodes": int(len(starts))}
@@ -200,7 +200,7 @@ def select_duo(
 ) -> Selection:
     """DUO's selection, each step switchable for the ablations and each open numeric for the
     variants (see the module docstring)."""
-    starts, lengths = buffer.stored_episodes()
+    starts, lengths = buffer.stored_episodes(min_length=segment_length)
     notes: list[str] = []
     # xi_O: on-policy generation
     priorities = None
