@@ -32,6 +32,8 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
               composition lifted DUO's mean (so that QPA gets what helped DUO)
   headline    seeds 5-9 on walker_walk of the best composition, duo and qpa at DUO's pace (float32),
               once the compositions' five seeds are in: they join the methods part's cells
+  gym         duo and qpa against SAC on Gymnasium's Hopper-v5 (issue 41), float32, five seeds: whether
+              the answer for dm_control carries over to a task whose episodes end when the robot falls
   quadruped   the six of `walker` on quadruped_walk (the paper's strongest DUO result)
   drawer      the six on Meta-World's drawer-open, scored by success rate
 

@@ -1,7 +1,8 @@
 """`make bench-render`: the query pipeline's render step on this CPU (issue 5).
 
 1. Milliseconds to render (MuJoCo on EGL, llvmpipe here) and encode (H.264/MP4) one pair of
-   50-step segments at the default 224x224, for walker_walk and a Meta-World task; medians
+   50-step segments at the default 224x224, for walker_walk, a Meta-World task and a Gymnasium
+   one (Hopper-v5, through its own rgb_array renderer); medians
    over `--pairs` pairs, after the renderer's first frame (the GL context is made once). Each
    task twice, side by side: with the renderer's mesh simplification (the default) and with the
    full meshes, with their triangle counts.
@@ -116,7 +117,7 @@ def main() -> None:
     spec = VideoSpec(args.size, args.size)
     print(f"one pair of 50-step segments at {args.size}x{args.size}, medians of {args.pairs} pairs")
     worst = 0.0
-    for name in ("walker_walk", "drawer-open"):
+    for name in ("walker_walk", "drawer-open", "Hopper-v5"):
         for simplify in (True, False):
             render_s, encode_s, triangles = pair_costs(name, args.pairs, spec, simplify)
             if simplify:

@@ -13,8 +13,29 @@ import numpy as np
 from . import paths
 from .curves import final_scores, groups, mean_or_blank, read_curve, return_at, run_accuracy, sac_numerics, write_csv
 from .plots import plot, plot_mechanism
-from .runner import BASELINES, MAIN_SCHEMES, METHOD_TASKS, SEEDS, TASKS, TOTAL_STEPS, VARIANTS, Run, best_variant, method_run
-from .stats import BOOTSTRAP_REPS, holm, interval, paired_stats, poi, probability_of_improvement, rank_correlation, sign_flip_p, verdict
+from .runner import (
+    BASELINES,
+    MAIN_SCHEMES,
+    METHOD_TASKS,
+    SEEDS,
+    TASKS,
+    TOTAL_STEPS,
+    VARIANTS,
+    Run,
+    best_variant,
+    method_run,
+)
+from .stats import (
+    BOOTSTRAP_REPS,
+    holm,
+    interval,
+    paired_stats,
+    poi,
+    probability_of_improvement,
+    rank_correlation,
+    sign_flip_p,
+    verdict,
+)
 
 
 def aggregate(runs: list[Run]) -> list[dict]:
@@ -58,7 +79,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
         if scheme not in ("duo", "sac") and duo:  # DUO's probability of improvement over this row
             p, low, high = probability_of_improvement(final_scores(duo[0]), finals)
             row |= {"duo_p_improvement": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
-        if part == "methods":  # against the float32 comparators of the same part and task
+        if part in ("methods", "gym"):  # against the float32 comparators of the same part and task
             for name, comparator in (("p_over_duo", "duo"), ("p_over_qpa", "qpa")):
                 other = grouped.get((part, env, method_run(env, comparator, 0).label), [])
                 if other and members[0].scheme != comparator:
@@ -80,7 +101,7 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
     rows = []
     for env in METHOD_TASKS:
         comparators = {name: grouped.get(("methods", env, method_run(env, name, 0).label), []) for name in ("duo", "qpa")}
-        for (part, e, label), members in grouped.items():
+        for (part, e, _label), members in grouped.items():
             if part != "methods" or e != env or members[0].scheme in comparators:
                 continue
             row = {"env": env, "method": members[0].scheme, "seeds": len(members),

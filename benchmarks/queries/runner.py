@@ -14,10 +14,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -25,7 +25,6 @@ from launcher.processes import ends_with_parent
 
 from . import paths
 from .curves import final_scores, read_curve
-
 
 BUDGET = 100
 QUERIES_PER_SESSION = 20
@@ -38,7 +37,9 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "methods", "headline", "quadruped", "drawer")
+PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "methods", "headline", "gym", "quadruped",
+         "drawer")
+GYM_TASK = "Hopper-v5"  # the gym part's Gymnasium task (issue 41): does the answer for dm_control carry over?
 METHODS = ("surf", "rune", "mrn")  # the paper's other baselines, each with its own code's selection
 COMPOSITIONS = ("duo+surf", "duo+rune")  # duo+mrn joins them once MRN beats PEBBLE's schemes (mrn_beats_pebble)
 METHOD_TASKS = ("walker_walk", "cheetah_run")
@@ -215,6 +216,9 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
             best = best_composition()
             if best is not None:  # waits for the compositions' five seeds
                 runs += [method_run("walker_walk", s, seed) for seed in HEADLINE_SEEDS for s in (best, "duo", "qpa")]
+        elif part == "gym":  # duo and qpa against SAC on a Gymnasium task, float32 like the methods part
+            runs += [Run(part, GYM_TASK, s, "oracle", BUDGET, seed, pinned=True) for seed in seeds
+                     for s in ("duo", "qpa", "sac")]
         elif part == "spread":
             for env in TASKS.values():
                 per_session = duo_spread(env)

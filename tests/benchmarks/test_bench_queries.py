@@ -788,3 +788,12 @@ def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_pat
     assert surf_row["p_over_duo"] == 1.0 and surf_row["p_over_qpa"] == 1.0
     duo_row = next(r for r in summary if r["label"] == "duo, float32")
     assert duo_row["p_over_duo"] == "" and duo_row["p_over_qpa"] == 0.0
+
+
+def test_the_gym_part_sets_duo_and_qpa_beside_sac_on_a_gymnasium_task_in_float32(tmp_path, monkeypatch):
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    runs = runner.plan(["gym"], [0, 1])
+    assert {(r.env, r.scheme, r.seed) for r in runs} == {("Hopper-v5", s, seed) for s in ("duo", "qpa", "sac")
+                                                          for seed in (0, 1)}
+    duo = next(r for r in runs if r.scheme == "duo")
+    assert duo.pinned and "--no-bf16" in duo.command() and duo.command()[duo.command().index("--env") + 1] == "Hopper-v5"
