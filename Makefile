@@ -1,10 +1,15 @@
 # The project's entry points. Each sets the machine up first (scripts/setup.sh, idempotent).
-.PHONY: setup test docs run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats bench-methods bench-teach test-deploy clean
+.PHONY: setup lint test docs run serve bench-service bench-learning bench-trainer bench-parity bench-first-pair bench-selection bench-queries bench-pace bench-render bench-webui bench-stats bench-methods bench-teach test-deploy clean
 
 setup:
 	@scripts/setup.sh
 
-test: setup
+# ruff (configured in pyproject.toml): the lint rules, and the formatting (--check changes nothing)
+lint: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+
+test: setup lint
 	.venv/bin/pytest
 
 # The Docker stack, built and run (tests/deploy/test_stack.py): the engine is started if none runs

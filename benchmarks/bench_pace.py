@@ -47,8 +47,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from queries import curves, report, runner  # noqa: E402  (this folder is on the path when run as a script)
 from launcher.processes import Child, admin_token, make_token, spawn, stop, wait_healthy  # noqa: E402
+from queries import curves, report, runner  # noqa: E402  (this folder is on the path when run as a script)
 from trainer.stopping import Stopped, stop_on_signals  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "pace"

@@ -21,10 +21,9 @@ import numpy as np
 import torch
 
 from trainer.buffer import ReplayBuffer
-from trainer.sac import fast_bf16
 from trainer.queries import diversity, schemes
 from trainer.reward_model import RewardConfig, RewardEnsemble
-from trainer.sac import SAC, SACConfig
+from trainer.sac import SAC, SACConfig, fast_bf16
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:

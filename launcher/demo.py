@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -35,10 +34,10 @@ def demo(
     env: str = typer.Option("walker_walk", help="The task to train on."),
     scheme: str = typer.Option("duo", help="The query scheme."),
     preset: str = typer.Option("cpu", help="cpu, gpu or tiny (a run of seconds, for trying the loop)."),
-    steps: Optional[int] = typer.Option(None, help="Environment steps (default: the preset's)."),
-    budget: Optional[int] = typer.Option(None, help="Queries over the run (default: the preset's)."),
-    teacher: Optional[str] = typer.Option(None, help="Also start a scripted teacher (oracle, noisy, ...): nobody needs to label."),
-    pace: Optional[str] = typer.Option(None, help="With --teacher: its seconds per answer, as `rlhf teacher --pace` (3, or lognormal:3:0.5); the trainer then goes on training as it does for people."),
+    steps: int | None = typer.Option(None, help="Environment steps (default: the preset's)."),
+    budget: int | None = typer.Option(None, help="Queries over the run (default: the preset's)."),
+    teacher: str | None = typer.Option(None, help="Also start a scripted teacher (oracle, noisy, ...): nobody needs to label."),
+    pace: str | None = typer.Option(None, help="With --teacher: its seconds per answer, as `rlhf teacher --pace` (3, or lognormal:3:0.5); the trainer then goes on training as it does for people."),
     host: str = typer.Option("127.0.0.1", help="Address the service listens on."),
     port: int = typer.Option(8000, help="Port of the service."),
     data_dir: Path = typer.Option(Path("data/demo"), help="SQLite file, videos, run folders and logs go here."),

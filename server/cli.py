@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -15,7 +15,7 @@ token_app = typer.Typer(help="Make API tokens.", no_args_is_help=True, rich_mark
 app.add_typer(token_app, name="token")
 
 DatabaseOpt = Annotated[
-    Optional[str], typer.Option("--database-url", help="SQLAlchemy URL (default: RLHF_DATABASE_URL or ./data/rlhf.sqlite3).")
+    str | None, typer.Option("--database-url", help="SQLAlchemy URL (default: RLHF_DATABASE_URL or ./data/rlhf.sqlite3).")
 ]
 ROLES = ("admin", "trainer", "labeler", "teacher")
 
@@ -67,11 +67,11 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
     database_url: DatabaseOpt = None,
-    media_dir: Annotated[Optional[Path], typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+    media_dir: Annotated[Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes (use several with PostgreSQL).")] = 1,
     admin_token: Annotated[bool, typer.Option("--admin-token", help="Make an admin token and print it first.")] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
-    forwarded_allow_ips: Annotated[Optional[str], typer.Option(
+    forwarded_allow_ips: Annotated[str | None, typer.Option(
         help="Proxies (comma-separated addresses, or '*') whose X-Forwarded-Proto/-For are believed, so that "
              "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1,::1)."
     )] = None,
@@ -131,7 +131,7 @@ def media_prune(
     older_than_days: Annotated[float, typer.Option(min=0, help="Keep videos of queries finished more recently.")] = 7.0,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only say what would be deleted.")] = False,
     database_url: DatabaseOpt = None,
-    media_dir: Annotated[Optional[Path], typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+    media_dir: Annotated[Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
 ) -> None:
     """Delete the video files of labelled or expired queries (and of none), keeping every database row.
 

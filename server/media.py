@@ -62,7 +62,7 @@ class MediaStore:
                 if value:
                     return value
                 time.sleep(0.01)
-            raise RuntimeError(f"{path} is empty")
+            raise RuntimeError(f"{path} is empty") from None
         value = secrets.token_hex(32)
         with os.fdopen(fd, "w") as handle:
             handle.write(value)

@@ -54,10 +54,22 @@ from sqlalchemy.orm import Session, aliased, selectinload
 
 from . import schemas
 from .auth import Principal, hash_token, new_token
+
 # the refusals and the hot path's names, importable from here as routes and tests always have
 from .errors import Conflict, Forbidden, NotFound, ServiceError, Unprocessable  # noqa: F401
-from .leases import (FINAL_STATUSES, LEASABLE, OUTCOME_OF, LabelRow, Lease, SegmentRow, canonical_outcome,  # noqa: F401
-                     finish_batch_if_done, insert_for, next_query, submit_label)
+from .leases import (  # noqa: F401
+    FINAL_STATUSES,
+    LEASABLE,
+    OUTCOME_OF,
+    LabelRow,
+    Lease,
+    SegmentRow,
+    canonical_outcome,
+    finish_batch_if_done,
+    insert_for,
+    next_query,
+    submit_label,
+)
 from .models import Annotator, Assignment, Batch, Evaluation, Label, Metric, Query, Run, Segment, Video, utcnow
 
 

@@ -11,7 +11,7 @@ import dataclasses
 import functools
 import logging
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -42,32 +42,32 @@ def train(
     rune: Annotated[bool, typer.Option("--rune", help="Compose RUNE's exploration with the scheme: the critic's target adds a decaying bonus of the reward ensemble's spread.")] = False,
     mrn: Annotated[bool, typer.Option("--mrn", help="Compose MRN's bi-level reward update with the scheme: the reward is tuned by how the critic it trains orders the latest labels.")] = False,
     teacher: Annotated[str, typer.Option(help="Scripted teacher: oracle, noisy, mistake, skip, myopic, equal.")] = "oracle",
-    objective: Annotated[Optional[str], typer.Option(help="A hidden objective in the task reward's place, a stand-in for a person teaching a behaviour no task rewards: walker-backward, cheetah-backward, quadruped-raise-leg. The scripted teacher (with its noise model) judges by it, the evaluation scores it (return and success rate), and the learned reward sees it only through labels.")] = None,
-    budget: Annotated[Optional[int], typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
-    steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's).")] = None,
+    objective: Annotated[str | None, typer.Option(help="A hidden objective in the task reward's place, a stand-in for a person teaching a behaviour no task rewards: walker-backward, cheetah-backward, quadruped-raise-leg. The scripted teacher (with its noise model) judges by it, the evaluation scores it (return and success rate), and the learned reward sees it only through labels.")] = None,
+    budget: Annotated[int | None, typer.Option(help="Queries over the whole run (default: the preset's).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Environment steps (default: the preset's).")] = None,
     seed: Annotated[int, typer.Option(help="Seeds the environment, networks and every random choice.")] = 0,
     out: Annotated[Path, typer.Option(help="Run folder: train.csv, eval.csv, checkpoint/.")] = Path("runs/latest"),
     preset: Annotated[str, typer.Option(help="cpu (sized for 2 cores), gpu (BPref's sizes) or tiny (tests).")] = "cpu",
-    queries_per_session: Annotated[Optional[int], typer.Option(help="Queries per feedback session.")] = None,
-    session_every_steps: Annotated[Optional[int], typer.Option(help="Env steps between feedback sessions.")] = None,
-    pretrain_steps: Annotated[Optional[int], typer.Option(help="Unsupervised pre-training steps.")] = None,
-    eval_every_steps: Annotated[Optional[int], typer.Option(help="Env steps between evaluations.")] = None,
-    checkpoint_every_steps: Annotated[Optional[int], typer.Option(help="Env steps between checkpoints.")] = None,
-    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
-    threads: Annotated[Optional[int], typer.Option(help="torch threads (1 when running seeds side by side).")] = None,
-    bf16: Annotated[Optional[bool], typer.Option("--bf16/--no-bf16", help="SAC's network passes, and DUO's log pi, under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16). --no-bf16 pins float32, so that a seed is the same run on any host.")] = None,
-    fused_adam: Annotated[Optional[bool], typer.Option("--fused-adam/--no-fused-adam", help="SAC's Adam as torch's fused kernel (default: the preset's; cpu: on).")] = None,
+    queries_per_session: Annotated[int | None, typer.Option(help="Queries per feedback session.")] = None,
+    session_every_steps: Annotated[int | None, typer.Option(help="Env steps between feedback sessions.")] = None,
+    pretrain_steps: Annotated[int | None, typer.Option(help="Unsupervised pre-training steps.")] = None,
+    eval_every_steps: Annotated[int | None, typer.Option(help="Env steps between evaluations.")] = None,
+    checkpoint_every_steps: Annotated[int | None, typer.Option(help="Env steps between checkpoints.")] = None,
+    device: Annotated[str | None, typer.Option(help="auto, cpu or cuda.")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch threads (1 when running seeds side by side).")] = None,
+    bf16: Annotated[bool | None, typer.Option("--bf16/--no-bf16", help="SAC's network passes, and DUO's log pi, under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16). --no-bf16 pins float32, so that a seed is the same run on any host.")] = None,
+    fused_adam: Annotated[bool | None, typer.Option("--fused-adam/--no-fused-adam", help="SAC's Adam as torch's fused kernel (default: the preset's; cpu: on).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the run folder's last checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-    server: Annotated[Optional[str], typer.Option(help="Labeling service URL: queries go there as videos and labels come from it (people or `rlhf teacher`); without it an in-process teacher answers.")] = None,
-    token: Annotated[Optional[str], typer.Option(envvar="RLHF_TOKEN", help="A trainer token for --server (or RLHF_TOKEN).")] = None,
+    server: Annotated[str | None, typer.Option(help="Labeling service URL: queries go there as videos and labels come from it (people or `rlhf teacher`); without it an in-process teacher answers.")] = None,
+    token: Annotated[str | None, typer.Option(envvar="RLHF_TOKEN", help="A trainer token for --server (or RLHF_TOKEN).")] = None,
     wait: Annotated[bool, typer.Option(help="With --server: wait in each session until its batch is labelled (PEBBLE's way); --no-wait keeps training and folds labels in as they come.")] = True,
     label_timeout: Annotated[float, typer.Option(min=0, help="Seconds a session waits for its labels before training on.")] = 3600.0,
     video_size: Annotated[int, typer.Option(min=16, max=1024, help="Width and height of the videos, a multiple of 16.")] = 224,
-    run_name: Annotated[Optional[str], typer.Option(help="The run's name in the service.")] = None,
+    run_name: Annotated[str | None, typer.Option(help="The run's name in the service.")] = None,
     labels_per_query: Annotated[int, typer.Option(min=1, max=20, help="With --server: how many annotators label each query; the trainer trains on the mean of their answers.")] = 1,
-    max_skips: Annotated[Optional[int], typer.Option(min=1, max=100, help="With --server: skips after which a query is final (default: the service's, 3). A skipped query goes to someone else, so with one annotator use 1, or a waiting session waits for --label-timeout.")] = None,
-    max_unanswered: Annotated[Optional[int], typer.Option(min=0, help="With --server --no-wait: the cap on unanswered queries. A session that falls due with this many unanswered is deferred (training goes on, no budget is spent) until answers come; one that falls due with fewer asks at most the difference (default: one session's worth, --queries-per-session; 0: no cap).")] = None,
+    max_skips: Annotated[int | None, typer.Option(min=1, max=100, help="With --server: skips after which a query is final (default: the service's, 3). A skipped query goes to someone else, so with one annotator use 1, or a waiting session waits for --label-timeout.")] = None,
+    max_unanswered: Annotated[int | None, typer.Option(min=0, help="With --server --no-wait: the cap on unanswered queries. A session that falls due with this many unanswered is deferred (training goes on, no budget is spent) until answers come; one that falls due with fewer asks at most the difference (default: one session's worth, --queries-per-session; 0: no cap).")] = None,
     task_reward: Annotated[bool, typer.Option("--task-reward/--no-task-reward", help="--no-task-reward: teach a behaviour the task has no reward for (needs --server and people): no true rewards reach the service, scripted teachers are refused there, and evaluation is by the policy's videos and the learned reward's return.")] = True,
     withdraw_superseded: Annotated[bool, typer.Option("--withdraw-superseded", help="With --server --no-wait: each session withdraws the run's earlier queries that nobody has been handed yet (they are off-policy by then); the budget gets them back.")] = False,
 ) -> None:
@@ -209,13 +209,13 @@ def _service_source(config, out: Path, server: str, token: str, *, resume: bool,
 def teacher(
     preset: Annotated[str, typer.Option(help="oracle, noisy, mistake, skip, myopic or equal.")] = "oracle",
     server: Annotated[str, typer.Option(help="Labeling service URL.")] = "http://127.0.0.1:8000",
-    token: Annotated[Optional[str], typer.Option(envvar="RLHF_TOKEN", help="A teacher token (or RLHF_TOKEN).")] = None,
-    run: Annotated[Optional[int], typer.Option("--run", min=1, help="Label only this run's queries.")] = None,
+    token: Annotated[str | None, typer.Option(envvar="RLHF_TOKEN", help="A teacher token (or RLHF_TOKEN).")] = None,
+    run: Annotated[int | None, typer.Option("--run", min=1, help="Label only this run's queries.")] = None,
     seed: Annotated[int, typer.Option(help="Seeds the noisy and mistake teachers' draws.")] = 0,
-    max_labels: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many labels.")] = None,
-    idle_exit: Annotated[Optional[float], typer.Option(min=0, help="Stop after this many seconds with nothing to label.")] = None,
+    max_labels: Annotated[int | None, typer.Option(min=1, help="Stop after this many labels.")] = None,
+    idle_exit: Annotated[float | None, typer.Option(min=0, help="Stop after this many seconds with nothing to label.")] = None,
     poll: Annotated[float, typer.Option(min=0.01, help="Seconds between polls while nothing is ready.")] = 0.5,
-    pace: Annotated[Optional[str], typer.Option(help="Answer at a person's pace: seconds from a pair's hand-out to its answer, fixed (3) or log-normal with a median and the log's standard deviation (lognormal:3:0.5). Default: at once.")] = None,
+    pace: Annotated[str | None, typer.Option(help="Answer at a person's pace: seconds from a pair's hand-out to its answer, fixed (3) or log-normal with a median and the log's standard deviation (lognormal:3:0.5). Default: at once.")] = None,
 ) -> None:
     """A scripted B-Pref teacher that labels over REST, as a person would (the `teacher` role)."""
     from . import teachers
@@ -256,7 +256,7 @@ def render_policy(
     out: Annotated[Path, typer.Argument(help="The MP4 file to write.")],
     episodes: Annotated[int, typer.Option(min=1, max=100, help="Deterministic episodes, one after the other.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the first episode's environment (then +1 per episode).")] = 0,
-    max_steps: Annotated[Optional[int], typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
+    max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
     size: Annotated[int, typer.Option(min=16, max=1024, help="Width and height of the video, a multiple of 16.")] = 224,
 ) -> None:
     """Render a run's policy (its last checkpoint) to a video file, with each episode's return."""

@@ -38,8 +38,8 @@ from . import checkpoint, diagnostics, mrn, rune, surf
 from .buffer import ReplayBuffer
 from .config import TrainConfig
 from .envs import Env
-from .objectives import make_task_env
 from .labels import LabelDataset, LabelSource, PendingQuery, ScriptedTeacher, SessionContext
+from .objectives import make_task_env
 from .pretrain import RunningStd, state_entropy_reward
 from .queries import schemes
 from .queries.candidates import uniform_pairs

@@ -130,7 +130,7 @@ class RewardEnsemble:
         targets_t = torch.as_tensor(targets, dtype=torch.float32, device=self.device)
         strict = targets_t != 0.5  # accuracy counts the pairs with a side preferred (soft ones by majority)
         accuracy, loss_value, epoch = math.nan, math.nan, 0
-        for epoch in range(1, self.config.max_epochs + 1):
+        for epoch in range(1, self.config.max_epochs + 1):  # noqa: B007 (the epochs run, read after the loop)
             order = torch.as_tensor(np.stack([rng.permutation(num_pairs) for _ in range(ensemble)]), device=self.device)
             correct = torch.zeros(ensemble, device=self.device)
             counted = torch.zeros(ensemble, device=self.device)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import csv
 import json
 import math
-from typing import TYPE_CHECKING
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 

@@ -3,13 +3,11 @@ mechanism against the outcome (plot_mechanism) and the spread pairs seed by seed
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from . import paths
 from .curves import read_curve
 from .runner import BUDGET, TASKS, Run
-
 
 SPREAD_PAIRS = (("duo_minus_spread", "DUO - baseline at DUO's pace"),
                 ("spread_minus_burst", "at DUO's pace - at 20 a session"))

@@ -9,8 +9,16 @@ from pathlib import Path
 import numpy as np
 
 from . import paths
-from .compare import (across_tasks, aggregate, control_comparison, mechanism_vs_outcome, methods_comparison,
-                      paired_comparison, spread_comparison, variant_decisions)
+from .compare import (
+    across_tasks,
+    aggregate,
+    control_comparison,
+    mechanism_vs_outcome,
+    methods_comparison,
+    paired_comparison,
+    spread_comparison,
+    variant_decisions,
+)
 from .curves import groups
 from .plots import plot_spread
 from .runner import PARTS, SEEDS, TOTAL_STEPS, VARIANTS, plan, status_lines

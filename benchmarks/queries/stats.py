@@ -11,7 +11,6 @@ import numpy as np
 from .curves import final_scores, return_at
 from .runner import Run
 
-
 BOOTSTRAP_REPS = 10_000  # fewer make the endpoints of a five-seed interval move with the draw
 
 

@@ -9,9 +9,9 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 from .. import repository as repo
 from .. import schemas, sessions
-from ..schemas import error_responses
 from ..auth import lookup
 from ..deps import AdminDep, AnyRoleDep, Id, ReadSession, WriteSession
+from ..schemas import error_responses
 
 router = APIRouter(prefix="/api/v1", tags=["annotators"])
 

@@ -23,7 +23,7 @@ from sqlalchemy import select
 from server import repository
 from server.db import Database, make_engine
 from server.models import Run
-from tests.conftest import ROOT, ServiceProcess, fresh_database_url, free_port
+from tests.conftest import ROOT, ServiceProcess, free_port, fresh_database_url
 from tests.server.conftest import make_token
 from trainer.render import decode_frames
 

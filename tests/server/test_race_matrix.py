@@ -25,7 +25,7 @@ import itertools
 import threading
 import time
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import httpx
 import pytest

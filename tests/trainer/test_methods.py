@@ -113,7 +113,7 @@ def test_runes_weight_decays_exponentially_in_the_global_step():
 def test_the_buffer_s_bonus_is_the_weight_times_the_members_std():
     buffer = ReplayBuffer(10, 2, 1, 1, reward_members=3)
     members = np.array([[0.0, 1.0, 2.0], [1.0, 1.0, 1.0]] * 5, np.float32)
-    for row in range(10):
+    for _row in range(10):
         buffer.add(np.zeros(2), np.zeros(1), 0.0, 0.0, np.zeros(2), False, np.zeros(1))
     with pytest.raises(ValueError, match="current reward"):  # rows added before any relabel have none
         buffer.sample(8, np.random.default_rng(0), torch.device("cpu"), spread_weight=0.5)

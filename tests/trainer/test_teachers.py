@@ -11,7 +11,15 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from trainer.teachers import (
-    EQUAL, FIRST, SECOND, TEACHERS, TeacherConfig, Thresholds, label_pairs, outcome_name, preference_probability,
+    EQUAL,
+    FIRST,
+    SECOND,
+    TEACHERS,
+    TeacherConfig,
+    Thresholds,
+    label_pairs,
+    outcome_name,
+    preference_probability,
     thresholds,
 )
 

@@ -22,7 +22,11 @@ from trainer.render import SegmentRenderer, VideoSpec, encode_mp4
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = ROOT / "test-artifacts"
 SIZE, LENGTH, QUERIES = 128, 30, 16
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
+pytestmark = [
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)"),
+    # on one xdist worker: the module's videos and browser are made once, not once per worker
+    pytest.mark.xdist_group("webui"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +116,7 @@ def log_in(page, url: str, secret: str) -> None:
 
 
 BOTH_PLAY = """() => ['left', 'right'].every(id => { const v = document.getElementById(id);
-  return v.readyState >= 2 && v.duration > 0.5 && v.videoWidth === %d && !v.paused; })""" % SIZE
+  return v.readyState >= 2 && v.duration > 0.5 && v.videoWidth === %d && !v.paused; })""".replace("%d", str(SIZE))
 
 
 def shown(page) -> tuple[int, int]:
@@ -695,7 +699,7 @@ def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page,
     page.wait_for_selector("#policy-timeline li[data-step]")
     assert page.locator("#policy-timeline li").all_inner_texts()[0].startswith("step 5,000")
     playing = """(id) => { const v = document.getElementById(id);
-      return v.readyState >= 2 && v.videoWidth === %d && !v.paused && v.currentTime > 0.1; }""" % SIZE
+      return v.readyState >= 2 && v.videoWidth === %d && !v.paused && v.currentTime > 0.1; }""".replace("%d", str(SIZE))
     page.wait_for_function(playing, arg="policy-left", timeout=15_000)
     assert page.get_attribute("#policy-left", "data-step") == "5000"
     t0 = page.evaluate("document.getElementById('policy-left').currentTime")

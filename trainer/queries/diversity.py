@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.cluster import KMeans, kmeans_plusplus
 
-
 ELBOW_RULES = ("chord", "ev90")
 EV_SHARE = 0.9  # `duo-ev90`'s share of the one-cluster spread that its K must explain
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+
 import numpy as np
 
 from ..buffer import ReplayBuffer
