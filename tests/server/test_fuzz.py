@@ -131,6 +131,10 @@ class World:
 
 CURRENT: dict[str, World] = {}  # the world of the database being fuzzed, for the hooks
 
+# On one xdist worker, in order: `test_every_operation_succeeded_somewhere` reads what every
+# fuzzed operation of its world answered, so the fuzzing of that world must have run beside it.
+pytestmark = pytest.mark.xdist_group("fuzz")
+
 
 def build_world(api: Api) -> World:
     client, trainer, admin = api.client, auth(api.trainer), auth(api.admin)

@@ -18,6 +18,7 @@ from trainer.loop import Trainer
 from trainer.result import load_run
 
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.xdist_group("result")  # on one xdist worker: `run_dir` is trained once
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,11 @@ from trainer.render import SegmentRenderer, VideoSpec, encode_mp4
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = ROOT / "test-artifacts"
 SIZE, LENGTH, QUERIES = 128, 30, 16
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
+pytestmark = [
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)"),
+    # on one xdist worker: the module's videos and browser are made once, not once per worker
+    pytest.mark.xdist_group("webui"),
+]
 
 
 @pytest.fixture(scope="module")
