@@ -36,10 +36,15 @@ def first_pair_s(checkout: Path, port: int, timeout_s: float, env_name: str = "w
     with tempfile.TemporaryDirectory() as data:
         env = {**os.environ, "PYTHONPATH": str(checkout), "PYTHONUNBUFFERED": "1"}
         started = time.monotonic()
-        proc = subprocess.Popen([sys.executable, "-m", "server", "demo", "--data-dir", data, "--port", str(port),
-                                 "--env", env_name],
-                                cwd=checkout, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "server", "demo", "--data-dir", data, "--port", str(port), "--env", env_name],
+            cwd=checkout,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         try:
             token = None
             for line in proc.stdout:
@@ -49,7 +54,9 @@ def first_pair_s(checkout: Path, port: int, timeout_s: float, env_name: str = "w
                     break
             if token is None:
                 raise RuntimeError(f"the demo of {checkout} printed no labeler token (exit {proc.poll()})")
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}) as client:
+            with httpx.Client(
+                base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}
+            ) as client:
                 while time.monotonic() - started < timeout_s:
                     response = client.get("/api/v1/queries/next")
                     if response.status_code == 200 and response.json().get("videos"):
@@ -69,10 +76,16 @@ def first_pair_s(checkout: Path, port: int, timeout_s: float, env_name: str = "w
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkout", type=Path, action="append", default=[],
-                        help="another checkout to time beside this one (repeatable)")
-    parser.add_argument("--env", action="append", default=[], help="a task to time (repeatable; default: "
-                        "walker_walk and Hopper-v5)")
+    parser.add_argument(
+        "--checkout",
+        type=Path,
+        action="append",
+        default=[],
+        help="another checkout to time beside this one (repeatable)",
+    )
+    parser.add_argument(
+        "--env", action="append", default=[], help="a task to time (repeatable; default: walker_walk and Hopper-v5)"
+    )
     parser.add_argument("--trials", type=int, default=3)
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--timeout", type=float, default=600.0)
@@ -86,10 +99,11 @@ def main() -> None:
                 seconds = first_pair_s(checkout, args.port, args.timeout, env_name)
                 times[(env_name, checkout)].append(seconds)
                 print(f"trial {trial + 1}: {env_name}, {checkout}: first pair after {seconds:.1f} s", flush=True)
-    print("\nfrom `rlhf demo` (make run) to the first pair on the labelling page, median of "
-          f"{args.trials} trials:")
+    print(f"\nfrom `rlhf demo` (make run) to the first pair on the labelling page, median of {args.trials} trials:")
     for (env_name, checkout), values in times.items():
-        print(f"  {statistics.median(values):6.1f} s   {env_name:<12} {checkout}   ({', '.join(f'{v:.1f}' for v in values)})")
+        print(
+            f"  {statistics.median(values):6.1f} s   {env_name:<12} {checkout}   ({', '.join(f'{v:.1f}' for v in values)})"
+        )
 
 
 if __name__ == "__main__":

@@ -27,18 +27,40 @@ def run_one(env: str, scheme: str, seed: int, runs_dir: Path, extra: list[str]) 
     out = runs_dir / env / f"{scheme}-s{seed}"
     if (out / "summary.json").exists():
         return scheme, seed, 0.0
-    cmd = [sys.executable, "-m", "server", "train", "--preset", "cpu", "--env", env, "--scheme", scheme,
-           "--seed", str(seed), "--out", str(out), "--threads", "1", "--no-progress", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "server",
+        "train",
+        "--preset",
+        "cpu",
+        "--env",
+        env,
+        "--scheme",
+        scheme,
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+        "--no-progress",
+        *extra,
+    ]
     if (out / "checkpoint" / "state.pt").exists():
         cmd.append("--resume")
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     with open(out / "log.txt", "a") as log:
-        print(f"[bench-learning] start {env} {scheme} seed {seed}{' (resume)' if '--resume' in cmd else ''}", flush=True)
+        print(
+            f"[bench-learning] start {env} {scheme} seed {seed}{' (resume)' if '--resume' in cmd else ''}", flush=True
+        )
         code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
     elapsed = time.monotonic() - started
-    print(f"[bench-learning] {'done' if code == 0 else f'FAILED ({code})'} {env} {scheme} seed {seed} in {elapsed / 60:.1f} min",
-          flush=True)
+    print(
+        f"[bench-learning] {'done' if code == 0 else f'FAILED ({code})'} {env} {scheme} seed {seed} in {elapsed / 60:.1f} min",
+        flush=True,
+    )
     return scheme, seed, elapsed
 
 
@@ -53,19 +75,36 @@ def aggregate(env: str, schemes: list[str], seeds: list[int], runs_dir: Path) ->
                 continue
             with open(path) as handle:
                 for r in csv.DictReader(handle):
-                    rows.append({"env": env, "scheme": scheme, "seed": seed, "step": int(r["step"]),
-                                 "eval_return": float(r["eval_return"]), "eval_success": r["eval_success"],
-                                 "queries": int(r["queries"])})
+                    rows.append(
+                        {
+                            "env": env,
+                            "scheme": scheme,
+                            "seed": seed,
+                            "step": int(r["step"]),
+                            "eval_return": float(r["eval_return"]),
+                            "eval_success": r["eval_success"],
+                            "queries": int(r["queries"]),
+                        }
+                    )
                     curves.setdefault(seed, []).append((int(r["step"]), float(r["eval_return"]), int(r["queries"])))
         finished = [s for s in seeds if (runs_dir / env / f"{scheme}-s{s}" / "summary.json").exists()]
         if finished:
             finals = [curves[s][-1][1] for s in finished]
             queries = [curves[s][-1][2] for s in finished]
-            summary.append({"scheme": scheme, "seeds": len(finished), "final_mean": float(np.mean(finals)),
-                            "final_std": float(np.std(finals)), "queries": int(np.mean(queries)),
-                            "final_step": curves[finished[0]][-1][0]})
+            summary.append(
+                {
+                    "scheme": scheme,
+                    "seeds": len(finished),
+                    "final_mean": float(np.mean(finals)),
+                    "final_std": float(np.std(finals)),
+                    "queries": int(np.mean(queries)),
+                    "final_step": curves[finished[0]][-1][0],
+                }
+            )
     with open(RESULTS / f"{env}.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["env", "scheme", "seed", "step", "eval_return", "eval_success", "queries"])
+        writer = csv.DictWriter(
+            handle, fieldnames=["env", "scheme", "seed", "step", "eval_return", "eval_success", "queries"]
+        )
         writer.writeheader()
         writer.writerows(rows)
     (RESULTS / f"{env}-summary.json").write_text(json.dumps(summary, indent=2))
@@ -109,7 +148,9 @@ def print_summary(summary: list[dict]) -> None:
     print(f"{'scheme':<14}{'seeds':>6}{'final return':>22}{'of SAC':>9}{'queries':>9}")
     for s in summary:
         ratio = f"{s['final_mean'] / reference:.0%}" if reference else "-"
-        print(f"{s['scheme']:<14}{s['seeds']:>6}{s['final_mean']:>14.1f} ± {s['final_std']:<5.1f}{ratio:>9}{s['queries']:>9}")
+        print(
+            f"{s['scheme']:<14}{s['seeds']:>6}{s['final_mean']:>14.1f} ± {s['final_std']:<5.1f}{ratio:>9}{s['queries']:>9}"
+        )
 
 
 def main() -> None:

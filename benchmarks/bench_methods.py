@@ -63,7 +63,10 @@ def main() -> None:
     labels = 100
 
     def pairs(n: int, length: int) -> tuple[np.ndarray, np.ndarray]:
-        return (rng.normal(size=(n, length, dim)).astype(np.float32), rng.normal(size=(n, length, dim)).astype(np.float32))
+        return (
+            rng.normal(size=(n, length, dim)).astype(np.float32),
+            rng.normal(size=(n, length, dim)).astype(np.float32),
+        )
 
     first, second = pairs(labels, segment)
     targets = rng.integers(0, 2, labels).astype(np.float64)
@@ -74,9 +77,22 @@ def main() -> None:
     surf = config.surf
 
     def surf_fit(multiplier: int):
-        return fit_surf(surf_model, surf_first, surf_second, targets, lambda i: (unlabelled_first[i], unlabelled_second[i]),
-                        10_000, segment_length=segment, window=surf.window, threshold=surf.threshold, mu=surf.mu,
-                        lambda_u=surf.lambda_u, crop_range=surf.crop_range, update_multiplier=multiplier, rng=rng)
+        return fit_surf(
+            surf_model,
+            surf_first,
+            surf_second,
+            targets,
+            lambda i: (unlabelled_first[i], unlabelled_second[i]),
+            10_000,
+            segment_length=segment,
+            window=surf.window,
+            threshold=surf.threshold,
+            mu=surf.mu,
+            lambda_u=surf.lambda_u,
+            crop_range=surf.crop_range,
+            update_multiplier=multiplier,
+            rng=rng,
+        )
 
     surf_steps = math.ceil(surf.update_multiplier * labels / config.reward.batch_size)
     own_steps = math.ceil(1000 * labels / config.reward.batch_size)

@@ -109,18 +109,53 @@ def execute(run: Run, runs_dir: Path) -> bool:
             admin = admin_token(database_url, "bench-admin")
             tokens_path.write_text(json.dumps({"admin": admin}))
         tokens = json.loads(tokens_path.read_text())
-        service = spawn("service", ["serve", "--port", str(port), "--database-url", database_url,
-                                    "--media-dir", str((folder / "media").resolve()), "--log-level", "warning"], logs)
+        service = spawn(
+            "service",
+            [
+                "serve",
+                "--port",
+                str(port),
+                "--database-url",
+                database_url,
+                "--media-dir",
+                str((folder / "media").resolve()),
+                "--log-level",
+                "warning",
+            ],
+            logs,
+        )
         children.append(service)
         wait_healthy(url, service)
         for role in ("trainer", "teacher"):
             if role not in tokens:
                 tokens[role] = make_token(url, tokens["admin"], role, f"bench-{role}")
         tokens_path.write_text(json.dumps(tokens))
-        train = ["train", "--preset", run.preset, "--env", run.env, "--scheme", "duo", "--seed", str(run.seed),
-                 "--threads", "1", "--no-progress", "--server", url, "--token", tokens["trainer"], "--out", str(out),
-                 "--no-wait", "--max-skips", "1", *ARMS[run.arm], *(["--steps", str(run.steps)] if run.steps else []),
-                 *(["--resume"] if resumed else [])]
+        train = [
+            "train",
+            "--preset",
+            run.preset,
+            "--env",
+            run.env,
+            "--scheme",
+            "duo",
+            "--seed",
+            str(run.seed),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--server",
+            url,
+            "--token",
+            tokens["trainer"],
+            "--out",
+            str(out),
+            "--no-wait",
+            "--max-skips",
+            "1",
+            *ARMS[run.arm],
+            *(["--steps", str(run.steps)] if run.steps else []),
+            *(["--resume"] if resumed else []),
+        ]
         marker = out / "service-run.json"  # the service run the trainer posts to, written once it has one
         if not resumed:  # a start afresh makes a new service run: an earlier attempt's marker names another
             marker.unlink(missing_ok=True)
@@ -131,11 +166,32 @@ def execute(run: Run, runs_dir: Path) -> bool:
         if STOPPING.is_set():
             return False
         if not marker.exists():
-            print(f"[bench-pace] FAILED {run.name}: the trainer exited ({trainer.proc.returncode}); see {trainer.log_path}")
+            print(
+                f"[bench-pace] FAILED {run.name}: the trainer exited ({trainer.proc.returncode}); see {trainer.log_path}"
+            )
             return False
         run_id = json.loads(marker.read_text())["run_id"]
-        children.append(spawn("teacher", ["teacher", "--preset", "oracle", "--server", url, "--token", tokens["teacher"],
-                                          "--run", str(run_id), "--pace", run.pace, "--seed", str(run.seed)], logs))
+        children.append(
+            spawn(
+                "teacher",
+                [
+                    "teacher",
+                    "--preset",
+                    "oracle",
+                    "--server",
+                    url,
+                    "--token",
+                    tokens["teacher"],
+                    "--run",
+                    str(run_id),
+                    "--pace",
+                    run.pace,
+                    "--seed",
+                    str(run.seed),
+                ],
+                logs,
+            )
+        )
         report_at = time.monotonic() + PROGRESS_EVERY_S
         while trainer.running and not STOPPING.is_set():
             time.sleep(1.0)
@@ -147,8 +203,9 @@ def execute(run: Run, runs_dir: Path) -> bool:
         if trainer.proc.returncode != 0 or not (out / "summary.json").exists():
             print(f"[bench-pace] FAILED ({trainer.proc.returncode}) {run.name}; see {trainer.log_path}", flush=True)
             return False
-        pace = httpx.get(f"{url}/api/v1/runs/{run_id}/pace", headers={"Authorization": f"Bearer {tokens['admin']}"},
-                         timeout=60).json()
+        pace = httpx.get(
+            f"{url}/api/v1/runs/{run_id}/pace", headers={"Authorization": f"Bearer {tokens['admin']}"}, timeout=60
+        ).json()
     finally:
         stop(children)
     return record(run, out, pace, (time.monotonic() - started) / 60)
@@ -161,24 +218,42 @@ def record(run: Run, out: Path, pace: dict, minutes: float) -> bool:
     with open(out / "eval.csv") as handle:
         evals = list(csv.DictReader(handle))
     result = {
-        "arm": run.arm, "seed": run.seed, "env": run.env, "preset": run.preset, "pace": run.pace,
-        "final_step": int(evals[-1]["step"]), "final_return": float(evals[-1]["eval_return"]),
-        "asked": summary["queries"], "answered": summary["labels"], "withdrawn": summary.get("withdrawn", 0),
-        "sessions": summary["sessions"], "sessions_deferred": summary.get("sessions_deferred", 0),
-        "labels_in_service": pace["labels"], "age_steps_mean": pace["age_steps"].get("mean"),
-        "age_steps_median": pace["age_steps"].get("median"), "age_updates_mean": pace["age_updates"].get("mean"),
-        "age_s_mean": pace["age_s"].get("mean"), "age_s_median": pace["age_s"].get("median"), "minutes": round(minutes, 1),
+        "arm": run.arm,
+        "seed": run.seed,
+        "env": run.env,
+        "preset": run.preset,
+        "pace": run.pace,
+        "final_step": int(evals[-1]["step"]),
+        "final_return": float(evals[-1]["eval_return"]),
+        "asked": summary["queries"],
+        "answered": summary["labels"],
+        "withdrawn": summary.get("withdrawn", 0),
+        "sessions": summary["sessions"],
+        "sessions_deferred": summary.get("sessions_deferred", 0),
+        "labels_in_service": pace["labels"],
+        "age_steps_mean": pace["age_steps"].get("mean"),
+        "age_steps_median": pace["age_steps"].get("median"),
+        "age_updates_mean": pace["age_updates"].get("mean"),
+        "age_s_mean": pace["age_s"].get("mean"),
+        "age_s_median": pace["age_s"].get("median"),
+        "minutes": round(minutes, 1),
         "onpolicy_accuracy_mean": _accuracy(out / "eval.csv"),
     }
     if result["asked"] and not (result["answered"] and result["labels_in_service"] >= result["answered"]):
-        print(f"[bench-pace] FAILED {run.name}: {result['asked']} asked, {result['answered']} answered, "
-              f"{result['labels_in_service']} labels in the service's run; not kept", flush=True)
+        print(
+            f"[bench-pace] FAILED {run.name}: {result['asked']} asked, {result['answered']} answered, "
+            f"{result['labels_in_service']} labels in the service's run; not kept",
+            flush=True,
+        )
         return False
     run.result.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(out / "eval.csv", _curve_of(run.result))  # the mechanism's curve, kept with the result
     run.result.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"[bench-pace] done {run.name} in {minutes:.1f} min: {result['asked']} asked, {result['answered']} answered, "
-          f"mean age {result['age_steps_mean'] or math.nan:.0f} steps, return {result['final_return']:.0f}", flush=True)
+    print(
+        f"[bench-pace] done {run.name} in {minutes:.1f} min: {result['asked']} asked, {result['answered']} answered, "
+        f"mean age {result['age_steps_mean'] or math.nan:.0f} steps, return {result['final_return']:.0f}",
+        flush=True,
+    )
     return True
 
 
@@ -221,16 +296,28 @@ def aggregate(results: Path, env: str) -> list[dict]:
                 return float(np.mean(values)) if values else math.nan
 
             returns = np.array([d["final_return"] for d in done])
-            rows.append({"arm": arm, "seeds": len(done), "pace": pace, "final_step": done[0]["final_step"],
-                         "asked": mean("asked"), "answered": mean("answered"), "withdrawn": mean("withdrawn"),
-                         "sessions_deferred": mean("sessions_deferred"), "age_steps_mean": mean("age_steps_mean"),
-                         "age_updates_mean": mean("age_updates_mean"), "age_s_mean": mean("age_s_mean"),
-                         # the mechanism: is the reward right where the policy goes (runs with a kept curve)
-                         "onpolicy_accuracy_mean": mean("onpolicy_accuracy_mean"),
-                         "onpolicy_accuracy_seeds": sum(d["onpolicy_accuracy_mean"] is not None for d in done),
-                         # the trainer's speed: at a fixed pace, a faster trainer gets fewer answers per env step
-                         "steps_per_s": float(np.mean([d["final_step"] / (60 * d["minutes"]) for d in done])),
-                         "return_mean": float(returns.mean()), "return_std": float(returns.std())})
+            rows.append(
+                {
+                    "arm": arm,
+                    "seeds": len(done),
+                    "pace": pace,
+                    "final_step": done[0]["final_step"],
+                    "asked": mean("asked"),
+                    "answered": mean("answered"),
+                    "withdrawn": mean("withdrawn"),
+                    "sessions_deferred": mean("sessions_deferred"),
+                    "age_steps_mean": mean("age_steps_mean"),
+                    "age_updates_mean": mean("age_updates_mean"),
+                    "age_s_mean": mean("age_s_mean"),
+                    # the mechanism: is the reward right where the policy goes (runs with a kept curve)
+                    "onpolicy_accuracy_mean": mean("onpolicy_accuracy_mean"),
+                    "onpolicy_accuracy_seeds": sum(d["onpolicy_accuracy_mean"] is not None for d in done),
+                    # the trainer's speed: at a fixed pace, a faster trainer gets fewer answers per env step
+                    "steps_per_s": float(np.mean([d["final_step"] / (60 * d["minutes"]) for d in done])),
+                    "return_mean": float(returns.mean()),
+                    "return_std": float(returns.std()),
+                }
+            )
     results.mkdir(parents=True, exist_ok=True)
     with open(results / "summary.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["arm"])
@@ -248,18 +335,27 @@ def _pace_seconds(pace: str) -> float:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| pace (s an answer) | arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
-             "| policy updates | seconds | trainer's env steps/s | on-policy accuracy (mean over the run) "
-             "| final return (mean ± std) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| pace (s an answer) | arm | seeds | queries asked | answered | withdrawn | sessions deferred | mean age at answer: env steps "
+        "| policy updates | seconds | trainer's env steps/s | on-policy accuracy (mean over the run) "
+        "| final return (mean ± std) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
-        accuracy = "-" if not r["onpolicy_accuracy_seeds"] else (
-            f"{r['onpolicy_accuracy_mean']:.3f}" + ("" if r["onpolicy_accuracy_seeds"] == r["seeds"]
-                                                   else f" ({r['onpolicy_accuracy_seeds']} seeds)"))
-        lines.append(f"| {r['pace']} | {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
-                     f"{r['sessions_deferred']:.1f} | {r['age_steps_mean']:.0f} | {r['age_updates_mean']:.0f} | "
-                     f"{r['age_s_mean']:.1f} | {r['steps_per_s']:.0f} | {accuracy} | "
-                     f"{r['return_mean']:.0f} ± {r['return_std']:.0f} |")
+        accuracy = (
+            "-"
+            if not r["onpolicy_accuracy_seeds"]
+            else (
+                f"{r['onpolicy_accuracy_mean']:.3f}"
+                + ("" if r["onpolicy_accuracy_seeds"] == r["seeds"] else f" ({r['onpolicy_accuracy_seeds']} seeds)")
+            )
+        )
+        lines.append(
+            f"| {r['pace']} | {r['arm']} | {r['seeds']} | {r['asked']:.0f} | {r['answered']:.0f} | {r['withdrawn']:.0f} | "
+            f"{r['sessions_deferred']:.1f} | {r['age_steps_mean']:.0f} | {r['age_updates_mean']:.0f} | "
+            f"{r['age_s_mean']:.1f} | {r['steps_per_s']:.0f} | {accuracy} | "
+            f"{r['return_mean']:.0f} ± {r['return_std']:.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -284,8 +380,12 @@ def main() -> None:
     parser.add_argument("--pace", default="3", help="the teacher's seconds an answer, as `rlhf teacher --pace`")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-pace")
-    parser.add_argument("--results", type=Path, default=None,
-                        help="where results go (default: benchmarks/results/pace with the cpu preset, else runs-dir/results)")
+    parser.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="where results go (default: benchmarks/results/pace with the cpu preset, else runs-dir/results)",
+    )
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
     parser.add_argument("--readme", action="store_true", help="also write the table into docs/benchmarks/pace.md")
     args = parser.parse_args()
@@ -294,8 +394,11 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"unknown arm(s) {', '.join(unknown)}; choose from {', '.join(ARMS)}")
     results = args.results or (RESULTS if args.preset == "cpu" and args.steps is None else args.runs_dir / "results")
-    runs = [Run(arm, int(seed), args.env, args.preset, args.pace, args.steps, results)
-            for seed in args.seeds.split(",") for arm in arms]
+    runs = [
+        Run(arm, int(seed), args.env, args.preset, args.pace, args.steps, results)
+        for seed in args.seeds.split(",")
+        for arm in arms
+    ]
     if args.list:
         for r in runs:
             print(f"{'done' if r.result.exists() else 'todo'}  {r.name}")

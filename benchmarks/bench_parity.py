@@ -74,8 +74,19 @@ class ParityRun:
         return RESULTS / "parity" / folder / self.env / f"{self.name}.csv"
 
     def command(self) -> list[str]:
-        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", self.scheme, "--seed", str(self.seed),
-               "--threads", "1", "--no-progress"]
+        cmd = [
+            "--preset",
+            "cpu",
+            "--env",
+            self.env,
+            "--scheme",
+            self.scheme,
+            "--seed",
+            str(self.seed),
+            "--threads",
+            "1",
+            "--no-progress",
+        ]
         return cmd + (list(OLD_FLAGS) if self.path == "old" else [])
 
 
@@ -107,14 +118,20 @@ def aggregate(runs: list[ParityRun], runs_dir: Path) -> dict:
             finals = [c[-1]["eval_return"] for c in curves]
             rates = [x for x in (steps_per_s(r, runs_dir) for r in members) if x is not None]
             cells[f"{scheme}/{path}"] = {
-                "scheme": scheme, "path": path, "seeds": [r.seed for r in members],
+                "scheme": scheme,
+                "path": path,
+                "seeds": [r.seed for r in members],
                 "final_returns": [round(f, 1) for f in finals],
                 "final_mean": float(np.mean(finals)) if finals else None,
                 "final_std": float(np.std(finals)) if finals else None,
-                "curve_mean": float(np.mean([np.mean([p["eval_return"] for p in c]) for c in curves])) if curves else None,
+                "curve_mean": float(np.mean([np.mean([p["eval_return"] for p in c]) for c in curves]))
+                if curves
+                else None,
                 "queries": [c[-1]["queries"] for c in curves],
                 "median_steps_per_s": statistics.median(rates) if rates else None,
-                "curves": [{"step": [p["step"] for p in c], "eval_return": [p["eval_return"] for p in c]} for c in curves],
+                "curves": [
+                    {"step": [p["step"] for p in c], "eval_return": [p["eval_return"] for p in c]} for c in curves
+                ],
             }
     verdicts = {}
     for scheme in SCHEMES:
@@ -125,9 +142,15 @@ def aggregate(runs: list[ParityRun], runs_dir: Path) -> dict:
         gap = new["final_mean"] - old["final_mean"]
         verdicts[scheme] = {"gap": gap, "old_std": old["final_std"], "within_spread": abs(gap) <= old["final_std"]}
     complete = all(v is not None for v in verdicts.values())
-    result = {"env": ENV, "preset": "cpu", "steps": STEPS, "old_flags": list(OLD_FLAGS),
-              "cells": cells, "verdicts": verdicts,
-              "new_path_is_default": complete and all(v["within_spread"] for v in verdicts.values())}
+    result = {
+        "env": ENV,
+        "preset": "cpu",
+        "steps": STEPS,
+        "old_flags": list(OLD_FLAGS),
+        "cells": cells,
+        "verdicts": verdicts,
+        "new_path_is_default": complete and all(v["within_spread"] for v in verdicts.values()),
+    }
     (RESULTS / f"parity-{ENV}.json").write_text(json.dumps(result, indent=2) + "\n")
     (RESULTS / f"parity-{ENV}.txt").write_text(report(result) + "\n")
     plot(result)
@@ -135,23 +158,29 @@ def aggregate(runs: list[ParityRun], runs_dir: Path) -> dict:
 
 
 def report(result: dict) -> str:
-    lines = [f"learning parity, {result['env']}, cpu preset, {result['steps']:,} steps: old path "
-             f"({' '.join(result['old_flags'])}) against new (bf16 autocast + fused Adam)",
-             f"{'run':<16}{'seeds':>6}  {'final return per seed':<28}{'mean ± std':>16}{'mean over run':>15}{'steps/s':>9}"]
+    lines = [
+        f"learning parity, {result['env']}, cpu preset, {result['steps']:,} steps: old path "
+        f"({' '.join(result['old_flags'])}) against new (bf16 autocast + fused Adam)",
+        f"{'run':<16}{'seeds':>6}  {'final return per seed':<28}{'mean ± std':>16}{'mean over run':>15}{'steps/s':>9}",
+    ]
     for cell in result["cells"].values():
         if not cell["seeds"]:
             lines.append(f"{cell['scheme'] + ' / ' + cell['path']:<16}{0:>6}  (not run yet)")
             continue
         rate = f"{cell['median_steps_per_s']:.0f}" if cell["median_steps_per_s"] else "-"
         per_seed = ", ".join(f"{f:.0f}" for f in cell["final_returns"])
-        lines.append(f"{cell['scheme'] + ' / ' + cell['path']:<16}{len(cell['seeds']):>6}  {per_seed:<28}"
-                     f"{cell['final_mean']:>8.0f} ± {cell['final_std']:<5.0f}{cell['curve_mean']:>15.0f}{rate:>9}")
+        lines.append(
+            f"{cell['scheme'] + ' / ' + cell['path']:<16}{len(cell['seeds']):>6}  {per_seed:<28}"
+            f"{cell['final_mean']:>8.0f} ± {cell['final_std']:<5.0f}{cell['curve_mean']:>15.0f}{rate:>9}"
+        )
     for scheme, verdict in result["verdicts"].items():
         if verdict is None:
             lines.append(f"{scheme}: not all seeds finished")
         else:
-            lines.append(f"{scheme}: new - old = {verdict['gap']:+.0f}, the old seeds' std {verdict['old_std']:.0f}: "
-                         f"{'within' if verdict['within_spread'] else 'OUTSIDE'} the spread")
+            lines.append(
+                f"{scheme}: new - old = {verdict['gap']:+.0f}, the old seeds' std {verdict['old_std']:.0f}: "
+                f"{'within' if verdict['within_spread'] else 'OUTSIDE'} the spread"
+            )
     lines.append(f"new path is the cpu preset's default: {'yes' if result['new_path_is_default'] else 'no'}")
     return "\n".join(lines)
 
@@ -171,7 +200,7 @@ def plot(result: dict) -> None:
             steps = cell["curves"][0]["step"]
             returns = np.array([c["eval_return"][: len(steps)] for c in cell["curves"]])
             mean, std = returns.mean(0), returns.std(0)
-            line, = ax.plot(steps, mean, style, label=f"{path} path ({len(cell['seeds'])} seeds)")
+            (line,) = ax.plot(steps, mean, style, label=f"{path} path ({len(cell['seeds'])} seeds)")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.15, color=line.get_color())
         ax.set_title(f"{ENV}, {scheme}" + (f", budget {BUDGET}" if scheme != "sac" else ", true reward"))
         ax.set_xlabel("environment steps")
@@ -194,8 +223,11 @@ def check_old(runs_dir: Path) -> bool:
         fresh = read_curve(out / "eval.csv")
         kept = [p for p in read_curve(run.result) if p["step"] < CHECK_STEPS]
         same = [round(a["eval_return"], 6) for a in fresh[: len(kept)]] == [round(b["eval_return"], 6) for b in kept]
-        print(f"[bench-parity] {scheme}: old path re-run, {len(kept)} evaluations "
-              f"{'identical to' if same else 'DIFFERENT from'} {run.result.relative_to(ROOT)}", flush=True)
+        print(
+            f"[bench-parity] {scheme}: old path re-run, {len(kept)} evaluations "
+            f"{'identical to' if same else 'DIFFERENT from'} {run.result.relative_to(ROOT)}",
+            flush=True,
+        )
         ok &= same
     return ok
 
@@ -207,7 +239,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "bench-parity")
     parser.add_argument("--aggregate-only", action="store_true")
-    parser.add_argument("--check-old", action="store_true", help=f"re-run {CHECK_STEPS:,} old-path steps of seed 0 first")
+    parser.add_argument(
+        "--check-old", action="store_true", help=f"re-run {CHECK_STEPS:,} old-path steps of seed 0 first"
+    )
     args = parser.parse_args()
     if args.check_old and not check_old(args.runs_dir):
         raise SystemExit("bench-parity: the old path no longer reproduces the kept runs")

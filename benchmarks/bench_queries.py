@@ -69,19 +69,25 @@ from queries import paths, report, runner
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--parts", default=",".join(runner.PARTS), help="comma-separated, from: " + ", ".join(runner.PARTS))
+    parser.add_argument(
+        "--parts", default=",".join(runner.PARTS), help="comma-separated, from: " + ", ".join(runner.PARTS)
+    )
     parser.add_argument("--seeds", default=",".join(map(str, runner.SEEDS)))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
     parser.add_argument("--runs-dir", type=Path, default=paths.ROOT / "runs" / "bench-queries")
     parser.add_argument("--aggregate-only", action="store_true")
     parser.add_argument("--list", action="store_true", help="print the plan with what is finished, and stop")
-    parser.add_argument("--readme", action="store_true",
-                        help="also write the tables into docs/benchmarks/queries.md and methods.md")
-    parser.add_argument("--saturation", action="store_true",
-                        help="count, in each run checkpoint under --runs-dir, the steps whose stored action is "
-                             "too near the tanh's bounds for atanh to recover its sample (duo against "
-                             "duo-pretanh), and stop")
+    parser.add_argument(
+        "--readme", action="store_true", help="also write the tables into docs/benchmarks/queries.md and methods.md"
+    )
+    parser.add_argument(
+        "--saturation",
+        action="store_true",
+        help="count, in each run checkpoint under --runs-dir, the steps whose stored action is "
+        "too near the tanh's bounds for atanh to recover its sample (duo against "
+        "duo-pretanh), and stop",
+    )
     args = parser.parse_args()
     if args.saturation:
         print(runner.saturation_lines(args.runs_dir))

@@ -71,8 +71,14 @@ def batch_to_ready(name: str, batch: int, spec: VideoSpec) -> tuple[float, float
         client = ServiceClient(service.url, token)
         run = client.create_run(name, "duo", None, {})
         fps = video_fps(make_env(name, 0))
-        source = ServiceLabelSource(client, run["id"], max_skips=3, renderer=worker, wait=False,
-                                    video={"width": spec.width, "height": spec.height, "fps": fps})
+        source = ServiceLabelSource(
+            client,
+            run["id"],
+            max_skips=3,
+            renderer=worker,
+            wait=False,
+            video={"width": spec.width, "height": spec.height, "fps": fps},
+        )
         # warm the worker (its imports and GL context) with one pair before timing
         states = random_rollout_states(name, 50 * (2 * batch + 2))
         queries = [_query(i, states) for i in range(batch + 1)]
@@ -104,8 +110,9 @@ def batch_to_ready(name: str, batch: int, spec: VideoSpec) -> tuple[float, float
 def _query(i: int, states: np.ndarray) -> PendingQuery:
     a, b = states[100 * i : 100 * i + 50], states[100 * i + 50 : 100 * i + 100]
     zeros = np.zeros((50, 1), np.float32)
-    return PendingQuery(i, 100 * i, 100 * i + 50, zeros, zeros, np.zeros(50), np.zeros(50),
-                        first_sim_states=a, second_sim_states=b)
+    return PendingQuery(
+        i, 100 * i, 100 * i + 50, zeros, zeros, np.zeros(50), np.zeros(50), first_sim_states=a, second_sim_states=b
+    )
 
 
 def main() -> None:
@@ -123,13 +130,17 @@ def main() -> None:
             if simplify:
                 worst = max(worst, render_s + encode_s)
             meshes = "simplified" if simplify else "full meshes"
-            print(f"  {name:<12} {meshes:<12} {triangles:6d} mesh triangles  render {render_s * 1000:7.1f} ms  "
-                  f"encode {encode_s * 1000:6.1f} ms  pair {(render_s + encode_s) * 1000:7.1f} ms")
+            print(
+                f"  {name:<12} {meshes:<12} {triangles:6d} mesh triangles  render {render_s * 1000:7.1f} ms  "
+                f"encode {encode_s * 1000:6.1f} ms  pair {(render_s + encode_s) * 1000:7.1f} ms"
+            )
     print(f"aim: under 1000 ms a pair (the default, simplified) -> {'met' if worst < 1.0 else 'not met'}")
     posted, first, last = batch_to_ready("walker_walk", args.batch, spec)
     print(f"batch of {args.batch} pairs, walker_walk, through a real service (SQLite) and the render worker:")
-    print(f"  posted in {posted * 1000:.0f} ms; first query ready after {first:.2f} s, all {args.batch} after "
-          f"{last:.2f} s ({last / args.batch * 1000:.0f} ms a pair)")
+    print(
+        f"  posted in {posted * 1000:.0f} ms; first query ready after {first:.2f} s, all {args.batch} after "
+        f"{last:.2f} s ({last / args.batch * 1000:.0f} ms a pair)"
+    )
 
 
 if __name__ == "__main__":

@@ -67,10 +67,20 @@ def sb3_agent(seed: int, learning_starts: int):
 
     sac = preset("cpu", ENV).sac
     return SB3SAC(
-        "MlpPolicy", gym_env(ENV, seed), learning_rate=sac.actor_lr, buffer_size=100_000,
-        learning_starts=learning_starts, batch_size=sac.batch_size, tau=sac.tau, gamma=sac.discount,
-        train_freq=1, gradient_steps=1, policy_kwargs={"net_arch": [sac.hidden_dim] * sac.hidden_depth},
-        device="cpu", seed=seed, verbose=0,
+        "MlpPolicy",
+        gym_env(ENV, seed),
+        learning_rate=sac.actor_lr,
+        buffer_size=100_000,
+        learning_starts=learning_starts,
+        batch_size=sac.batch_size,
+        tau=sac.tau,
+        gamma=sac.discount,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": [sac.hidden_dim] * sac.hidden_depth},
+        device="cpu",
+        seed=seed,
+        verbose=0,
     )
 
 
@@ -91,6 +101,7 @@ def our_trainer(steps: int, out: Path, random_steps: int = 1000, sac_overrides: 
 
 def loop_steps_per_s(which: str, learning_steps: int, random_steps: int) -> float:
     """Env steps per second over the learning part (after the random steps) of a fresh run."""
+
     def timed(run) -> float:
         torch.set_flush_denormal(True)  # as `rlhf train` runs (Trainer.run sets it, and clears it after)
         started = time.perf_counter()
@@ -99,8 +110,10 @@ def loop_steps_per_s(which: str, learning_steps: int, random_steps: int) -> floa
 
     with tempfile.TemporaryDirectory() as tmp:
         if which in OURS:
-            runs = [our_trainer(n, Path(tmp) / str(i), random_steps, OURS[which])
-                    for i, n in enumerate((random_steps, random_steps + learning_steps))]
+            runs = [
+                our_trainer(n, Path(tmp) / str(i), random_steps, OURS[which])
+                for i, n in enumerate((random_steps, random_steps + learning_steps))
+            ]
             learn = [lambda t=t: t.run(progress=False) for t in runs]
         else:
             runs = [sb3_agent(0, random_steps) for _ in range(2)]
@@ -167,8 +180,7 @@ def matmul_gflops(rows: int, width: int, repeats: int = 200, bf16: bool = False)
 SIDES = ("ours", "ours-fp32", "sb3")
 
 
-def compare(repeats: int = 3, learning_steps: int = 3000, random_steps: int = 1000,
-            update_repeats: int = 300) -> dict:
+def compare(repeats: int = 3, learning_steps: int = 3000, random_steps: int = 1000, update_repeats: int = 300) -> dict:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     loops = {side: [] for side in SIDES}

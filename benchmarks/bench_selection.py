@@ -56,26 +56,42 @@ def main() -> None:
     starts, lengths = buffer.stored_episodes()
     bf16 = fast_bf16(torch.device("cpu"))
     log_prob = functools.partial(agent.policy_log_prob, bf16=bf16)
-    select = lambda: schemes.select("duo", buffer, ensemble, args.batch, 50, np.random.default_rng(1),  # noqa: E731
-                                    log_prob=log_prob)
+
+    def select():
+        return schemes.select(
+            "duo",
+            buffer,
+            ensemble,
+            args.batch,
+            50,
+            np.random.default_rng(1),
+            log_prob=log_prob,
+        )
 
     uncached, _ = timed(select, args.repeats)  # the ensemble runs on the pool's segments
     relabel_time, _ = timed(lambda: buffer.relabel(ensemble.predict_members), args.repeats)
     whole, chosen = timed(select, args.repeats)  # as in training: member rewards from the last relabel
     o_time, _ = timed(lambda: schemes.trajectory_log_likelihoods(buffer, starts, lengths, log_prob), args.repeats)
-    o_time_fp32, _ = timed(lambda: schemes.trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob),
-                           args.repeats)
+    o_time_fp32, _ = timed(
+        lambda: schemes.trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob), args.repeats
+    )
     pool_inputs = buffer.segment_inputs(rng.integers(0, steps - 50, size=2 * 10 * args.batch), 50)
     predict_time, _ = timed(lambda: ensemble.segment_step_rewards(pool_inputs), args.repeats)
     differences = rng.normal(size=(2 * args.batch, 50))
     kmeans_time, clusters = timed(lambda: diversity.representatives(differences, args.batch, seed=0), args.repeats)
-    print(f"DUO selection, pool {10 * args.batch} pairs of 50 steps, ensemble of 3, "
-          f"{args.episodes} trajectories ({steps} steps), {args.threads} thread(s); medians of {args.repeats}")
+    print(
+        f"DUO selection, pool {10 * args.batch} pairs of 50 steps, ensemble of 3, "
+        f"{args.episodes} trajectories ({steps} steps), {args.threads} thread(s); medians of {args.repeats}"
+    )
     print(f"  whole selection                 {whole * 1000:8.1f} ms  ({len(chosen.first)} queries asked)")
-    print(f"  (without the buffer's member rewards {uncached * 1000:.1f} ms; the relabel that keeps them, "
-          f"done after every fit anyway, {relabel_time * 1000:.1f} ms)")
-    print(f"  xi_O: log pi over {steps} steps  {o_time * 1000:8.1f} ms  "
-          f"({'bf16 MLP' if bf16 else 'float32, no fast bf16 here'}; float32 {o_time_fp32 * 1000:.1f} ms)")
+    print(
+        f"  (without the buffer's member rewards {uncached * 1000:.1f} ms; the relabel that keeps them, "
+        f"done after every fit anyway, {relabel_time * 1000:.1f} ms)"
+    )
+    print(
+        f"  xi_O: log pi over {steps} steps  {o_time * 1000:8.1f} ms  "
+        f"({'bf16 MLP' if bf16 else 'float32, no fast bf16 here'}; float32 {o_time_fp32 * 1000:.1f} ms)"
+    )
     print(f"  ensemble on {2 * 10 * args.batch} segments        {predict_time * 1000:8.1f} ms")
     print(f"  xi_D: k-means K=1..{args.batch} on {2 * args.batch}x50  {kmeans_time * 1000:8.1f} ms  (K = {clusters.k})")
     print(f"aim: under 500 ms -> {'met' if whole < 0.5 else 'not met'}")

@@ -185,8 +185,11 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
     # autovacuum worker) are gone from the second snapshot: their CPU is in the postmaster's
     # reaped-children time, less what those alive at the start had used before it. They are
     # counted in the database's share too: during the load only its backends come and go.
-    ended = after.postgres_reaped - before.postgres_reaped - sum(
-        cpu for pid, cpu in before.postgres_all.items() if pid not in after.postgres_all)
+    ended = (
+        after.postgres_reaped
+        - before.postgres_reaped
+        - sum(cpu for pid, cpu in before.postgres_all.items() if pid not in after.postgres_all)
+    )
     ended = max(0.0, ended)
     pg_db = diff(before.postgres_db, after.postgres_db) + ended
     pg_all = diff(before.postgres_all, after.postgres_all) + ended
@@ -195,8 +198,11 @@ def cpu_delta(before: CpuSnapshot, after: CpuSnapshot) -> dict[str, float]:
     machine_busy_s = busy_frac * ncpu * wall
     ours = set(after.server) | set(after.postgres_all) | {os.getpid()}
     others = sorted(
-        ((cpu - before.everyone.get(pid, (0.0, ""))[0], cmdline[:100]) for pid, (cpu, cmdline) in after.everyone.items()
-         if pid not in ours),
+        (
+            (cpu - before.everyone.get(pid, (0.0, ""))[0], cmdline[:100])
+            for pid, (cpu, cmdline) in after.everyone.items()
+            if pid not in ours
+        ),
         reverse=True,
     )
     return {
@@ -264,8 +270,10 @@ class PostgresDatabase:
     def drop(self) -> None:
         try:
             self._execute(
-                ("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()",
-                 (self.name,)),
+                (
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()",
+                    (self.name,),
+                ),
                 (f'DROP DATABASE IF EXISTS "{self.name}"', ()),
             )
         except Exception as exc:
@@ -275,8 +283,9 @@ class PostgresDatabase:
 class Service:
     """`python -m server serve` as a subprocess, its output in a log file."""
 
-    def __init__(self, python: str, database_url: str, media_dir: Path, workers: int, log_path: Path,
-                 env: dict[str, str]) -> None:
+    def __init__(
+        self, python: str, database_url: str, media_dir: Path, workers: int, log_path: Path, env: dict[str, str]
+    ) -> None:
         self.python, self.database_url, self.media_dir = python, database_url, media_dir
         self.workers, self.log_path, self.env = workers, log_path, env
         self.port = free_port()
@@ -294,9 +303,20 @@ class Service:
 
     def start(self, timeout_s: float = 60.0) -> float:
         cmd = [
-            self.python, "-m", "server", "serve",
-            "--port", str(self.port), "--database-url", self.database_url,
-            "--media-dir", str(self.media_dir), "--workers", str(self.workers), "--log-level", "warning",
+            self.python,
+            "-m",
+            "server",
+            "serve",
+            "--port",
+            str(self.port),
+            "--database-url",
+            self.database_url,
+            "--media-dir",
+            str(self.media_dir),
+            "--workers",
+            str(self.workers),
+            "--log-level",
+            "warning",
         ]
         started = time.perf_counter()
         self._log = open(self.log_path, "ab")
@@ -323,8 +343,11 @@ class Service:
         if self.proc is None:
             return []
         procs = _all_procs()
-        return [pid for pid in _descendants(self.proc.pid, procs)
-                if pid != self.proc.pid and "multiprocessing" in procs[pid][1]]
+        return [
+            pid
+            for pid in _descendants(self.proc.pid, procs)
+            if pid != self.proc.pid and "multiprocessing" in procs[pid][1]
+        ]
 
     def stop(self) -> int | None:
         if self.proc is None:
@@ -342,9 +365,12 @@ class Service:
 
 def code_version() -> dict:
     """Which service code was measured: the commit, and the server files changed since it."""
+
     def git(*cmd: str) -> str:
         try:
-            return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.rstrip("\n")
+            return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.rstrip(
+                "\n"
+            )
         except (OSError, subprocess.SubprocessError):
             return ""
 
@@ -353,8 +379,19 @@ def code_version() -> dict:
 
 
 def make_admin_token(python: str, database_url: str, env: dict[str, str]) -> str:
-    cmd = [python, "-m", "server", "token", "create", "--role", "admin", "--name", "bench",
-           "--database-url", database_url]
+    cmd = [
+        python,
+        "-m",
+        "server",
+        "token",
+        "create",
+        "--role",
+        "admin",
+        "--name",
+        "bench",
+        "--database-url",
+        database_url,
+    ]
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     lines = done.stdout.strip().splitlines()
     if done.returncode != 0 or not lines:
@@ -425,8 +462,9 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
         started = time.perf_counter()
         trainer = expect(admin.post("/api/v1/annotators", json={"name": "bench-trainer", "role": "trainer"}), 201)
         teachers = [
-            expect(admin.post("/api/v1/annotators", json={"name": f"bench-teacher-{i:03d}", "role": "teacher"}), 201)
-            .json()["token"]
+            expect(
+                admin.post("/api/v1/annotators", json={"name": f"bench-teacher-{i:03d}", "role": "teacher"}), 201
+            ).json()["token"]
             for i in range(args.clients)
         ]
         timings["tokens_s"] = round(time.perf_counter() - started, 3)
@@ -435,8 +473,12 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
     rewards: dict[int, tuple[list[float], list[float]]] = {}
     batch_ids: list[int] = []
     with client_for(service.url, trainer_token, args.timeout_s) as tc:
-        run = expect(tc.post("/api/v1/runs", json={"env": "bench-env", "method": "bench",
-                                                   "name": f"bench-{args.current_backend}"}), 201).json()
+        run = expect(
+            tc.post(
+                "/api/v1/runs", json={"env": "bench-env", "method": "bench", "name": f"bench-{args.current_backend}"}
+            ),
+            201,
+        ).json()
         run_id = run["id"]
 
         # batches, posted one after another (the service numbers them under the run's lock)
@@ -450,16 +492,21 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
             for _ in range(size):
                 r0 = [round(rng.gauss(0.0, 1.0), 4) for _ in range(args.segment_length)]
                 # about one query in twenty has equal returns, to exercise the `equal` answer
-                r1 = list(r0) if rng.random() < 0.05 else [round(rng.gauss(0.0, 1.0), 4)
-                                                           for _ in range(args.segment_length)]
+                r1 = (
+                    list(r0)
+                    if rng.random() < 0.05
+                    else [round(rng.gauss(0.0, 1.0), 4) for _ in range(args.segment_length)]
+                )
                 start = rng.randrange(0, 100_000)
-                queries.append({
-                    "segments": [
-                        {"start_step": start, "length": args.segment_length, "true_rewards": r0},
-                        {"start_step": start + 7, "length": args.segment_length, "true_rewards": r1},
-                    ],
-                    "selection": {"bench": True},
-                })
+                queries.append(
+                    {
+                        "segments": [
+                            {"start_step": start, "length": args.segment_length, "true_rewards": r0},
+                            {"start_step": start + 7, "length": args.segment_length, "true_rewards": r1},
+                        ],
+                        "selection": {"bench": True},
+                    }
+                )
                 posted_rewards.append((r0, r1))
             batch = expect(tc.post(f"/api/v1/runs/{run_id}/batches", json={"queries": queries}), 201).json()
             if len(batch["queries"]) != size:
@@ -475,8 +522,10 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
         batch_s = time.perf_counter() - started
         timings["batches_s"] = round(batch_s, 3)
         timings["queries_posted_per_s"] = round(args.queries / batch_s, 1)
-        log(f"  posted {args.queries} queries in {len(batch_ids)} batches: {batch_s:.2f}s, "
-            f"{args.queries / batch_s:.0f} queries/s")
+        log(
+            f"  posted {args.queries} queries in {len(batch_ids)} batches: {batch_s:.2f}s, "
+            f"{args.queries / batch_s:.0f} queries/s"
+        )
 
     # videos, from a few trainer connections in parallel
     qids = sorted(rewards)
@@ -494,8 +543,10 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
                 clients.append(client)
         for side in ("left", "right"):
             data = shared[side] if args.video_mode == "shared" else fake_video(f"q{qid}-{side}", args.video_bytes)
-            expect(client.put(f"/api/v1/queries/{qid}/videos/{side}", content=data,
-                              headers={"Content-Type": "video/mp4"}), 200)
+            expect(
+                client.put(f"/api/v1/queries/{qid}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}),
+                200,
+            )
         done_count[0] += 1
 
     started = time.perf_counter()
@@ -504,7 +555,9 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
     def progress() -> None:
         while not stop_progress.wait(args.progress_s):
             n = done_count[0]
-            log(f"  uploaded videos of {n}/{len(qids)} queries ({2 * n / (time.perf_counter() - started):.0f} uploads/s)")
+            log(
+                f"  uploaded videos of {n}/{len(qids)} queries ({2 * n / (time.perf_counter() - started):.0f} uploads/s)"
+            )
 
     ticker = threading.Thread(target=progress, daemon=True)
     ticker.start()
@@ -523,8 +576,10 @@ def setup_phase(service: Service, admin_token: str, args: argparse.Namespace) ->
     upload_s = time.perf_counter() - started
     timings["uploads_s"] = round(upload_s, 3)
     timings["uploads_per_s"] = round(2 * len(qids) / upload_s, 1)
-    log(f"  uploaded {2 * len(qids)} videos ({args.video_mode}, {args.video_bytes} bytes) with "
-        f"{args.upload_clients} connections: {upload_s:.2f}s, {2 * len(qids) / upload_s:.0f} uploads/s")
+    log(
+        f"  uploaded {2 * len(qids)} videos ({args.video_mode}, {args.video_bytes} bytes) with "
+        f"{args.upload_clients} connections: {upload_s:.2f}s, {2 * len(qids) / upload_s:.0f} uploads/s"
+    )
 
     # every query must be ready before the load phase starts
     with client_for(service.url, trainer_token, args.timeout_s) as tc:
@@ -557,8 +612,9 @@ class ClientStats:
             self.error_samples.append(f"{key}: {detail[:300]}")
 
 
-def teacher_loop(fx: Fixture, stats: ClientStats, token: str, args: argparse.Namespace,
-                 go: threading.Barrier, deadline: list[float]) -> None:
+def teacher_loop(
+    fx: Fixture, stats: ClientStats, token: str, args: argparse.Namespace, go: threading.Barrier, deadline: list[float]
+) -> None:
     failures = 0  # consecutive failed requests
     with client_for(fx.url, token, args.timeout_s) as client:
         go.wait()
@@ -612,13 +668,19 @@ def teacher_loop(fx: Fixture, stats: ClientStats, token: str, args: argparse.Nam
             stats.done = True
 
 
-def load_phase(fx: Fixture, service: Service, pg_dbname: str | None, args: argparse.Namespace) -> tuple[list[ClientStats], dict]:
+def load_phase(
+    fx: Fixture, service: Service, pg_dbname: str | None, args: argparse.Namespace
+) -> tuple[list[ClientStats], dict]:
     stats = [ClientStats(i) for i in range(args.clients)]
     go = threading.Barrier(args.clients + 1)
     deadline = [float("inf")]
     threads = [
-        threading.Thread(target=teacher_loop, args=(fx, s, fx.teachers[s.index], args, go, deadline),
-                         name=f"teacher-{s.index}", daemon=True)
+        threading.Thread(
+            target=teacher_loop,
+            args=(fx, s, fx.teachers[s.index], args, go, deadline),
+            name=f"teacher-{s.index}",
+            daemon=True,
+        )
         for s in stats
     ]
     for t in threads:
@@ -636,8 +698,10 @@ def load_phase(fx: Fixture, service: Service, pg_dbname: str | None, args: argpa
                 n = sum(len(s.labeled) for s in stats)
                 errors = sum(sum(s.errors.values()) for s in stats)
                 active = sum(not s.done for s in stats)
-                log(f"  {now - started:5.1f}s  labels {n}/{args.queries}  {(n - last_n) / (now - last_t):6.1f}/s now, "
-                    f"{n / (now - started):6.1f}/s overall  errors {errors}  clients active {active}")
+                log(
+                    f"  {now - started:5.1f}s  labels {n}/{args.queries}  {(n - last_n) / (now - last_t):6.1f}/s now, "
+                    f"{n / (now - started):6.1f}/s overall  errors {errors}  clients active {active}"
+                )
                 last_t, last_n = now, n
     after = cpu_snapshot(service.proc.pid, pg_dbname)
     return stats, cpu_delta(before, after)
@@ -649,7 +713,9 @@ def read_feed(fx: Fixture, args: argparse.Namespace) -> tuple[list[dict], dict, 
     with client_for(fx.url, fx.trainer, args.timeout_s) as tc:
         after = 0
         while True:
-            page = expect(tc.get(f"/api/v1/runs/{fx.run_id}/labels", params={"after": after, "limit": 10_000}), 200).json()
+            page = expect(
+                tc.get(f"/api/v1/runs/{fx.run_id}/labels", params={"after": after, "limit": 10_000}), 200
+            ).json()
             pages += 1
             if not page["labels"]:
                 break
@@ -705,12 +771,16 @@ def check_phase(fx: Fixture, stats: list[ClientStats], args: argparse.Namespace)
 
     # the service un-swaps what each teacher saw: the stored outcome must match the posted rewards
     outcome_problems: list[str] = []
-    wrong = [(label["query_id"], label["outcome"], expected_outcome(fx.rewards[label["query_id"]]))
-             for label in labels if label["query_id"] in fx.rewards
-             and label["outcome"] != expected_outcome(fx.rewards[label["query_id"]])]
+    wrong = [
+        (label["query_id"], label["outcome"], expected_outcome(fx.rewards[label["query_id"]]))
+        for label in labels
+        if label["query_id"] in fx.rewards and label["outcome"] != expected_outcome(fx.rewards[label["query_id"]])
+    ]
     if wrong:
-        outcome_problems.append(f"{len(wrong)} labels have an outcome that contradicts the posted rewards, "
-                                f"e.g. (query, stored, expected) {wrong[:5]}")
+        outcome_problems.append(
+            f"{len(wrong)} labels have an outcome that contradicts the posted rewards, "
+            f"e.g. (query, stored, expected) {wrong[:5]}"
+        )
     bad_source = sum(label["source"] != "scripted" for label in labels)
     if bad_source:
         outcome_problems.append(f"{bad_source} labels from teacher tokens are not source=scripted")
@@ -755,8 +825,10 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
         token_cli_s = time.perf_counter() - started
         service = Service(args.python, database_url, tmp / "media", args.workers, tmp / "service.log", env)
         startup_s = service.start()
-        log(f"  admin token by CLI {token_cli_s:.1f}s; service up in {startup_s:.1f}s on {service.url}, "
-            f"pid {service.proc.pid}" + (f", workers {service.worker_pids()}" if args.workers > 1 else ""))
+        log(
+            f"  admin token by CLI {token_cli_s:.1f}s; service up in {startup_s:.1f}s on {service.url}, "
+            f"pid {service.proc.pid}" + (f", workers {service.worker_pids()}" if args.workers > 1 else "")
+        )
 
         fx, setup = setup_phase(service, admin_token, args)
         setup.update(token_cli_s=round(token_cli_s, 3), service_start_s=round(startup_s, 3))
@@ -775,8 +847,11 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
             "wall_s": wall,
             "labels_201": n201,
             "labels_per_s": round(n201 / wall, 1) if wall else 0.0,
-            "requests_per_s": round((n201 + sum(len(s.next_lat) + len(s.next_204_lat) for s in stats)
-                                     + sum(errors.values())) / wall, 1) if wall else 0.0,
+            "requests_per_s": round(
+                (n201 + sum(len(s.next_lat) + len(s.next_204_lat) for s in stats) + sum(errors.values())) / wall, 1
+            )
+            if wall
+            else 0.0,
             "latency_ms": {
                 "label": percentiles([x for s in stats for x in s.label_lat]),
                 "next": percentiles([x for s in stats for x in s.next_lat]),
@@ -785,8 +860,11 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
             },
             "errors": dict(sorted(errors.items())),
             "error_samples": samples,
-            "labels_per_client": {"min": min(per_client), "max": max(per_client),
-                                  "mean": round(sum(per_client) / len(per_client), 1)},
+            "labels_per_client": {
+                "min": min(per_client),
+                "max": max(per_client),
+                "mean": round(sum(per_client) / len(per_client), 1),
+            },
             "cpu": cpu,
             # CPU per 201: other load on the machine disturbs this much less than labels/s
             "cpu_ms_per_label": {
@@ -796,8 +874,12 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict:
             },
         }
         count_problems, outcome_problems = check_phase(fx, stats, args)
-        result["check"] = {"count_ok": not count_problems, "count_problems": count_problems,
-                           "outcome_ok": not outcome_problems, "outcome_problems": outcome_problems}
+        result["check"] = {
+            "count_ok": not count_problems,
+            "count_problems": count_problems,
+            "outcome_ok": not outcome_problems,
+            "outcome_problems": outcome_problems,
+        }
         result["ok"] = not count_problems and not outcome_problems
     except BenchError as exc:
         log(f"  ERROR: {exc}")
@@ -837,13 +919,17 @@ def report_backend(r: dict) -> None:
     name = f"{r['backend']} w{r['workers']}"
     if "setup" in r:
         s = r["setup"]
-        log(f"  [{name}] set-up: {s['queries_posted_per_s']:.0f} queries posted/s, {s['uploads_per_s']:.0f} uploads/s "
-            f"(batches {s['batches_s']:.1f}s, uploads {s['uploads_s']:.1f}s)")
+        log(
+            f"  [{name}] set-up: {s['queries_posted_per_s']:.0f} queries posted/s, {s['uploads_per_s']:.0f} uploads/s "
+            f"(batches {s['batches_s']:.1f}s, uploads {s['uploads_s']:.1f}s)"
+        )
     if "load" in r:
         ld = r["load"]
         lat = ld["latency_ms"]
-        log(f"  [{name}] load: {ld['labels_201']} labels in {ld['wall_s']:.2f}s = {ld['labels_per_s']:.1f} labels/s "
-            f"({ld['requests_per_s']:.0f} requests/s)")
+        log(
+            f"  [{name}] load: {ld['labels_201']} labels in {ld['wall_s']:.2f}s = {ld['labels_per_s']:.1f} labels/s "
+            f"({ld['requests_per_s']:.0f} requests/s)"
+        )
         log(f"  [{name}] label POST  {_fmt_lat(lat['label'])}")
         log(f"  [{name}] next GET    {_fmt_lat(lat['next'])}")
         log(f"  [{name}] cycle       {_fmt_lat(lat['cycle'])}")
@@ -860,14 +946,18 @@ def report_backend(r: dict) -> None:
             verdict = "the machine is saturated, but mostly by the server side, not the client"
         else:
             verdict = "the client is not the bottleneck"
-        log(f"  [{name}] CPU over {c['wall_s']:.1f}s on {c['cpus']} cores: client {c['client_cpu_s']:.1f}s "
+        log(
+            f"  [{name}] CPU over {c['wall_s']:.1f}s on {c['cpus']} cores: client {c['client_cpu_s']:.1f}s "
             f"({c['client_core_pct']:.0f}% of a core), server {c['server_cpu_s']:.1f}s ({c['server_core_pct']:.0f}%), "
             f"postgres {c['postgres_all_cpu_s']:.1f}s, other {c['other_cpu_s']:.1f}s; machine busy "
-            f"{c['machine_busy_pct']:.0f}% -> {verdict}")
+            f"{c['machine_busy_pct']:.0f}% -> {verdict}"
+        )
         per = ld["cpu_ms_per_label"]
-        log(f"  [{name}] CPU per label: server {per['server']} ms, postgres (this database's backends and those "
+        log(
+            f"  [{name}] CPU per label: server {per['server']} ms, postgres (this database's backends and those "
             f"that ended) "
-            f"{per['postgres'] if per['postgres'] is not None else '-'} ms, client {per['client']} ms")
+            f"{per['postgres'] if per['postgres'] is not None else '-'} ms, client {per['client']} ms"
+        )
         for other in c["other_top"]:
             log(f"      other process: {other['cpu_s']:.1f}s  {other['cmd']}")
     if "check" in r:
@@ -882,7 +972,9 @@ def report_backend(r: dict) -> None:
         log("  count check: FAIL (the benchmark did not get that far)")
     svc = r.get("service")
     if svc and (svc["log_tracebacks"] or svc["log_errors"]):
-        log(f"  [{name}] the service log has {svc['log_tracebacks']} tracebacks, {svc['log_errors']} ERROR lines; tail:")
+        log(
+            f"  [{name}] the service log has {svc['log_tracebacks']} tracebacks, {svc['log_errors']} ERROR lines; tail:"
+        )
         log("    " + svc["log_tail"][-1000:].replace("\n", "\n    "))
 
 
@@ -925,8 +1017,9 @@ def print_table(results: list[dict]) -> None:
     ]
     headers = [f"{r['backend']} w{r['workers']}" for r in results]
     body = [[label] + [get(r, *path, fmt=fmt) for r in results] for label, path, fmt in rows]
-    body.append(["errors"] + [str(sum(r.get("load", {}).get("errors", {}).values())) if "load" in r else "-"
-                              for r in results])
+    body.append(
+        ["errors"] + [str(sum(r.get("load", {}).get("errors", {}).values())) if "load" in r else "-" for r in results]
+    )
     body.append(["checks"] + ["OK" if r.get("ok") else "FAIL" for r in results])
     width0 = max(len(row[0]) for row in body)
     widths = [max(len(h), *(len(row[i + 1]) for row in body)) for i, h in enumerate(headers)]
@@ -936,26 +1029,46 @@ def print_table(results: list[dict]) -> None:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--backends", default="sqlite,postgresql", help="comma-separated: sqlite, postgresql")
     p.add_argument("--workers", type=int, default=1, help="service worker processes (`serve --workers`)")
     p.add_argument("--queries", type=int, default=3000, help="ready queries to label")
     p.add_argument("--clients", type=int, default=32, help="concurrent teacher clients (threads, one connection each)")
     p.add_argument("--batch-size", type=int, default=1000, help="queries per POST /batches (at most 1000)")
     p.add_argument("--segment-length", type=int, default=50)
-    p.add_argument("--video-mode", choices=("shared", "distinct"), default="shared",
-                   help="shared: every query has the same left and the same right file (stored once by hash); "
-                        "distinct: two files of its own per query")
+    p.add_argument(
+        "--video-mode",
+        choices=("shared", "distinct"),
+        default="shared",
+        help="shared: every query has the same left and the same right file (stored once by hash); "
+        "distinct: two files of its own per query",
+    )
     p.add_argument("--video-bytes", type=int, default=4096, help="size of each fake video")
     p.add_argument("--upload-clients", type=int, default=8, help="parallel trainer connections for the uploads")
-    p.add_argument("--postgres-url", default=DEFAULT_POSTGRES_URL,
-                   help="a PostgreSQL server's URL; the benchmark makes and drops a database of its own there")
-    p.add_argument("--pool-size", type=int, default=None,
-                   help="RLHF_DB_POOL_SIZE for the service (default: the service's own default)")
-    p.add_argument("--writers", type=int, default=None,
-                   help="RLHF_DB_WRITERS for the service: threads for next and label (default: the service's own)")
-    p.add_argument("--python", default=str(DEFAULT_PYTHON if DEFAULT_PYTHON.exists() else Path(sys.executable)),
-                   help="the interpreter that runs the service")
+    p.add_argument(
+        "--postgres-url",
+        default=DEFAULT_POSTGRES_URL,
+        help="a PostgreSQL server's URL; the benchmark makes and drops a database of its own there",
+    )
+    p.add_argument(
+        "--pool-size",
+        type=int,
+        default=None,
+        help="RLHF_DB_POOL_SIZE for the service (default: the service's own default)",
+    )
+    p.add_argument(
+        "--writers",
+        type=int,
+        default=None,
+        help="RLHF_DB_WRITERS for the service: threads for next and label (default: the service's own)",
+    )
+    p.add_argument(
+        "--python",
+        default=str(DEFAULT_PYTHON if DEFAULT_PYTHON.exists() else Path(sys.executable)),
+        help="the interpreter that runs the service",
+    )
     p.add_argument("--timeout-s", type=float, default=60.0, help="per-request timeout")
     p.add_argument("--max-load-s", type=float, default=300.0, help="stop the load phase after this long")
     p.add_argument("--max-failures", type=int, default=20, help="a client gives up after this many failures in a row")
@@ -979,8 +1092,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    log(f"bench_service: backends {', '.join(args.backends)}; {args.workers} worker(s); {args.queries} queries; "
-        f"{args.clients} clients; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}")
+    log(
+        f"bench_service: backends {', '.join(args.backends)}; {args.workers} worker(s); {args.queries} queries; "
+        f"{args.clients} clients; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}"
+    )
     results = [run_backend(backend, args) for backend in args.backends]
     print_table(results)
     failed = [f"{r['backend']} w{r['workers']}" for r in results if not r.get("ok")]

@@ -36,8 +36,10 @@ def fill(database: Database, n_labels: int, seed: int = 0) -> int:
     """A run with `n_labels` labelled queries; its id."""
     rng = random.Random(seed)
     with database.session(write=True) as session:
-        people = [repo.create_annotator(session, name, role)[0]
-                  for name, role in (("trainer", "trainer"), ("alice", "labeler"), ("bob", "labeler"), ("oracle", "teacher"))]
+        people = [
+            repo.create_annotator(session, name, role)[0]
+            for name, role in (("trainer", "trainer"), ("alice", "labeler"), ("bob", "labeler"), ("oracle", "teacher"))
+        ]
         session.flush()
         owner = Principal(people[0].id, "trainer", "trainer")
         run = repo.create_run(session, owner, schemas.RunCreate(env="walker_walk", method="duo"), 3)
@@ -45,10 +47,19 @@ def fill(database: Database, n_labels: int, seed: int = 0) -> int:
         done = 0
         while done < n_labels:
             size = min(1000, n_labels - done)
-            queries = [schemas.QueryIn(segments=[
-                schemas.SegmentIn(start_step=rng.randrange(10**6), length=SEGMENT,
-                                  true_rewards=[rng.random() for _ in range(SEGMENT)]) for _ in range(2)])
-                for _ in range(size)]
+            queries = [
+                schemas.QueryIn(
+                    segments=[
+                        schemas.SegmentIn(
+                            start_step=rng.randrange(10**6),
+                            length=SEGMENT,
+                            true_rewards=[rng.random() for _ in range(SEGMENT)],
+                        )
+                        for _ in range(2)
+                    ]
+                )
+                for _ in range(size)
+            ]
             batch, _ = repo.create_batch(session, run, schemas.BatchCreate(queries=queries), None)
             now = utcnow()
             picks = []
@@ -58,18 +69,34 @@ def fill(database: Database, n_labels: int, seed: int = 0) -> int:
                 choice = rng.choices(("left", "right", "equal", "skip"), (45, 45, 7, 3))[0]
                 first_shown = "right" if swapped else "left"
                 outcome = {"equal": "equal", "skip": "skip"}.get(choice, "first" if choice == first_shown else "second")
-                lease = Assignment(query_id=query.id, annotator_id=annotator.id, swapped=swapped,
-                                   expires_at=now + timedelta(minutes=10), finished_at=now)
+                lease = Assignment(
+                    query_id=query.id,
+                    annotator_id=annotator.id,
+                    swapped=swapped,
+                    expires_at=now + timedelta(minutes=10),
+                    finished_at=now,
+                )
                 picks.append((query, annotator, swapped, choice, outcome, lease))
                 query.status, query.n_labels, query.finished_at = "labeled", 1, now
             session.add_all([pick[-1] for pick in picks])
             session.flush()
-            session.add_all([
-                Label(query_id=query.id, run_id=run.id, batch_id=batch.id, annotator_id=annotator.id,
-                      assignment_id=lease.id, choice=choice, outcome=outcome,
-                      source="scripted" if annotator.role == "teacher" else "human", swapped=swapped,
-                      response_ms=rng.randrange(500, 8000))
-                for query, annotator, swapped, choice, outcome, lease in picks])
+            session.add_all(
+                [
+                    Label(
+                        query_id=query.id,
+                        run_id=run.id,
+                        batch_id=batch.id,
+                        annotator_id=annotator.id,
+                        assignment_id=lease.id,
+                        choice=choice,
+                        outcome=outcome,
+                        source="scripted" if annotator.role == "teacher" else "human",
+                        swapped=swapped,
+                        response_ms=rng.randrange(500, 8000),
+                    )
+                    for query, annotator, swapped, choice, outcome, lease in picks
+                ]
+            )
             session.flush()
             done += size
         session.commit()

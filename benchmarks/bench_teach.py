@@ -47,8 +47,11 @@ RESULTS = ROOT / "benchmarks" / "results" / "teach"
 PAGE = ROOT / "docs" / "benchmarks" / "teach.md"
 PAGE_START = "<!-- bench-teach table: written by `benchmarks/bench_teach.py --readme` -->"
 PAGE_END = "<!-- end of bench-teach table -->"
-OBJECTIVES = {"quadruped-raise-leg": "quadruped_walk", "walker-backward": "walker_walk",
-              "cheetah-backward": "cheetah_run"}  # the paper's first, then behaviours of tasks that learn here
+OBJECTIVES = {
+    "quadruped-raise-leg": "quadruped_walk",
+    "walker-backward": "walker_walk",
+    "cheetah-backward": "cheetah_run",
+}  # the paper's first, then behaviours of tasks that learn here
 BUDGET, PER_SESSION, SESSION_EVERY, STEPS = 150, 20, 2000, 60_000
 SCHEMES = ("duo", "entropy", "sac")
 SEEDS = (0, 1, 2, 3, 4)
@@ -82,11 +85,35 @@ class TeachRun:
         return self.result.with_suffix(".final.json")
 
     def command(self) -> list[str]:
-        cmd = ["--preset", "cpu", "--env", self.env, "--objective", self.objective, "--scheme", self.scheme,
-               "--seed", str(self.seed), "--threads", "1", "--no-progress", "--steps", str(STEPS), "--no-bf16"]
+        cmd = [
+            "--preset",
+            "cpu",
+            "--env",
+            self.env,
+            "--objective",
+            self.objective,
+            "--scheme",
+            self.scheme,
+            "--seed",
+            str(self.seed),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--steps",
+            str(STEPS),
+            "--no-bf16",
+        ]
         if self.scheme != "sac":
-            cmd += ["--teacher", self.teacher, "--budget", str(self.budget), "--queries-per-session",
-                    str(PER_SESSION), "--session-every-steps", str(SESSION_EVERY)]
+            cmd += [
+                "--teacher",
+                self.teacher,
+                "--budget",
+                str(self.budget),
+                "--queries-per-session",
+                str(PER_SESSION),
+                "--session-every-steps",
+                str(SESSION_EVERY),
+            ]
         return cmd
 
 
@@ -107,8 +134,13 @@ def final_evaluation(run_dir: Path, episodes: int = FINAL_EPISODES) -> dict:
             obs, done = result.obs, result.terminated or result.truncated
         successes.append(success)
         returns.append(total)
-    return {"episodes": episodes, "success_rate": float(np.mean(successes)), "objective_return": float(np.mean(returns)),
-            "step": run.step, "queries": run.queries}
+    return {
+        "episodes": episodes,
+        "success_rate": float(np.mean(successes)),
+        "objective_return": float(np.mean(returns)),
+        "step": run.step,
+        "queries": run.queries,
+    }
 
 
 def keep_final(run: TeachRun, run_dir: Path) -> None:
@@ -139,8 +171,11 @@ def plan(parts: list[str]) -> list[TeachRun]:
             objective = chosen_objective()
             if objective is not None:  # waits for the ceiling
                 # seed 0 of SAC is the ceiling's own run
-                runs += [TeachRun("ceiling" if s == "sac" and seed == 0 else "teach", objective, s, seed)
-                         for seed in SEEDS for s in SCHEMES]
+                runs += [
+                    TeachRun("ceiling" if s == "sac" and seed == 0 else "teach", objective, s, seed)
+                    for seed in SEEDS
+                    for s in SCHEMES
+                ]
         else:
             raise SystemExit(f"unknown part {part!r}; choose from ceiling, teach")
     return list(dict.fromkeys(runs))
@@ -175,17 +210,28 @@ def summary(runs: list[TeachRun]) -> list[dict]:
         if run.final.exists():
             part = "teach" if run.scheme != "sac" or run.seed else "ceiling"
             cells.setdefault((run.objective, run.scheme), []).append(
-                {"part": part, **json.loads(run.final.read_text())})
+                {"part": part, **json.loads(run.final.read_text())}
+            )
     rows = []
     for (objective, scheme), finals in cells.items():
         success = np.array([f["success_rate"] for f in finals])
         returns = np.array([f["objective_return"] for f in finals])
         mean, low, high = stats.interval(success, "mean")
         r_mean, r_low, r_high = stats.interval(returns, "mean")
-        row = {"objective": objective, "env": OBJECTIVES[objective], "scheme": scheme, "seeds": len(finals),
-               "queries": min(f["queries"] for f in finals), "success_rate": round(mean, 3),
-               "success_low": round(low, 3), "success_high": round(high, 3), "objective_return": round(r_mean, 1),
-               "return_low": round(r_low, 1), "return_high": round(r_high, 1), "p_duo_over_pebble": ""}
+        row = {
+            "objective": objective,
+            "env": OBJECTIVES[objective],
+            "scheme": scheme,
+            "seeds": len(finals),
+            "queries": min(f["queries"] for f in finals),
+            "success_rate": round(mean, 3),
+            "success_low": round(low, 3),
+            "success_high": round(high, 3),
+            "objective_return": round(r_mean, 1),
+            "return_low": round(r_low, 1),
+            "return_high": round(r_high, 1),
+            "p_duo_over_pebble": "",
+        }
         rows.append(row)
     by = {(r["objective"], r["scheme"]): r for r in rows}
     for (objective, scheme), row in by.items():
@@ -203,14 +249,19 @@ def summary(runs: list[TeachRun]) -> list[dict]:
 
 
 def lines(rows: list[dict]) -> str:
-    out = ["| objective | task | scheme | seeds | queries | success rate over 10 final episodes [95% CI] | "
-           "objective's return [95% CI] | P(DUO > PEBBLE) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    out = [
+        "| objective | task | scheme | seeds | queries | success rate over 10 final episodes [95% CI] | "
+        "objective's return [95% CI] | P(DUO > PEBBLE) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         scheme = "SAC on the objective (ceiling)" if r["scheme"] == "sac" else r["scheme"]
         ci = lambda v, lo, hi, d: f"{v:.{d}f}" + ("" if math.isnan(lo) else f" [{lo:.{d}f}, {hi:.{d}f}]")  # noqa: E731
-        out.append(f"| {r['objective']} | {r['env']} | {scheme} | {r['seeds']} | {r['queries']} | "
-                   f"{ci(r['success_rate'], r['success_low'], r['success_high'], 2)} | "
-                   f"{ci(r['objective_return'], r['return_low'], r['return_high'], 0)} | {r['p_duo_over_pebble'] or '-'} |")
+        out.append(
+            f"| {r['objective']} | {r['env']} | {scheme} | {r['seeds']} | {r['queries']} | "
+            f"{ci(r['success_rate'], r['success_low'], r['success_high'], 2)} | "
+            f"{ci(r['objective_return'], r['return_low'], r['return_high'], 0)} | {r['p_duo_over_pebble'] or '-'} |"
+        )
     if not rows:
         out.append("| no run has finished yet | | | | | | | |")
     return "\n".join(out)

@@ -37,16 +37,24 @@ def update_ms(hidden: int, batch_size: int, threads: int, fast: bool, repeats: i
     torch.set_num_threads(threads)
     config = SACConfig(hidden_dim=hidden, hidden_depth=2, batch_size=batch_size, bf16=fast, fused_adam=fast)
     agent = SAC(24, 6, config, torch.device("cpu"))
-    batch = Batch(torch.randn(batch_size, 24), torch.rand(batch_size, 6) * 2 - 1, torch.randn(batch_size, 1),
-                  torch.randn(batch_size, 24), torch.ones(batch_size, 1))
+    batch = Batch(
+        torch.randn(batch_size, 24),
+        torch.rand(batch_size, 6) * 2 - 1,
+        torch.randn(batch_size, 1),
+        torch.randn(batch_size, 24),
+        torch.ones(batch_size, 1),
+    )
     return median_ms(lambda: agent.update(batch), repeats)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=100)
-    parser.add_argument("--parts", default="steps,sb3",
-                        help="steps: the step-cost table; sb3: beside Stable-Baselines3 (benchmarks/bench_sb3.py)")
+    parser.add_argument(
+        "--parts",
+        default="steps,sb3",
+        help="steps: the step-cost table; sb3: beside Stable-Baselines3 (benchmarks/bench_sb3.py)",
+    )
     parser.add_argument("--sb3-trials", type=int, default=3, help="alternating trials of the SB3 comparison")
     parser.add_argument("--sb3-steps", type=int, default=3000, help="learning steps per loop trial")
     args = parser.parse_args()

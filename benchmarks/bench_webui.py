@@ -29,8 +29,15 @@ from tests.conftest import ServiceProcess, free_port  # noqa: E402
 from trainer.envs import random_rollout_states  # noqa: E402
 from trainer.render import SegmentRenderer, VideoSpec, encode_mp4  # noqa: E402
 
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-        "--disable-sync", "--no-first-run", "--autoplay-policy=no-user-gesture-required"]
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--autoplay-policy=no-user-gesture-required",
+]
 
 
 def make_tokens(url: str) -> dict[str, str]:
@@ -47,17 +54,29 @@ def make_tokens(url: str) -> dict[str, str]:
 def seed(service: ServiceProcess, token: str, queries: int, length: int = 50) -> None:
     states = random_rollout_states("walker_walk", 2 * queries * length)
     with SegmentRenderer("walker_walk", VideoSpec()) as renderer:
-        clips = [encode_mp4(renderer.frames(np.array(states[i : i + length])), renderer.fps)
-                 for i in range(0, len(states), length)]
+        clips = [
+            encode_mp4(renderer.frames(np.array(states[i : i + length])), renderer.fps)
+            for i in range(0, len(states), length)
+        ]
     with httpx.Client(base_url=service.url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as http:
         run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo"}).json()
-        body = {"queries": [{"segments": [{"start_step": 2 * i * length, "length": length},
-                                          {"start_step": (2 * i + 1) * length, "length": length}]}
-                            for i in range(queries)]}
+        body = {
+            "queries": [
+                {
+                    "segments": [
+                        {"start_step": 2 * i * length, "length": length},
+                        {"start_step": (2 * i + 1) * length, "length": length},
+                    ]
+                }
+                for i in range(queries)
+            ]
+        }
         batch = http.post(f"/api/v1/runs/{run['id']}/batches", json=body).json()
         for q, first, second in zip(batch["queries"], clips[::2], clips[1::2]):
             for side, data in (("left", first), ("right", second)):
-                http.put(f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+                http.put(
+                    f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}
+                )
 
 
 def main() -> None:
@@ -82,7 +101,9 @@ def main() -> None:
             ready, playing = [], []
             for _ in range(args.loads):
                 page.goto(f"{service.url}/?undo_ms=100")
-                page.wait_for_function("() => window.rlhfTimings && window.rlhfTimings.playing.length > 0", timeout=30000)
+                page.wait_for_function(
+                    "() => window.rlhfTimings && window.rlhfTimings.playing.length > 0", timeout=30000
+                )
                 t = page.evaluate("window.rlhfTimings")
                 ready.append(t["ready"])
                 playing.append(t["playing"][0])
@@ -97,11 +118,17 @@ def main() -> None:
     finally:
         service.stop()
     med = statistics.median
-    print(f"labelling page on a local service, Debian Chromium headless, medians ({args.loads} loads, {args.answers} answers):")
+    print(
+        f"labelling page on a local service, Debian Chromium headless, medians ({args.loads} loads, {args.answers} answers):"
+    )
     print(f"  interactive (first pair shown)   {med(ready):7.0f} ms   both videos playing {med(playing):7.0f} ms")
-    print(f"  answer -> next pair shown        {med(shown_after):7.0f} ms   both videos playing {med(playing_after):7.0f} ms")
-    print(f"aim: interactive under 1000 ms -> {'met' if med(ready) < 1000 else 'not met'}; "
-          f"next pair under 200 ms -> {'met' if med(shown_after) < 200 else 'not met'}")
+    print(
+        f"  answer -> next pair shown        {med(shown_after):7.0f} ms   both videos playing {med(playing_after):7.0f} ms"
+    )
+    print(
+        f"aim: interactive under 1000 ms -> {'met' if med(ready) < 1000 else 'not met'}; "
+        f"next pair under 200 ms -> {'met' if med(shown_after) < 200 else 'not met'}"
+    )
 
 
 if __name__ == "__main__":

@@ -36,8 +36,13 @@ def demo(
     preset: str = typer.Option("cpu", help="cpu, gpu or tiny (a run of seconds, for trying the loop)."),
     steps: int | None = typer.Option(None, help="Environment steps (default: the preset's)."),
     budget: int | None = typer.Option(None, help="Queries over the run (default: the preset's)."),
-    teacher: str | None = typer.Option(None, help="Also start a scripted teacher (oracle, noisy, ...): nobody needs to label."),
-    pace: str | None = typer.Option(None, help="With --teacher: its seconds per answer, as `rlhf teacher --pace` (3, or lognormal:3:0.5); the trainer then goes on training as it does for people."),
+    teacher: str | None = typer.Option(
+        None, help="Also start a scripted teacher (oracle, noisy, ...): nobody needs to label."
+    ),
+    pace: str | None = typer.Option(
+        None,
+        help="With --teacher: its seconds per answer, as `rlhf teacher --pace` (3, or lognormal:3:0.5); the trainer then goes on training as it does for people.",
+    ),
     host: str = typer.Option("127.0.0.1", help="Address the service listens on."),
     port: int = typer.Option(8000, help="Port of the service."),
     data_dir: Path = typer.Option(Path("data/demo"), help="SQLite file, videos, run folders and logs go here."),
@@ -51,7 +56,9 @@ def demo(
     from trainer.teachers import TEACHERS
 
     if teacher is not None and teacher not in TEACHERS:
-        raise typer.BadParameter(f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher")
+        raise typer.BadParameter(
+            f"unknown teacher {teacher!r}; choose from {', '.join(TEACHERS)}", param_hint="--teacher"
+        )
     if pace is not None:
         if teacher is None:
             raise typer.BadParameter("--pace is the scripted teacher's: give --teacher too", param_hint="--pace")
@@ -60,7 +67,9 @@ def demo(
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint="--pace") from exc
     try:  # the trainer's settings are checked before anything starts
-        config_module.with_overrides(config_module.preset(preset, env, scheme), scheme=scheme, steps=steps, budget=budget)
+        config_module.with_overrides(
+            config_module.preset(preset, env, scheme), scheme=scheme, steps=steps, budget=budget
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     check_task(env)
@@ -80,30 +89,73 @@ def demo(
     with stop_on_signals():
         try:
             admin = admin_token(database_url, "demo-admin")
-            service = start("service", ["serve", "--host", host, "--port", str(port), "--database-url", database_url,
-                                        "--media-dir", str((data_dir / "media").resolve()), "--log-level", "warning"])
+            service = start(
+                "service",
+                [
+                    "serve",
+                    "--host",
+                    host,
+                    "--port",
+                    str(port),
+                    "--database-url",
+                    database_url,
+                    "--media-dir",
+                    str((data_dir / "media").resolve()),
+                    "--log-level",
+                    "warning",
+                ],
+            )
             wait_healthy(url, service)
             tokens = {role: make_token(url, admin, role, f"demo-{role}") for role in ("trainer", "labeler")}
             out = data_dir / "runs" / time.strftime("%Y%m%d-%H%M%S")
             waits = teacher is not None and pace is None  # a scripted teacher at full speed
-            train_args = ["train", "--preset", preset, "--env", env, "--scheme", scheme, "--server", url,
-                          "--token", tokens["trainer"], "--out", str(out), "--no-progress",
-                          "--wait" if waits else "--no-wait"]
+            train_args = [
+                "train",
+                "--preset",
+                preset,
+                "--env",
+                env,
+                "--scheme",
+                scheme,
+                "--server",
+                url,
+                "--token",
+                tokens["trainer"],
+                "--out",
+                str(out),
+                "--no-progress",
+                "--wait" if waits else "--no-wait",
+            ]
             if teacher:  # the only annotator: its skip is final, as the in-process teacher's is
                 train_args += ["--max-skips", "1"]
-            train_args += [x for opt, v in (("--steps", steps), ("--budget", budget)) if v is not None for x in (opt, str(v))]
+            train_args += [
+                x for opt, v in (("--steps", steps), ("--budget", budget)) if v is not None for x in (opt, str(v))
+            ]
             trainer = start("trainer", train_args)
             if teacher:
                 teacher_token = make_token(url, admin, "teacher", f"demo-{teacher}")
-                start("teacher", ["teacher", "--preset", teacher, "--server", url, "--token", teacher_token,
-                                  *(["--pace", pace] if pace else [])])
+                start(
+                    "teacher",
+                    [
+                        "teacher",
+                        "--preset",
+                        teacher,
+                        "--server",
+                        url,
+                        "--token",
+                        teacher_token,
+                        *(["--pace", pace] if pace else []),
+                    ],
+                )
             typer.echo(f"labeling service   {url}   (API docs {url}/docs)")
             typer.echo(f"label pairs at     {url}/   with this labeler token:")
             typer.echo(f"labeler token      {tokens['labeler']}")
             typer.echo(f"admin token        {admin}   (dashboard {url}/admin)")
             typer.echo(f"trainer            {env}, {scheme}, preset {preset}; run folder {out}; logs in {logs}")
             if teacher:
-                typer.echo(f"scripted teacher   {teacher}, labelling over REST" + (f" at a pace of {pace} s" if pace else ""))
+                typer.echo(
+                    f"scripted teacher   {teacher}, labelling over REST" + (f" at a pace of {pace} s" if pace else "")
+                )
             typer.echo("Ctrl-C (or SIGTERM) stops everything.")
             while trainer.running:
                 if not service.running:
@@ -124,8 +176,10 @@ def demo(
             running = [c.name for c in children if c.running]
             typer.echo(f"{stopped.name}: stopping " + (f"the {_and(running)}" if running else "(nothing is running)"))
             killed = stop(children)
-            typer.echo("stopped everything the demo started" +
-                       (f" (killed the {_and(killed)}: not stopped within {STOP_GRACE_S:.0f} s)" if killed else ""))
+            typer.echo(
+                "stopped everything the demo started"
+                + (f" (killed the {_and(killed)}: not stopped within {STOP_GRACE_S:.0f} s)" if killed else "")
+            )
             raise typer.Exit(stopped.exit_code) from None
         finally:
             stop(children)

@@ -50,6 +50,7 @@ def ends_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
         prctl(PR_SET_PDEATHSIG, sig)
         if os.getppid() != parent_pid:
             os._exit(1)
+
     return arrange
 
 
@@ -59,7 +60,9 @@ def spawn(name: str, args: list[str], logs: Path) -> Child:
     path = logs / f"{name}.log"
     with open(path, "ab") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "server", *args], stdout=log, stderr=subprocess.STDOUT,
+            [sys.executable, "-m", "server", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
             preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
         )
@@ -95,8 +98,24 @@ def stop(children: list[Child], grace_s: float = STOP_GRACE_S) -> list[str]:
 
 def admin_token(database_url: str, name: str) -> str:
     """An admin token from `rlhf token create`, which also brings the database to the current schema."""
-    made = subprocess.run([sys.executable, "-m", "server", "token", "create", "--role", "admin", "--name", name,
-                           "--database-url", database_url], capture_output=True, text=True, timeout=300)
+    made = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "token",
+            "create",
+            "--role",
+            "admin",
+            "--name",
+            name,
+            "--database-url",
+            database_url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if made.returncode != 0:
         raise LaunchError(f"could not make an admin token: {made.stderr.strip()[-1500:]}")
     return made.stdout.strip().splitlines()[-1]
@@ -104,8 +123,12 @@ def admin_token(database_url: str, name: str) -> str:
 
 def make_token(url: str, admin: str, role: str, name: str) -> str:
     """A token made through the service's API with an admin token."""
-    response = httpx.post(f"{url}/api/v1/annotators", json={"name": name, "role": role}, timeout=30,
-                          headers={"Authorization": f"Bearer {admin}"})
+    response = httpx.post(
+        f"{url}/api/v1/annotators",
+        json={"name": name, "role": role},
+        timeout=30,
+        headers={"Authorization": f"Bearer {admin}"},
+    )
     if response.status_code != 201:
         raise LaunchError(f"the service did not make a {role} token: {response.status_code} {response.text[:300]}")
     return response.json()["token"]

@@ -88,9 +88,17 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         # FastAPI answers a JSON body it cannot decode to text (not UTF-8) with a bare 400; it is as
         # malformed as broken JSON, which is a 422, so answer it the same way.
         if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError | RecursionError):
-            issue = {"type": "json_invalid", "loc": ["body"], "msg": "JSON decode error", "input": {},
-                     "ctx": {"error": "the body is not UTF-8 JSON" if isinstance(exc.__cause__, UnicodeDecodeError)
-                             else "the body is nested too deeply"}}
+            issue = {
+                "type": "json_invalid",
+                "loc": ["body"],
+                "msg": "JSON decode error",
+                "input": {},
+                "ctx": {
+                    "error": "the body is not UTF-8 JSON"
+                    if isinstance(exc.__cause__, UnicodeDecodeError)
+                    else "the body is nested too deeply"
+                },
+            }
             return JSONResponse({"detail": [issue]}, status_code=422)
         return await http_exception_handler(request, exc)
 
@@ -101,8 +109,9 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     @app.exception_handler(PoolTimeoutError)
     async def database_busy(_request: Request, exc: PoolTimeoutError) -> JSONResponse:
         log.warning("no database connection free in time: %s", exc)
-        return JSONResponse({"detail": "the service is overloaded; try again shortly"}, status_code=503,
-                            headers={"Retry-After": "1"})
+        return JSONResponse(
+            {"detail": "the service is overloaded; try again shortly"}, status_code=503, headers={"Retry-After": "1"}
+        )
 
     @app.exception_handler(IntegrityError)
     async def integrity_conflict(request: Request, exc: IntegrityError) -> JSONResponse:
@@ -111,16 +120,27 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         # The database refused the write and the transaction was rolled back: nothing was
         # stored, and the client learns so, rather than a 500 that it may retry forever.
         constraint = _constraint(exc)
-        log.warning("integrity error on %s %s (%s): %s", request.method, request.url.path, constraint,
-                    str(exc.orig).strip().splitlines()[0] if exc.orig is not None else exc)
-        return JSONResponse({"detail": f"the request conflicts with what is stored ({constraint}): nothing was "
-                             "changed; read the current state before trying again"}, status_code=409)
+        log.warning(
+            "integrity error on %s %s (%s): %s",
+            request.method,
+            request.url.path,
+            constraint,
+            str(exc.orig).strip().splitlines()[0] if exc.orig is not None else exc,
+        )
+        return JSONResponse(
+            {
+                "detail": f"the request conflicts with what is stored ({constraint}): nothing was "
+                "changed; read the current state before trying again"
+            },
+            status_code=409,
+        )
 
     @app.exception_handler(OperationalError)
     async def database_unavailable(_request: Request, exc: OperationalError) -> JSONResponse:
         log.warning("database unavailable: %s", exc.orig)
-        return JSONResponse({"detail": "the database is unavailable; try again shortly"}, status_code=503,
-                            headers={"Retry-After": "1"})
+        return JSONResponse(
+            {"detail": "the database is unavailable; try again shortly"}, status_code=503, headers={"Retry-After": "1"}
+        )
 
     @app.get("/healthz", tags=["health"], responses=error_responses(503))
     def healthz(request: Request) -> dict[str, str]:
@@ -137,8 +157,10 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         response_class=FileResponse,
         responses={
             200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
-            206: {"description": "The part of the video a Range header asked for.",
-                  "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES}},
+            206: {
+                "description": "The part of the video a Range header asked for.",
+                "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in VIDEO_TYPES},
+            },
             400: {"description": "A malformed Range header (an end before its start, a unit other than bytes)."},
             416: {"description": "The Range header asks for bytes the video does not have."},
             **error_responses(403, 404, 410, 422, 503),
@@ -159,8 +181,11 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         for content_type in ("video/mp4", "video/webm"):
             path = store.path_for(sha256, content_type)
             if path.exists():
-                return FileResponse(path, media_type=content_type,
-                                    headers={"Cache-Control": "private, max-age=3600", "X-Content-Type-Options": "nosniff"})
+                return FileResponse(
+                    path,
+                    media_type=content_type,
+                    headers={"Cache-Control": "private, max-age=3600", "X-Content-Type-Options": "nosniff"},
+                )
         with request.app.state.db.session(write=False) as session:
             video = session.get(Video, sha256)
         if video is not None and video.pruned_at is not None:

@@ -10,12 +10,17 @@ import typer
 
 from .settings import Settings
 
-app = typer.Typer(help="Reward learning from human preferences: labeling service and trainer.", no_args_is_help=True, rich_markup_mode=None)
+app = typer.Typer(
+    help="Reward learning from human preferences: labeling service and trainer.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 token_app = typer.Typer(help="Make API tokens.", no_args_is_help=True, rich_markup_mode=None)
 app.add_typer(token_app, name="token")
 
 DatabaseOpt = Annotated[
-    str | None, typer.Option("--database-url", help="SQLAlchemy URL (default: RLHF_DATABASE_URL or ./data/rlhf.sqlite3).")
+    str | None,
+    typer.Option("--database-url", help="SQLAlchemy URL (default: RLHF_DATABASE_URL or ./data/rlhf.sqlite3)."),
 ]
 ROLES = ("admin", "trainer", "labeler", "teacher")
 
@@ -44,7 +49,9 @@ def _migrate(settings: Settings) -> None:
         migrate.upgrade(settings.database_url)
     except Exception as exc:  # say which database, and why, in one line
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise typer.BadParameter(f"cannot open {settings.database_url!r}: {reason}", param_hint="--database-url") from exc
+        raise typer.BadParameter(
+            f"cannot open {settings.database_url!r}: {reason}", param_hint="--database-url"
+        ) from exc
 
 
 def _make_token(settings: Settings, role: str, name: str) -> str:
@@ -67,14 +74,19 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
     database_url: DatabaseOpt = None,
-    media_dir: Annotated[Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+    media_dir: Annotated[
+        Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")
+    ] = None,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes (use several with PostgreSQL).")] = 1,
     admin_token: Annotated[bool, typer.Option("--admin-token", help="Make an admin token and print it first.")] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
-    forwarded_allow_ips: Annotated[str | None, typer.Option(
-        help="Proxies (comma-separated addresses, or '*') whose X-Forwarded-Proto/-For are believed, so that "
-             "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1,::1)."
-    )] = None,
+    forwarded_allow_ips: Annotated[
+        str | None,
+        typer.Option(
+            help="Proxies (comma-separated addresses, or '*') whose X-Forwarded-Proto/-For are believed, so that "
+            "behind a TLS proxy the session cookie is marked Secure (default: FORWARDED_ALLOW_IPS or 127.0.0.1,::1)."
+        ),
+    ] = None,
 ) -> None:
     """Run the labeling service. Applies the database migrations first."""
     import uvicorn
@@ -131,7 +143,9 @@ def media_prune(
     older_than_days: Annotated[float, typer.Option(min=0, help="Keep videos of queries finished more recently.")] = 7.0,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only say what would be deleted.")] = False,
     database_url: DatabaseOpt = None,
-    media_dir: Annotated[Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")] = None,
+    media_dir: Annotated[
+        Path | None, typer.Option(help="Video folder (default: RLHF_MEDIA_DIR or ./data/media).")
+    ] = None,
 ) -> None:
     """Delete the video files of labelled or expired queries (and of none), keeping every database row.
 

@@ -187,8 +187,9 @@ class Database:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> Database:
-        return cls(engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous,
-                   writers=settings.db_writers)
+        return cls(
+            engine_from_settings(settings), sqlite_synchronous=settings.sqlite_synchronous, writers=settings.db_writers
+        )
 
     def dispose(self) -> None:
         if self._writer is not None:

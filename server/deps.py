@@ -74,12 +74,18 @@ async def current_principal(request: Request) -> Principal:
     signed = sessions.read_cookie(request.app.state.media.secret, cookie)
     if signed is None:
         raise HTTPException(401, "the session has expired or is invalid: log in again", {"WWW-Authenticate": "Bearer"})
-    return await _cached_principal(request, f"session:{cookie}", lookup_session, signed,
-                                   "the session has ended (logged out or revoked): log in again")
+    return await _cached_principal(
+        request,
+        f"session:{cookie}",
+        lookup_session,
+        signed,
+        "the session has ended (logged out or revoked): log in again",
+    )
 
 
-async def _cached_principal(request: Request, key: str, find, value,
-                            refused: str = "unknown or revoked token") -> Principal:
+async def _cached_principal(
+    request: Request, key: str, find, value, refused: str = "unknown or revoked token"
+) -> Principal:
     """The caller from the token cache, or from the database (`find(session, value)`) on a miss."""
     cache = request.app.state.token_cache
     principal = cache.get(key)
@@ -105,7 +111,9 @@ def require(*roles: str):
         # FastAPI to resolve on every request
         principal = await current_principal(request)
         if principal.role not in allowed:
-            raise HTTPException(403, f"role {principal.role!r} may not do this; needs one of: {', '.join(sorted(allowed))}")
+            raise HTTPException(
+                403, f"role {principal.role!r} may not do this; needs one of: {', '.join(sorted(allowed))}"
+            )
         return principal
 
     return check

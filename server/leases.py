@@ -71,8 +71,11 @@ def _one_of(column, values: tuple[str, ...]):
 def _finish_batch_statement() -> Prepared:
     q, b = _queries.c, _batches.c
     still_open = exists().where(q.batch_id == b.id, ~_one_of(q.status, FINAL_STATUSES))
-    return Prepared(update(_batches).where(b.id == bindparam("batch_id"), b.status == "open", ~still_open)
-                    .values(status="complete", closed_at=bindparam("now", type_=UTCDateTime())))
+    return Prepared(
+        update(_batches)
+        .where(b.id == bindparam("batch_id"), b.status == "open", ~still_open)
+        .values(status="complete", closed_at=bindparam("now", type_=UTCDateTime()))
+    )
 
 
 def finish_batch_if_done(db: Session | Connection, batch_id: int, now: datetime) -> None:
@@ -105,8 +108,16 @@ class Lease:
     expires_at: datetime
 
 
-_LEASE_COLUMNS = (_queries.c.id, _queries.c.batch_id, _queries.c.run_id, _queries.c.status, _queries.c.video_first,
-                  _queries.c.video_second, _queries.c.video, _queries.c.reference_step_reward)
+_LEASE_COLUMNS = (
+    _queries.c.id,
+    _queries.c.batch_id,
+    _queries.c.run_id,
+    _queries.c.status,
+    _queries.c.video_first,
+    _queries.c.video_second,
+    _queries.c.video,
+    _queries.c.reference_step_reward,
+)
 
 
 def _held_select(by_run: bool, excluding: bool):
@@ -115,8 +126,12 @@ def _held_select(by_run: bool, excluding: bool):
     stmt = (
         select(*_LEASE_COLUMNS, q.lease_expires_at, a.id.label("assignment_id"), a.swapped, a.expires_at)
         .select_from(_assignments.join(_queries, q.id == a.query_id))
-        .where(a.annotator_id == bindparam("caller"), a.finished_at.is_(None), a.expires_at > bindparam("now"),
-               _one_of(q.status, LEASABLE))
+        .where(
+            a.annotator_id == bindparam("caller"),
+            a.finished_at.is_(None),
+            a.expires_at > bindparam("now"),
+            _one_of(q.status, LEASABLE),
+        )
         .order_by(a.id)
         .limit(1)
     )
@@ -146,14 +161,20 @@ def _lease_update(by_run: bool, excluding: bool, scripted: bool, unless_held=Non
     query is `assigned` once its labels plus live leases fill `labels_wanted`, and its
     `lease_expires_at` is then the earliest live lease's end."""
     q, a, lab = _queries.c, _assignments.c, _labels.c
-    now, caller, expires = bindparam("now", type_=UTCDateTime()), bindparam("caller"), bindparam("expires", type_=UTCDateTime())
+    now, caller, expires = (
+        bindparam("now", type_=UTCDateTime()),
+        bindparam("caller"),
+        bindparam("expires", type_=UTCDateTime()),
+    )
     pick = _queries.alias("candidate")  # its own FROM: not correlated with the row being updated
     c = pick.c
     # the statuses as constants in the SQL, so that the planner may use the partial indexes over
     # the leasable queries (models.Query) in a prepared statement's generic plan too
     ready, assigned = literal_column("'ready'"), literal_column("'assigned'")
-    available = and_(or_(c.status == ready, and_(c.status == assigned, c.lease_expires_at <= now)),
-                     ~exists().where(lab.query_id == c.id, lab.annotator_id == caller))
+    available = and_(
+        or_(c.status == ready, and_(c.status == assigned, c.lease_expires_at <= now)),
+        ~exists().where(lab.query_id == c.id, lab.annotator_id == caller),
+    )
     if by_run:
         available = and_(available, c.run_id == bindparam("of_run"))
     if excluding:
@@ -162,17 +183,19 @@ def _lease_update(by_run: bool, excluding: bool, scripted: bool, unless_held=Non
         available = and_(available, exists().where(_runs.c.id == c.run_id, _runs.c.task_reward.is_(True)))
     if unless_held is not None:  # (inside the candidate's query: no row is locked while a lease is held)
         available = and_(available, ~exists(select(unless_held.c.id)))
-    candidate = (select(c.id).where(available).order_by(c.id).limit(1)
-                 .with_for_update(skip_locked=True).scalar_subquery())
+    candidate = (
+        select(c.id).where(available).order_by(c.id).limit(1).with_for_update(skip_locked=True).scalar_subquery()
+    )
     others = and_(a.query_id == q.id, a.finished_at.is_(None), a.expires_at > now, a.annotator_id != caller)
     full = q.n_labels + 1 + select(func.count()).where(others).scalar_subquery() >= q.labels_wanted
     earliest_other = select(func.min(a.expires_at)).where(others).scalar_subquery()
     return (
         update(_queries)
         .where(q.id == candidate)
-        .values(status=case((full, "assigned"), else_="ready"),
-                lease_expires_at=case((full, case((earliest_other < expires, earliest_other), else_=expires)),
-                                      else_=None))
+        .values(
+            status=case((full, "assigned"), else_="ready"),
+            lease_expires_at=case((full, case((earliest_other < expires, earliest_other), else_=expires)), else_=None),
+        )
         .returning(*_LEASE_COLUMNS)
     )
 
@@ -184,18 +207,27 @@ def _assignment_statement(dialect: str) -> Prepared:
     a = _assignments.c
     # (a bindparam may not take a column's name in VALUES)
     stmt = insert_for(dialect)(_assignments).values(
-        query_id=bindparam("leased"), annotator_id=bindparam("caller"), swapped=bindparam("swap"),
-        created_at=bindparam("now"), expires_at=bindparam("expires"))
-    return Prepared(stmt.on_conflict_do_update(
-        index_elements=["query_id", "annotator_id"],
-        set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
-    ).returning(a.id, a.swapped, a.expires_at))
+        query_id=bindparam("leased"),
+        annotator_id=bindparam("caller"),
+        swapped=bindparam("swap"),
+        created_at=bindparam("now"),
+        expires_at=bindparam("expires"),
+    )
+    return Prepared(
+        stmt.on_conflict_do_update(
+            index_elements=["query_id", "annotator_id"],
+            set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
+        ).returning(a.id, a.swapped, a.expires_at)
+    )
 
 
 @functools.cache
 def _segments_statement(with_truth: bool) -> Prepared:
-    return Prepared(select(*_segment_columns(with_truth)).where(_segments.c.query_id == bindparam("query_id"))
-                    .order_by(_segments.c.position))
+    return Prepared(
+        select(*_segment_columns(with_truth))
+        .where(_segments.c.query_id == bindparam("query_id"))
+        .order_by(_segments.c.position)
+    )
 
 
 def _segment_columns(with_truth: bool) -> tuple:
@@ -220,12 +252,22 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
     when = UTCDateTime()
     stmt = postgresql_insert(_assignments).from_select(
         ["query_id", "annotator_id", "swapped", "created_at", "expires_at"],
-        select(leased.c.id, bindparam("caller", type_=Integer()), bindparam("swap", type_=Boolean()),
-               bindparam("now", type_=when), bindparam("expires", type_=when)))
-    assigned = stmt.on_conflict_do_update(
-        index_elements=["query_id", "annotator_id"],
-        set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
-    ).returning(a.id, a.swapped, a.expires_at).cte("assigned")
+        select(
+            leased.c.id,
+            bindparam("caller", type_=Integer()),
+            bindparam("swap", type_=Boolean()),
+            bindparam("now", type_=when),
+            bindparam("expires", type_=when),
+        ),
+    )
+    assigned = (
+        stmt.on_conflict_do_update(
+            index_elements=["query_id", "annotator_id"],
+            set_={"created_at": stmt.excluded.created_at, "expires_at": stmt.excluded.expires_at},
+        )
+        .returning(a.id, a.swapped, a.expires_at)
+        .cte("assigned")
+    )
     s = _segments.c
 
     def segments(query_id):
@@ -233,11 +275,26 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
         return type_coerce(select(rows).where(s.query_id == query_id).scalar_subquery(), JSON).label("segments")
 
     lease_columns = [c.key for c in _LEASE_COLUMNS] + ["lease_expires_at"]
-    old = select(*(held.c[k] for k in lease_columns), held.c.assignment_id, held.c.swapped, held.c.expires_at,
-                 true().label("held"), segments(held.c.id))
-    new = select(*(leased.c[k] for k in lease_columns), assigned.c.id.label("assignment_id"), assigned.c.swapped,
-                 assigned.c.expires_at, false().label("held"), segments(leased.c.id)
-                 ).select_from(leased).join(assigned, true())
+    old = select(
+        *(held.c[k] for k in lease_columns),
+        held.c.assignment_id,
+        held.c.swapped,
+        held.c.expires_at,
+        true().label("held"),
+        segments(held.c.id),
+    )
+    new = (
+        select(
+            *(leased.c[k] for k in lease_columns),
+            assigned.c.id.label("assignment_id"),
+            assigned.c.swapped,
+            assigned.c.expires_at,
+            false().label("held"),
+            segments(leased.c.id),
+        )
+        .select_from(leased)
+        .join(assigned, true())
+    )
     return Prepared(old.union_all(new))
 
 
@@ -249,8 +306,15 @@ def _refuse_scripted(caller: Principal, run_id: int, task_reward: bool) -> None:
         raise Forbidden(f"run {run_id} has no task reward: only people label it, scripted teachers are refused")
 
 
-def next_query(db: Session | Connection, caller: Principal, run_id: int | None, lease_s: float,
-               exclude: Sequence[int] = (), *, with_truth: bool = True) -> Lease | None:
+def next_query(
+    db: Session | Connection,
+    caller: Principal,
+    run_id: int | None,
+    lease_s: float,
+    exclude: Sequence[int] = (),
+    *,
+    with_truth: bool = True,
+) -> Lease | None:
     """Lease the oldest query this annotator may label; the same one again while its lease holds.
 
     What `GET /api/v1/queries/next` answers (docs/api.md, "Leases"). One statement on
@@ -287,7 +351,8 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
     postgresql = conn.dialect.name == "postgresql"
     if postgresql:
         row = _next_statement(by_run, excluding, scripted, with_truth).first(
-            conn, {**params, "swap": secrets.randbelow(2) == 1})
+            conn, {**params, "swap": secrets.randbelow(2) == 1}
+        )
         held = row is not None and row.held
     else:
         row = _held_statement(by_run, excluding).first(conn, params)
@@ -305,15 +370,28 @@ def next_query(db: Session | Connection, caller: Principal, run_id: int | None, 
         assignment_id, swapped, expires_at = row.assignment_id, row.swapped, row.expires_at
     else:
         assignment_id, swapped, expires_at = _assignment_statement(conn.dialect.name).first(
-            conn, {"leased": row.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now,
-                   "expires": expires})
+            conn,
+            {"leased": row.id, "caller": caller.id, "swap": secrets.randbelow(2) == 1, "now": now, "expires": expires},
+        )
     segment_rows = row.segments if postgresql else _segments_statement(with_truth).rows(conn, {"query_id": row.id})
     segments = [SegmentRow(*s, *(() if with_truth else (None,))) for s in segment_rows]
     status = row.status
     if status == "assigned" and held and row.lease_expires_at is not None and row.lease_expires_at <= now:
         status = "ready"  # effective_status of a held lease's query whose earliest lease ran out
-    return Lease(row.id, row.batch_id, row.run_id, status, row.video_first, row.video_second, row.video,
-                 row.reference_step_reward, segments, assignment_id, swapped, expires_at)
+    return Lease(
+        row.id,
+        row.batch_id,
+        row.run_id,
+        status,
+        row.video_first,
+        row.video_second,
+        row.video,
+        row.reference_step_reward,
+        segments,
+        assignment_id,
+        swapped,
+        expires_at,
+    )
 
 
 OUTCOME_OF = {
@@ -364,13 +442,30 @@ def _label_read_statement() -> Prepared:
     q, a, lab, b, r = _queries.c, _assignments.c, _labels.c, _batches.c, _runs.c
     caller = bindparam("caller")
     return Prepared(
-        select(q.status, q.run_id, q.batch_id, q.n_labels, q.n_skips, q.labels_wanted, q.max_skips,
-               a.id.label("assignment_id"), a.swapped, a.expires_at,
-               exists().where(lab.query_id == q.id, lab.annotator_id == caller).label("labeled"),
-               b.step, b.updates, b.created_at.label("batch_created_at"), r.progress_step, r.progress_updates,
-               r.task_reward)
-        .select_from(_queries.join(_batches, b.id == q.batch_id).join(_runs, r.id == q.run_id).outerjoin(
-            _assignments, and_(a.query_id == q.id, a.annotator_id == caller, a.finished_at.is_(None))))
+        select(
+            q.status,
+            q.run_id,
+            q.batch_id,
+            q.n_labels,
+            q.n_skips,
+            q.labels_wanted,
+            q.max_skips,
+            a.id.label("assignment_id"),
+            a.swapped,
+            a.expires_at,
+            exists().where(lab.query_id == q.id, lab.annotator_id == caller).label("labeled"),
+            b.step,
+            b.updates,
+            b.created_at.label("batch_created_at"),
+            r.progress_step,
+            r.progress_updates,
+            r.task_reward,
+        )
+        .select_from(
+            _queries.join(_batches, b.id == q.batch_id)
+            .join(_runs, r.id == q.run_id)
+            .outerjoin(_assignments, and_(a.query_id == q.id, a.annotator_id == caller, a.finished_at.is_(None)))
+        )
         .where(q.id == bindparam("query_id"))
         .suffix_with("FOR NO KEY UPDATE OF runs FOR UPDATE OF queries", dialect="postgresql")
     )
@@ -387,13 +482,23 @@ def _query_after_label(live):
     q, a = _queries.c, _assignments.c
     now = bindparam("now", type_=UTCDateTime())
     labels_now, skips_now = bindparam("labels_now", type_=Integer()), bindparam("skips_now", type_=Integer())
-    final = update(_queries).where(q.id == bindparam("query_id")).values(
-        n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
+    final = (
+        update(_queries)
+        .where(q.id == bindparam("query_id"))
+        .values(n_labels=labels_now, n_skips=skips_now, status="labeled", finished_at=now, lease_expires_at=None)
+    )
     full = labels_now + select(func.count()).where(live).scalar_subquery() >= q.labels_wanted
     earliest = select(func.min(a.expires_at)).where(live).scalar_subquery()
-    open_ = update(_queries).where(q.id == bindparam("query_id")).values(
-        n_labels=labels_now, n_skips=skips_now,
-        status=case((full, "assigned"), else_="ready"), lease_expires_at=case((full, earliest), else_=None))
+    open_ = (
+        update(_queries)
+        .where(q.id == bindparam("query_id"))
+        .values(
+            n_labels=labels_now,
+            n_skips=skips_now,
+            status=case((full, "assigned"), else_="ready"),
+            lease_expires_at=case((full, earliest), else_=None),
+        )
+    )
     return final, open_
 
 
@@ -404,11 +509,19 @@ def _label_update_statements():
     now = bindparam("now", type_=UTCDateTime())
     final, open_ = _query_after_label(_live(now))
     finish_assignment = update(_assignments).where(a.id == bindparam("assignment_id")).values(finished_at=now)
-    others_live = select(func.count()).select_from(_assignments).where(
-        a.query_id == bindparam("query_id"), a.finished_at.is_(None), a.expires_at > now,
-        a.annotator_id != bindparam("caller"))
-    insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
-        _labels.c.id)
+    others_live = (
+        select(func.count())
+        .select_from(_assignments)
+        .where(
+            a.query_id == bindparam("query_id"),
+            a.finished_at.is_(None),
+            a.expires_at > now,
+            a.annotator_id != bindparam("caller"),
+        )
+    )
+    insert_label = (
+        insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(_labels.c.id)
+    )
     return tuple(map(Prepared, (final, open_, finish_assignment, others_live, insert_label)))
 
 
@@ -428,8 +541,12 @@ def _label_postgresql_statements():
     q, a, r = _queries.c, _assignments.c, _runs.c
     now = bindparam("now", type_=UTCDateTime())
     assignment_id = bindparam("assignment_id", type_=Integer())
-    finish_assignment = (update(_assignments).where(a.id == assignment_id, a.finished_at.is_(None))
-                         .values(finished_at=now).returning(a.id))
+    finish_assignment = (
+        update(_assignments)
+        .where(a.id == assignment_id, a.finished_at.is_(None))
+        .values(finished_at=now)
+        .returning(a.id)
+    )
     final, open_ = _query_after_label(and_(_live(now), a.id != assignment_id))
 
     def write(update_query):
@@ -437,23 +554,45 @@ def _label_postgresql_statements():
         # label inserts within a run, and gives the trainer's last reported position
         finished = finish_assignment.cte("finished")
         answering = select(func.count()).select_from(finished).scalar_subquery().label("answering")
-        return (select(r.progress_step, r.progress_updates, answering).where(r.id == bindparam("run_id"))
-                .with_for_update(key_share=True).add_cte(finished, update_query.returning(q.id).cte("updated")))
+        return (
+            select(r.progress_step, r.progress_updates, answering)
+            .where(r.id == bindparam("run_id"))
+            .with_for_update(key_share=True)
+            .add_cte(finished, update_query.returning(q.id).cte("updated"))
+        )
 
     writes = [write(update_query) for update_query in (final, open_)]
-    insert_label = insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(
-        _labels.c.id)
+    insert_label = (
+        insert(_labels).values(**{name: bindparam(f"new_{name}") for name in _LABEL_FIELDS}).returning(_labels.c.id)
+    )
     b = _batches.c
     still_open = exists().where(q.batch_id == b.id, ~_one_of(q.status, FINAL_STATUSES))
-    complete_batch = (update(_batches).where(b.id == bindparam("batch_id", type_=Integer()), b.status == "open",
-                                             ~still_open)
-                      .values(status="complete", closed_at=now).returning(b.id))
+    complete_batch = (
+        update(_batches)
+        .where(b.id == bindparam("batch_id", type_=Integer()), b.status == "open", ~still_open)
+        .values(status="complete", closed_at=now)
+        .returning(b.id)
+    )
     inserts = [insert_label.add_cte(complete_batch.cte("completed")), insert_label]
     return tuple(map(Prepared, (*writes, *inserts)))
 
 
-_LABEL_FIELDS = ("query_id", "run_id", "batch_id", "annotator_id", "assignment_id", "choice", "outcome", "source",
-                 "swapped", "response_ms", "created_at", "age_steps", "age_updates", "age_s")
+_LABEL_FIELDS = (
+    "query_id",
+    "run_id",
+    "batch_id",
+    "annotator_id",
+    "assignment_id",
+    "choice",
+    "outcome",
+    "source",
+    "swapped",
+    "response_ms",
+    "created_at",
+    "age_steps",
+    "age_updates",
+    "age_s",
+)
 
 
 def submit_label(db: Session | Connection, caller: Principal, query_id: int, data: schemas.LabelIn) -> LabelRow:
@@ -501,8 +640,13 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
             raise Conflict(f"your lease on query {query_id} expired and someone else holds it now")
     n_labels, n_skips = row.n_labels + (data.choice != "skip"), row.n_skips + (data.choice == "skip")
     final = n_labels >= row.labels_wanted or n_skips >= row.max_skips
-    written = {"assignment_id": row.assignment_id, "query_id": query_id, "labels_now": n_labels,
-               "skips_now": n_skips, "now": now}
+    written = {
+        "assignment_id": row.assignment_id,
+        "query_id": query_id,
+        "labels_now": n_labels,
+        "skips_now": n_skips,
+        "now": now,
+    }
     # Last, under the run's lock: the batch's completion and the insert that takes the label id,
     # then the caller commits. The completion check must come after the lock: two labels that
     # finish a batch's last two queries at once would each see the other's query still open
@@ -510,7 +654,8 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
     if conn.dialect.name == "postgresql":
         write_final, write_open, insert_completing, insert_label = _label_postgresql_statements()
         progress_step, progress_updates, answering = (write_final if final else write_open).first(
-            conn, {**written, "run_id": row.run_id})
+            conn, {**written, "run_id": row.run_id}
+        )
         if not answering:  # the lease was answered meanwhile; the caller rolls back what this wrote
             raise Conflict(f"you have already labeled query {query_id}")
         if final:
@@ -526,15 +671,25 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
         return None if selected is None or latest is None else max(0, latest - selected)
 
     label = dict(
-        query_id=query_id, run_id=row.run_id, batch_id=row.batch_id, annotator_id=caller.id,
-        assignment_id=row.assignment_id, choice=data.choice, outcome=canonical_outcome(data.choice, row.swapped),
-        source=caller.label_source, swapped=row.swapped, response_ms=data.response_ms, created_at=now,
+        query_id=query_id,
+        run_id=row.run_id,
+        batch_id=row.batch_id,
+        annotator_id=caller.id,
+        assignment_id=row.assignment_id,
+        choice=data.choice,
+        outcome=canonical_outcome(data.choice, row.swapped),
+        source=caller.label_source,
+        swapped=row.swapped,
+        response_ms=data.response_ms,
+        created_at=now,
         # how old the query is now: env steps and SAC updates since its pairs were selected, by
         # the run's last progress report (read under the run's lock), and seconds since its post
-        age_steps=since(row.step, progress_step), age_updates=since(row.updates, progress_updates),
+        age_steps=since(row.step, progress_step),
+        age_updates=since(row.updates, progress_updates),
         age_s=max(0.0, (now - row.batch_created_at).total_seconds()),
     )
-    (label_id,) = insert_label.first(conn, {"batch_id": row.batch_id, "now": now,
-                                            **{f"new_{name}": value for name, value in label.items()}})
+    (label_id,) = insert_label.first(
+        conn, {"batch_id": row.batch_id, "now": now, **{f"new_{name}": value for name, value in label.items()}}
+    )
     del label["assignment_id"]
     return LabelRow(id=label_id, **label)

@@ -34,7 +34,9 @@ class BodyLimit:
         declared = headers.get(b"content-length")
         if b"chunked" not in headers.get(b"transfer-encoding", b"").lower():
             if declared is not None and declared.isdigit() and int(declared) > self.limit:
-                await self._refuse(send, f"request body of {int(declared)} bytes exceeds the limit of {self.limit} bytes")
+                await self._refuse(
+                    send, f"request body of {int(declared)} bytes exceeds the limit of {self.limit} bytes"
+                )
                 return
             await self.app(scope, receive, send)
             return
@@ -57,9 +59,17 @@ class BodyLimit:
     @staticmethod
     async def _refuse(send: Send, detail: str) -> None:
         body = json.dumps({"detail": detail}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 

@@ -140,8 +140,9 @@ class Batch(Base):
     step: Mapped[int | None] = mapped_column(Integer)  # env step and SAC update at which its pairs were selected
     updates: Mapped[int | None] = mapped_column(Integer)
 
-    queries: Mapped[list[Query]] = relationship(back_populates="batch", order_by="Query.id",
-                                                foreign_keys="Query.batch_id")
+    queries: Mapped[list[Query]] = relationship(
+        back_populates="batch", order_by="Query.id", foreign_keys="Query.batch_id"
+    )
 
 
 class Video(Base):
@@ -168,7 +169,9 @@ class Query(Base):
         Index("ix_queries_run_status_id", "run_id", "status", "id"),
         # the leasable queries in id order, for `next` (leases._lease_update): without them
         # its candidate scan walked the primary key past every query already labelled
-        Index("ix_queries_leasable_run_id", "run_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),
+        Index(
+            "ix_queries_leasable_run_id", "run_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)
+        ),
         Index("ix_queries_leasable_id", "id", postgresql_where=text(_LEASABLE), sqlite_where=text(_LEASABLE)),
     )
 

@@ -94,7 +94,9 @@ class Prepared:
             results = plan.results
             if results is None:
                 results = plan.results = tuple(
-                    t.result_processor(connection.dialect, d[1]) for t, d in zip(plan.types, cursor.description, strict=True))
+                    t.result_processor(connection.dialect, d[1])
+                    for t, d in zip(plan.types, cursor.description, strict=True)
+                )
         except connection.dialect.loaded_dbapi.Error as exc:
             raise _wrapped(connection, plan.sql, arguments, exc, cursor) from exc
         finally:
@@ -116,5 +118,6 @@ def _wrapped(connection: Connection, sql: str, arguments, exc: Exception, cursor
     gone = dialect.is_disconnect(exc, connection.connection.dbapi_connection, cursor)
     if gone:
         connection.invalidate(exc)
-    return DBAPIError.instance(sql, arguments, exc, dialect.loaded_dbapi.Error, connection_invalidated=gone,
-                               dialect=dialect)
+    return DBAPIError.instance(
+        sql, arguments, exc, dialect.loaded_dbapi.Error, connection_invalidated=gone, dialect=dialect
+    )

@@ -96,8 +96,13 @@ def list_annotators(session: Session) -> list[Annotator]:
 
 def revoke_annotator(session: Session, annotator_id: int, caller: Principal) -> Annotator:
     # locked: of two revocations at once, the second sees the first's and is a 409
-    annotator = session.scalars(_for_update(session, select(Annotator).where(Annotator.id == annotator_id)
-                                            .execution_options(populate_existing=True), key_share=True)).first()
+    annotator = session.scalars(
+        _for_update(
+            session,
+            select(Annotator).where(Annotator.id == annotator_id).execution_options(populate_existing=True),
+            key_share=True,
+        )
+    ).first()
     if annotator is None:
         raise NotFound(f"annotator {annotator_id} does not exist")
     if annotator.id == caller.id:
@@ -112,7 +117,8 @@ def end_sessions(session: Session, annotator_id: int, epoch: int) -> bool:
     """Log out: move the annotator past `epoch`, ending every cookie made at it. False when a
     later log-out already did (the cookie was stale), so that two log-outs move it once."""
     result = session.execute(
-        update(Annotator).where(Annotator.id == annotator_id, Annotator.session_epoch == epoch)
+        update(Annotator)
+        .where(Annotator.id == annotator_id, Annotator.session_epoch == epoch)
         .values(session_epoch=Annotator.session_epoch + 1)
     )
     return result.rowcount == 1
@@ -168,8 +174,12 @@ SKIPPED_OUT = and_(Query.status == "labeled", Query.n_labels == 0)
 def loaded_batch_counts(batch: Batch) -> tuple[int, int, int, int]:
     """batch_counts of one batch whose queries are loaded."""
     labeled = [q for q in batch.queries if q.status == "labeled"]
-    return (len(batch.queries), len(labeled), sum(q.n_labels == 0 for q in labeled),
-            sum(q.status == "withdrawn" for q in batch.queries))
+    return (
+        len(batch.queries),
+        len(labeled),
+        sum(q.n_labels == 0 for q in labeled),
+        sum(q.status == "withdrawn" for q in batch.queries),
+    )
 
 
 def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
@@ -181,12 +191,19 @@ def run_public(session: Session, runs: list[Run]) -> list[schemas.RunPublic]:
         ):
             counts[run_id]["n_batches"] = n
         for run_id, n, n_labeled, n_skipped_out, n_withdrawn in session.execute(
-            select(Query.run_id, func.count(), func.count().filter(Query.status == "labeled"),
-                   func.count().filter(SKIPPED_OUT), func.count().filter(Query.status == "withdrawn"))
+            select(
+                Query.run_id,
+                func.count(),
+                func.count().filter(Query.status == "labeled"),
+                func.count().filter(SKIPPED_OUT),
+                func.count().filter(Query.status == "withdrawn"),
+            )
             .where(Query.run_id.in_(ids))
             .group_by(Query.run_id)
         ):
-            counts[run_id].update(n_queries=n, n_labeled=n_labeled, n_skipped_out=n_skipped_out, n_withdrawn=n_withdrawn)
+            counts[run_id].update(
+                n_queries=n, n_labeled=n_labeled, n_skipped_out=n_skipped_out, n_withdrawn=n_withdrawn
+            )
         for run_id, n in session.execute(
             select(Label.run_id, func.count()).where(Label.run_id.in_(ids)).group_by(Label.run_id)
         ):
@@ -210,17 +227,26 @@ def set_progress(session: Session, run: Run, step: int, updates: int | None, now
 
 # figures computed from the task's reward: for a run taught with no reward they mean nothing (the
 # trainer leaves them out of such a run's curves; the service refuses them all the same)
-TASK_REWARD_METRICS = ("eval_return", "eval_success", "onpolicy_accuracy", "onpolicy_rank_corr", "heldout_accuracy",
-                       "heldout_rank_corr")
+TASK_REWARD_METRICS = (
+    "eval_return",
+    "eval_success",
+    "onpolicy_accuracy",
+    "onpolicy_rank_corr",
+    "heldout_accuracy",
+    "heldout_rank_corr",
+)
 
 
 def add_metrics(session: Session, run: Run, data: schemas.MetricsIn) -> int:
     if not run.task_reward:
         refused = sorted(set(data.values) & set(TASK_REWARD_METRICS))
         if refused:
-            raise Unprocessable(f"run {run.id} has no task reward: it takes no metrics computed from it "
-                                f"({', '.join(refused)})")
-    session.add_all(Metric(run_id=run.id, step=data.step, name=name, value=value) for name, value in data.values.items())
+            raise Unprocessable(
+                f"run {run.id} has no task reward: it takes no metrics computed from it ({', '.join(refused)})"
+            )
+    session.add_all(
+        Metric(run_id=run.id, step=data.step, name=name, value=value) for name, value in data.values.items()
+    )
     return len(data.values)
 
 
@@ -240,10 +266,12 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
     With a `client_key` a retried request returns the batch made the first time (created=False)."""
     _lock_run(session, run.id)
     if not run.task_reward and any(
-            q.reference_step_reward is not None or any(seg.true_rewards is not None for seg in q.segments)
-            for q in data.queries):
-        raise Unprocessable(f"run {run.id} has no task reward: its queries take no true_rewards and no "
-                            "reference_step_reward")
+        q.reference_step_reward is not None or any(seg.true_rewards is not None for seg in q.segments)
+        for q in data.queries
+    ):
+        raise Unprocessable(
+            f"run {run.id} has no task reward: its queries take no true_rewards and no reference_step_reward"
+        )
     if client_key is not None:
         existing = session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.client_key == client_key)).first()
         if existing is not None:
@@ -252,7 +280,9 @@ def create_batch(session: Session, run: Run, data: schemas.BatchCreate, client_k
             return existing, False
     index = session.scalar(select(func.coalesce(func.max(Batch.index), -1)).where(Batch.run_id == run.id)) + 1
     now = utcnow()
-    batch = Batch(run_id=run.id, index=index, client_key=client_key, step=data.step, updates=data.updates, created_at=now)
+    batch = Batch(
+        run_id=run.id, index=index, client_key=client_key, step=data.step, updates=data.updates, created_at=now
+    )
     session.add(batch)
     session.flush()
     for query_in in data.queries:
@@ -290,17 +320,21 @@ def _withdraw_superseded(session: Session, run: Run, batch: Batch, now: datetime
     locked, then checked again by a second statement, which on PostgreSQL sees a lease that a
     `next` committed while this waited for the rows."""
     never_leased = ~exists().where(Assignment.query_id == Query.id)
-    superseded = select(Query.id).where(Query.run_id == run.id, Query.batch_id != batch.id,
-                                        Query.status.in_(("pending", "ready")), never_leased)
+    superseded = select(Query.id).where(
+        Query.run_id == run.id, Query.batch_id != batch.id, Query.status.in_(("pending", "ready")), never_leased
+    )
     candidates = list(session.scalars(_for_update(session, superseded.order_by(Query.id), of=Query)))
-    chunks = [candidates[i:i + 500] for i in range(0, len(candidates), 500)]
+    chunks = [candidates[i : i + 500] for i in range(0, len(candidates), 500)]
     still = [query_id for chunk in chunks for query_id in session.scalars(superseded.where(Query.id.in_(chunk)))]
     batches = set()
-    for chunk in (still[i:i + 500] for i in range(0, len(still), 500)):
+    for chunk in (still[i : i + 500] for i in range(0, len(still), 500)):
         batches.update(session.scalars(select(Query.batch_id).where(Query.id.in_(chunk)).distinct()))
-        session.execute(update(Query).where(Query.id.in_(chunk))
-                        .values(status="withdrawn", finished_at=now, lease_expires_at=None, withdrawn_by=batch.id)
-                        .execution_options(synchronize_session=False))
+        session.execute(
+            update(Query)
+            .where(Query.id.in_(chunk))
+            .values(status="withdrawn", finished_at=now, lease_expires_at=None, withdrawn_by=batch.id)
+            .execution_options(synchronize_session=False)
+        )
     for batch_id in sorted(batches):  # a batch whose last open queries these were is complete
         finish_batch_if_done(session, batch_id, now)
 
@@ -318,9 +352,7 @@ def withdrew(session: Session, batch_ids: list[int]) -> dict[int, list[int]]:
 
 def get_batch(session: Session, caller: Principal, batch_id: int) -> Batch:
     batch = session.scalars(
-        select(Batch)
-        .where(Batch.id == batch_id)
-        .options(selectinload(Batch.queries).selectinload(Query.segments))
+        select(Batch).where(Batch.id == batch_id).options(selectinload(Batch.queries).selectinload(Query.segments))
     ).first()
     if batch is None:
         raise NotFound(f"batch {batch_id} does not exist")
@@ -332,8 +364,12 @@ def _lock_open_queries(session: Session, *where) -> None:
     """Lock the queries that are not final yet (PostgreSQL), in id order: two writers that take
     overlapping sets of query rows then wait for each other, never each for the other."""
     if session.get_bind().dialect.name == "postgresql":
-        session.execute(select(Query.id).where(*where, Query.status.not_in(FINAL_STATUSES)).order_by(Query.id)
-                        .with_for_update(key_share=True))
+        session.execute(
+            select(Query.id)
+            .where(*where, Query.status.not_in(FINAL_STATUSES))
+            .order_by(Query.id)
+            .with_for_update(key_share=True)
+        )
 
 
 def close_batch(session: Session, batch: Batch) -> int:
@@ -347,7 +383,9 @@ def close_batch(session: Session, batch: Batch) -> int:
     ).rowcount
     # only an open batch becomes closed: one whose last label committed meanwhile stays complete
     session.execute(
-        update(Batch).where(Batch.id == batch.id, Batch.status == "open").values(status="closed", closed_at=now)
+        update(Batch)
+        .where(Batch.id == batch.id, Batch.status == "open")
+        .values(status="closed", closed_at=now)
         .execution_options(synchronize_session=False)
     )
     session.refresh(batch)
@@ -363,8 +401,9 @@ def set_run_status(session: Session, run: Run, status: str) -> None:
         session.flush()
         open_batch = exists().where(Batch.id == Query.batch_id, Batch.status == "open")
         _lock_open_queries(session, Query.run_id == run.id, open_batch)  # then its open queries, in id order
-        for batch in session.scalars(select(Batch).where(Batch.run_id == run.id, Batch.status == "open")
-                                     .order_by(Batch.id)).all():  # then its batches
+        for batch in session.scalars(
+            select(Batch).where(Batch.run_id == run.id, Batch.status == "open").order_by(Batch.id)
+        ).all():  # then its batches
             close_batch(session, batch)
 
 
@@ -372,8 +411,13 @@ def batch_counts(session: Session, batch_ids: list[int]) -> dict[int, tuple[int,
     """(queries, labelled, skipped out, withdrawn) of each batch."""
     counts = {batch_id: (0, 0, 0, 0) for batch_id in batch_ids}
     for batch_id, n, n_labeled, n_skipped_out, n_withdrawn in session.execute(
-        select(Query.batch_id, func.count(), func.count().filter(Query.status == "labeled"),
-               func.count().filter(SKIPPED_OUT), func.count().filter(Query.status == "withdrawn"))
+        select(
+            Query.batch_id,
+            func.count(),
+            func.count().filter(Query.status == "labeled"),
+            func.count().filter(SKIPPED_OUT),
+            func.count().filter(Query.status == "withdrawn"),
+        )
         .where(Query.batch_id.in_(batch_ids))
         .group_by(Query.batch_id)
     ):
@@ -482,18 +526,18 @@ def waiting_count(session: Session, caller: Principal, run_id: int | None) -> tu
     """What the caller could be given now: in all (or in `run_id`), and per running run."""
     now = utcnow()
     total = session.scalar(select(func.count()).select_from(Query).where(_available(caller, now, run_id)))
-    per_run = dict(session.execute(
-        select(Query.run_id, func.count()).where(_available(caller, now, None)).group_by(Query.run_id)
-    ).all())
+    per_run = dict(
+        session.execute(
+            select(Query.run_id, func.count()).where(_available(caller, now, None)).group_by(Query.run_id)
+        ).all()
+    )
     runs = session.scalars(select(Run).where(or_(Run.status == "running", Run.id.in_(list(per_run)))).order_by(Run.id))
     return total, [(run, per_run.get(run.id, 0)) for run in runs]
 
 
 def label_feed(session: Session, run: Run, after: int, limit: int) -> list[Label]:
     return list(
-        session.scalars(
-            select(Label).where(Label.run_id == run.id, Label.id > after).order_by(Label.id).limit(limit)
-        )
+        session.scalars(select(Label).where(Label.run_id == run.id, Label.id > after).order_by(Label.id).limit(limit))
     )
 
 
@@ -505,19 +549,33 @@ def run_stats(session: Session, run: Run) -> dict:
     segments have true returns that differ; it agrees when it picked the larger one."""
     first, second = aliased(Segment), aliased(Segment)
     strict = Label.choice.in_(("left", "right"))
-    judged = and_(strict, first.true_return.is_not(None), second.true_return.is_not(None),
-                  first.true_return != second.true_return)
-    agrees = and_(judged, or_(and_(second.true_return > first.true_return, Label.outcome == "second"),
-                              and_(first.true_return > second.true_return, Label.outcome == "first")))
+    judged = and_(
+        strict, first.true_return.is_not(None), second.true_return.is_not(None), first.true_return != second.true_return
+    )
+    agrees = and_(
+        judged,
+        or_(
+            and_(second.true_return > first.true_return, Label.outcome == "second"),
+            and_(first.true_return > second.true_return, Label.outcome == "first"),
+        ),
+    )
 
     def count(condition):
         return func.coalesce(func.sum(case((condition, 1), else_=0)), 0)
 
     rows = session.execute(
-        select(Label.annotator_id, Annotator.name, func.min(Label.source).label("source"), func.count().label("labels"),
-               count(strict).label("strict"), count(Label.choice == "left").label("left"),
-               count(Label.choice == "right").label("right"), count(Label.choice == "equal").label("equal"),
-               count(judged).label("judged"), count(agrees).label("agree"))
+        select(
+            Label.annotator_id,
+            Annotator.name,
+            func.min(Label.source).label("source"),
+            func.count().label("labels"),
+            count(strict).label("strict"),
+            count(Label.choice == "left").label("left"),
+            count(Label.choice == "right").label("right"),
+            count(Label.choice == "equal").label("equal"),
+            count(judged).label("judged"),
+            count(agrees).label("agree"),
+        )
         .join(Annotator, Annotator.id == Label.annotator_id)
         .outerjoin(first, and_(first.query_id == Label.query_id, first.position == 0))
         .outerjoin(second, and_(second.query_id == Label.query_id, second.position == 1))
@@ -532,13 +590,19 @@ def run_stats(session: Session, run: Run) -> dict:
         times.setdefault(annotator_id, []).append(ms)
     choices = {c: sum(getattr(r, c) for r in rows) for c in ("left", "right", "equal")}
     choices["skip"] = sum(r.labels for r in rows) - sum(choices.values())
-    annotators = [{
-        "annotator_id": r.annotator_id, "name": r.name, "source": r.source, "labels": r.labels,
-        "median_response_ms": round(statistics.median(times[r.annotator_id])) if r.annotator_id in times else None,
-        "left_share": r.left / r.strict if r.strict else None,
-        "agreement": r.agree / r.judged if r.judged else None,
-        "judged": r.judged,
-    } for r in rows]
+    annotators = [
+        {
+            "annotator_id": r.annotator_id,
+            "name": r.name,
+            "source": r.source,
+            "labels": r.labels,
+            "median_response_ms": round(statistics.median(times[r.annotator_id])) if r.annotator_id in times else None,
+            "left_share": r.left / r.strict if r.strict else None,
+            "agreement": r.agree / r.judged if r.judged else None,
+            "judged": r.judged,
+        }
+        for r in rows
+    ]
     return {"run_id": run.id, "labels": sum(r.labels for r in rows), "choices": choices, "annotators": annotators}
 
 
@@ -547,22 +611,36 @@ def run_pace(session: Session, run: Run, window_s: int, now: datetime, points: i
     dashboard's pace view): counts, rates over the run and over the last `window_s` seconds,
     the age summaries, and the timeline and ages thinned to at most `points` each."""
     counts = session.execute(
-        select(func.count(), func.count().filter(Query.status == "labeled"),
-               func.count().filter(Query.status == "withdrawn"), func.count().filter(Query.status.not_in(FINAL_STATUSES)))
-        .where(Query.run_id == run.id)
+        select(
+            func.count(),
+            func.count().filter(Query.status == "labeled"),
+            func.count().filter(Query.status == "withdrawn"),
+            func.count().filter(Query.status.not_in(FINAL_STATUSES)),
+        ).where(Query.run_id == run.id)
     ).one()
     posted, answered, withdrawn, unanswered = counts
-    withdrew_at = dict(session.execute(
-        select(Query.withdrawn_by, func.count()).where(Query.run_id == run.id, Query.withdrawn_by.is_not(None))
-        .group_by(Query.withdrawn_by)
-    ).all())
-    asks = [(created, n - withdrew_at.get(batch_id, 0)) for batch_id, created, n in session.execute(
-        select(Batch.id, Batch.created_at, func.count(Query.id)).join(Query, Query.batch_id == Batch.id)
-        .where(Batch.run_id == run.id).group_by(Batch.id, Batch.created_at).order_by(Batch.created_at)
-    )]
+    withdrew_at = dict(
+        session.execute(
+            select(Query.withdrawn_by, func.count())
+            .where(Query.run_id == run.id, Query.withdrawn_by.is_not(None))
+            .group_by(Query.withdrawn_by)
+        ).all()
+    )
+    asks = [
+        (created, n - withdrew_at.get(batch_id, 0))
+        for batch_id, created, n in session.execute(
+            select(Batch.id, Batch.created_at, func.count(Query.id))
+            .join(Query, Query.batch_id == Batch.id)
+            .where(Batch.run_id == run.id)
+            .group_by(Batch.id, Batch.created_at)
+            .order_by(Batch.created_at)
+        )
+    ]
     labels = session.execute(
         select(Label.created_at, Label.age_steps, Label.age_updates, Label.age_s, Batch.step)
-        .join(Batch, Batch.id == Label.batch_id).where(Label.run_id == run.id).order_by(Label.id)
+        .join(Batch, Batch.id == Label.batch_id)
+        .where(Label.run_id == run.id)
+        .order_by(Label.id)
     ).all()
     events = sorted([(at, n, 0) for at, n in asks] + [(label.created_at, 0, 1) for label in labels], key=lambda e: e[0])
     timeline, asked, given = [], 0, 0
@@ -573,20 +651,34 @@ def run_pace(session: Session, run: Run, window_s: int, now: datetime, points: i
     since = now - timedelta(seconds=window_s)
     recent_asked = sum(n for at, n in asks if at > since)
     recent_labels = sum(label.created_at > since for label in labels)
-    ages = [{"at": label.created_at, "age_steps": label.age_steps, "age_s": label.age_s,
-             "step": None if label.age_steps is None or label.step is None else label.step + label.age_steps}
-            for label in labels]
+    ages = [
+        {
+            "at": label.created_at,
+            "age_steps": label.age_steps,
+            "age_s": label.age_s,
+            "step": None if label.age_steps is None or label.step is None else label.step + label.age_steps,
+        }
+        for label in labels
+    ]
     return {
-        "run_id": run.id, "asked": posted - withdrawn, "answered": answered, "unanswered": unanswered,
-        "withdrawn": withdrawn, "labels": len(labels), "window_s": window_s,
+        "run_id": run.id,
+        "asked": posted - withdrawn,
+        "answered": answered,
+        "unanswered": unanswered,
+        "withdrawn": withdrawn,
+        "labels": len(labels),
+        "window_s": window_s,
         "ask_per_min": (posted - withdrawn) / span_min if span_min > 0 else None,
         "answer_per_min": len(labels) / span_min if span_min > 0 else None,
-        "recent_ask_per_min": recent_asked / (window_s / 60), "recent_answer_per_min": recent_labels / (window_s / 60),
+        "recent_ask_per_min": recent_asked / (window_s / 60),
+        "recent_answer_per_min": recent_labels / (window_s / 60),
         "age_steps": _summary([label.age_steps for label in labels]),
         "age_updates": _summary([label.age_updates for label in labels]),
         "age_s": _summary([label.age_s for label in labels]),
-        "progress_step": run.progress_step, "progress_at": run.progress_at,
-        "timeline": _thin(timeline, points), "ages": _thin(ages, points),
+        "progress_step": run.progress_step,
+        "progress_at": run.progress_at,
+        "timeline": _thin(timeline, points),
+        "ages": _thin(ages, points),
     }
 
 
@@ -641,11 +733,14 @@ def video_types(session: Session, hashes: set[str]) -> dict[str, str]:
 def table_counts(session: Session) -> dict[str, int]:
     from .models import Base
 
-    return {name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()}
+    return {
+        name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()
+    }
 
 
-def prunable_videos(session: Session, before: datetime, *, lock: bool = False,
-                    among: list[str] | None = None) -> list[Video]:
+def prunable_videos(
+    session: Session, before: datetime, *, lock: bool = False, among: list[str] | None = None
+) -> list[Video]:
     """Stored videos no open query needs: every query showing them is labelled or expired
     (finished before `before`), or none refers to them and they are older than `before`.
     `lock` takes their rows (PostgreSQL: FOR UPDATE); `among` looks only at these hashes."""
@@ -654,8 +749,11 @@ def prunable_videos(session: Session, before: datetime, *, lock: bool = False,
         or_(Query.status.notin_(FINAL_STATUSES), Query.finished_at.is_(None), Query.finished_at >= before),
     )
     policy_video = exists().where(Evaluation.video == Video.sha256)  # kept for as long as its run
-    stmt = (select(Video).where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use, ~policy_video)
-            .order_by(Video.created_at))
+    stmt = (
+        select(Video)
+        .where(Video.pruned_at.is_(None), Video.created_at < before, ~open_use, ~policy_video)
+        .order_by(Video.created_at)
+    )
     if among is not None:
         stmt = stmt.where(Video.sha256.in_(among))
     return list(session.scalars(stmt.with_for_update() if lock else stmt))
@@ -674,8 +772,11 @@ def prune_videos(session: Session, store, before: datetime, *, dry_run: bool = F
     candidates = prunable_videos(session, before, lock=not dry_run)
     if not dry_run and candidates:
         hashes = [video.sha256 for video in candidates]
-        still = {video.sha256 for i in range(0, len(hashes), 500)
-                 for video in prunable_videos(session, before, among=hashes[i:i + 500])}
+        still = {
+            video.sha256
+            for i in range(0, len(hashes), 500)
+            for video in prunable_videos(session, before, among=hashes[i : i + 500])
+        }
         candidates = [video for video in candidates if video.sha256 in still]
     now = utcnow()
     for video in candidates:

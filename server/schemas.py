@@ -99,8 +99,11 @@ class RunCreate(Input):
     config: JsonObject = Field(default_factory=dict)
     labels_per_query: int = Field(1, ge=1, le=20, description="How many annotators label each query.")
     max_skips: int | None = Field(None, ge=1, le=100, description="Skips after which a query is final.")
-    task_reward: bool = Field(True, description="False: a behaviour taught with no reward. Only people label it "
-                              "(scripted teachers are refused) and no true rewards are taken for it.")
+    task_reward: bool = Field(
+        True,
+        description="False: a behaviour taught with no reward. Only people label it "
+        "(scripted teachers are refused) and no true rewards are taken for it.",
+    )
 
 
 class RunUpdate(Input):
@@ -123,8 +126,11 @@ class RunPublic(Output):
     n_labeled: int = 0
     n_skipped_out: int = Field(0, description="Of n_labeled: made final by skips, with no other answer.")
     n_labels: int = 0
-    n_withdrawn: int = Field(0, description="Of n_queries: withdrawn by a later batch before anyone was handed "
-                             "them; the trainer's budget got them back.")
+    n_withdrawn: int = Field(
+        0,
+        description="Of n_queries: withdrawn by a later batch before anyone was handed "
+        "them; the trainer's budget got them back.",
+    )
     progress_step: int | None = Field(None, description="The env step the trainer last reported (PUT .../progress).")
     progress_updates: int | None = Field(None, description="The SAC updates the trainer last reported.")
     progress_at: datetime | None = None
@@ -206,17 +212,29 @@ class QueryIn(Input):
     selection: JsonObject = Field(default_factory=dict)
     video: VideoMeta | None = None
     reference_step_reward: FiniteFloat | None = Field(
-        None, description="Mean true reward per step of recent episodes: scripted teachers scale their skip and "
-        "equal thresholds by it. Returned only to teacher and admin callers.")
+        None,
+        description="Mean true reward per step of recent episodes: scripted teachers scale their skip and "
+        "equal thresholds by it. Returned only to teacher and admin callers.",
+    )
 
 
 class BatchCreate(Input):
     queries: list[QueryIn] = Field(min_length=1, max_length=1000)
-    step: int | None = Field(None, ge=0, le=DB_INT_MAX, description="The env step at which the pairs were selected: "
-                             "each label's age in steps counts from it. It also becomes the run's progress.")
-    updates: int | None = Field(None, ge=0, le=DB_INT_MAX, description="The SAC updates made when the pairs were selected.")
-    withdraw_superseded: bool = Field(False, description="Withdraw the run's earlier queries that nobody has been "
-                                      "handed yet (pending or ready, never leased): they take no labels any more.")
+    step: int | None = Field(
+        None,
+        ge=0,
+        le=DB_INT_MAX,
+        description="The env step at which the pairs were selected: "
+        "each label's age in steps counts from it. It also becomes the run's progress.",
+    )
+    updates: int | None = Field(
+        None, ge=0, le=DB_INT_MAX, description="The SAC updates made when the pairs were selected."
+    )
+    withdraw_superseded: bool = Field(
+        False,
+        description="Withdraw the run's earlier queries that nobody has been "
+        "handed yet (pending or ready, never leased): they take no labels any more.",
+    )
 
 
 class Videos(BaseModel):
@@ -237,8 +255,11 @@ class LabelPublic(Output):
     swapped: bool
     response_ms: int | None = None
     created_at: datetime
-    age_steps: int | None = Field(None, description="Env steps the trainer took between selecting the pair and "
-                                  "this answer (by its last progress report); null when it sent no step.")
+    age_steps: int | None = Field(
+        None,
+        description="Env steps the trainer took between selecting the pair and "
+        "this answer (by its last progress report); null when it sent no step.",
+    )
     age_updates: int | None = Field(None, description="SAC updates between selecting the pair and this answer.")
     age_s: float | None = Field(None, description="Seconds between the batch's post and this answer.")
 
@@ -286,8 +307,10 @@ class BatchPublic(BaseModel):
     n_withdrawn: int = Field(0, description="Of n_queries: withdrawn by a later batch.")
     step: int | None = None
     updates: int | None = None
-    withdrew: list[int] = Field(default_factory=list, description="Queries of earlier batches that this batch's "
-                                "post withdrew (`withdraw_superseded`).")
+    withdrew: list[int] = Field(
+        default_factory=list,
+        description="Queries of earlier batches that this batch's post withdrew (`withdraw_superseded`).",
+    )
     queries: list[QueryPublic] = Field(default_factory=list)
 
 
@@ -300,8 +323,12 @@ class AnnotatorStats(BaseModel):
     source: str
     labels: int
     median_response_ms: int | None = Field(description="Median time from `next` to the label.")
-    left_share: float | None = Field(description="Share of 'left' among this annotator's left/right answers (position bias).")
-    agreement: float | None = Field(description="Share of strict answers that name the segment with the larger true return.")
+    left_share: float | None = Field(
+        description="Share of 'left' among this annotator's left/right answers (position bias)."
+    )
+    agreement: float | None = Field(
+        description="Share of strict answers that name the segment with the larger true return."
+    )
     judged: int = Field(description="Strict answers on pairs whose true returns are known and differ.")
 
 
@@ -351,8 +378,10 @@ class RunPace(BaseModel):
     age_s: AgeSummary
     progress_step: int | None = None
     progress_at: datetime | None = None
-    timeline: list[PacePoint] = Field(description="Queries asked and labels given so far, at each batch and label "
-                                      "(evenly thinned to at most 300 points, the last one kept).")
+    timeline: list[PacePoint] = Field(
+        description="Queries asked and labels given so far, at each batch and label "
+        "(evenly thinned to at most 300 points, the last one kept)."
+    )
     ages: list[AgePoint] = Field(description="Each label's age (thinned likewise).")
 
 
@@ -365,8 +394,11 @@ class RunWaiting(BaseModel):
 
 class Waiting(BaseModel):
     ready: int = Field(description="Queries the caller could be given now (in the run asked for, if any).")
-    runs: list[RunWaiting] = Field(default_factory=list, description="Running runs (and any with queries waiting), "
-                                   "with what the caller could be given in each: for picking a run to label.")
+    runs: list[RunWaiting] = Field(
+        default_factory=list,
+        description="Running runs (and any with queries waiting), "
+        "with what the caller could be given in each: for picking a run to label.",
+    )
 
 
 class LabelIn(Input):
@@ -425,6 +457,10 @@ def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 # the OpenAPI description of a video upload's body (MP4 or WebM bytes) and its error answers
-VIDEO_UPLOAD_BODY = {"requestBody": {"required": True, "content": {
-    t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")}}}
+VIDEO_UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/webm")},
+    }
+}
 VIDEO_UPLOAD_ERRORS = error_responses(401, 403, 404, 409, 413, 415, 422, 503, 507)

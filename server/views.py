@@ -73,8 +73,12 @@ def query_public(
 
 def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: int) -> schemas.AssignedQuery:
     """A leased query in the order this annotator is shown it (swapped or not)."""
-    segments = [schemas.SegmentPublic(start_step=s.start_step, length=s.length, episode=s.episode,
-                                      true_rewards=_truth(s.true_rewards, caller)) for s in lease.segments]
+    segments = [
+        schemas.SegmentPublic(
+            start_step=s.start_step, length=s.length, episode=s.episode, true_rewards=_truth(s.true_rewards, caller)
+        )
+        for s in lease.segments
+    ]
     videos = [lease.video_first, lease.video_second]
     if lease.swapped:
         segments.reverse()
@@ -94,7 +98,9 @@ def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: i
 
 
 def batch_public(
-    batch: Batch, counts: tuple[int, int, int, int], queries: list[schemas.QueryPublic] | None = None,
+    batch: Batch,
+    counts: tuple[int, int, int, int],
+    queries: list[schemas.QueryPublic] | None = None,
     withdrew: list[int] = (),
 ) -> schemas.BatchPublic:
     return schemas.BatchPublic(
@@ -116,6 +122,12 @@ def batch_public(
 
 
 def evaluation_public(evaluation: Evaluation, media: MediaStore, ttl_s: int) -> schemas.EvaluationPublic:
-    return schemas.EvaluationPublic(id=evaluation.id, run_id=evaluation.run_id, step=evaluation.step,
-                                    queries=evaluation.queries, labels=evaluation.labels,
-                                    video=media.signed_url(evaluation.video, ttl_s), created_at=evaluation.created_at)
+    return schemas.EvaluationPublic(
+        id=evaluation.id,
+        run_id=evaluation.run_id,
+        step=evaluation.step,
+        queries=evaluation.queries,
+        labels=evaluation.labels,
+        video=media.signed_url(evaluation.video, ttl_s),
+        created_at=evaluation.created_at,
+    )

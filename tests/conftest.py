@@ -184,7 +184,9 @@ def postgres_database() -> Iterator[str]:
     yield url
     with admin.connect() as conn:
         conn.execute(
-            text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = :n AND pid <> pg_backend_pid()"),
+            text(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = :n AND pid <> pg_backend_pid()"
+            ),
             {"n": name},
         )
         conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
@@ -246,15 +248,32 @@ class ServiceProcess:
     def start(self, timeout_s: float = 30.0) -> ServiceProcess:
         env = {**os.environ, "RLHF_DB_POOL_SIZE": "10"}
         cmd = [
-            sys.executable, "-m", "server", "serve",
-            "--port", str(self.port), "--database-url", self.database_url,
-            "--media-dir", str(self.media_dir), "--workers", str(self.workers), "--log-level", "warning",
+            sys.executable,
+            "-m",
+            "server",
+            "serve",
+            "--port",
+            str(self.port),
+            "--database-url",
+            self.database_url,
+            "--media-dir",
+            str(self.media_dir),
+            "--workers",
+            str(self.workers),
+            "--log-level",
+            "warning",
             *self.extra_args,
         ]
         self.log = open(self.log_path, "ab")
         # it ends with the test run, however that ends (a SIGKILLed pytest runs no teardown)
-        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
-                                     preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None)
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=ROOT,
+            preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -47,8 +47,10 @@ def server_binaries() -> Path:
         return Path(on_path).resolve().parent  # (a link to the real directory, on some machines)
     found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"), key=lambda p: int(Path(p).parts[-3]))
     if not found:
-        raise RuntimeError("no PostgreSQL server binaries (initdb) found: `bash scripts/setup.sh` installs "
-                           "Debian's postgresql package, or set RLHF_TEST_POSTGRES_URL to a server to use")
+        raise RuntimeError(
+            "no PostgreSQL server binaries (initdb) found: `bash scripts/setup.sh` installs "
+            "Debian's postgresql package, or set RLHF_TEST_POSTGRES_URL to a server to use"
+        )
     return Path(found[-1]).parent
 
 
@@ -177,8 +179,12 @@ class Cluster:
         from launcher.processes import ends_with_parent
 
         keeper = subprocess.Popen(
-            [sys.executable, "-m", "tests.pgcluster"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, cwd=ROOT, start_new_session=True,
+            [sys.executable, "-m", "tests.pgcluster"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=ROOT,
+            start_new_session=True,
             preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
         )
         line = keeper.stdout.readline()  # the keeper's one line: the cluster, or nothing if it failed
@@ -211,8 +217,9 @@ class Cluster:
 
 
 def _run(bin_dir: Path, user: str | None, directory: Path, *args: str) -> None:
-    result = subprocess.run([str(bin_dir / args[0]), *args[1:]], capture_output=True, text=True, user=user,
-                            timeout=120, cwd=directory)
+    result = subprocess.run(
+        [str(bin_dir / args[0]), *args[1:]], capture_output=True, text=True, user=user, timeout=120, cwd=directory
+    )
     if result.returncode != 0:
         raise RuntimeError(f"{args[0]} failed ({result.returncode}): {result.stdout[-800:]}{result.stderr[-800:]}")
 
@@ -225,13 +232,16 @@ def _serve_when_ready(port: int, server: subprocess.Popen, log: Path, timeout_s:
         if server.poll() is not None:
             raise RuntimeError(f"postgres exited ({server.returncode}): {log.read_text()[-1600:]}")
         try:
-            with psycopg.connect(host="127.0.0.1", port=port, user="postgres", dbname="postgres",
-                                 autocommit=True, connect_timeout=2) as connection:
+            with psycopg.connect(
+                host="127.0.0.1", port=port, user="postgres", dbname="postgres", autocommit=True, connect_timeout=2
+            ) as connection:
                 connection.execute("CREATE DATABASE test")
             return
         except psycopg.OperationalError:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"postgres did not come up in {timeout_s:.0f} s: {log.read_text()[-1600:]}") from None
+                raise RuntimeError(
+                    f"postgres did not come up in {timeout_s:.0f} s: {log.read_text()[-1600:]}"
+                ) from None
             time.sleep(0.1)
 
 
@@ -254,18 +264,46 @@ def keep() -> int:
             entry = pwd.getpwnam(user)
             os.chown(directory, entry.pw_uid, entry.pw_gid)
         bin_dir, port, log = server_binaries(), free_port(), directory / "server.log"
-        _run(bin_dir, user, directory, "initdb", "-D", str(directory / "data"), "-U", "postgres", "--auth=trust",
-             "-E", "UTF8", "--no-instructions")
+        _run(
+            bin_dir,
+            user,
+            directory,
+            "initdb",
+            "-D",
+            str(directory / "data"),
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-instructions",
+        )
         with open(log, "ab") as out:
             server = subprocess.Popen(
-                [str(bin_dir / "postgres"), "-D", str(directory / "data"), "-p", str(port), "-k", str(directory),
-                 "-c", "listen_addresses=127.0.0.1", "-c", "max_connections=200"],
-                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, user=user, cwd=directory,
+                [
+                    str(bin_dir / "postgres"),
+                    "-D",
+                    str(directory / "data"),
+                    "-p",
+                    str(port),
+                    "-k",
+                    str(directory),
+                    "-c",
+                    "listen_addresses=127.0.0.1",
+                    "-c",
+                    "max_connections=200",
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                user=user,
+                cwd=directory,
                 preexec_fn=ends_with_parent(os.getpid(), signal.SIGQUIT) if sys.platform == "linux" else None,
             )
         _serve_when_ready(port, server, log)
-        print(json.dumps({"directory": str(directory), "port": port, "user": user, "postmaster": server.pid}),
-              flush=True)
+        print(
+            json.dumps({"directory": str(directory), "port": port, "user": user, "postmaster": server.pid}), flush=True
+        )
         sys.stdin.buffer.read()  # until pytest closes the pipe, or exits, or is killed
         return 0
     except RuntimeError as exc:

@@ -36,17 +36,38 @@ def site(tmp_path_factory) -> Path:
         pytest.fail("mkdocs is not installed: it is in the dev extra (pip install -e '.[dev]')")
     out = tmp_path_factory.mktemp("site")
     command = [str(MKDOCS) if MKDOCS.exists() else "mkdocs", "build", "--strict", "--site-dir", str(out)]
-    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300,
-                            env={"NO_MKDOCS_2_WARNING": "1", "PATH": str(Path(sys.executable).parent) + ":/usr/bin:/bin"})
+    result = subprocess.run(
+        command,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={"NO_MKDOCS_2_WARNING": "1", "PATH": str(Path(sys.executable).parent) + ":/usr/bin:/bin"},
+    )
     assert result.returncode == 0, f"mkdocs build --strict failed:\n{result.stdout}\n{result.stderr}"
     return out
 
 
 def test_the_site_builds_strictly_with_every_page(site):
-    for page in ("index", "getting-started", "labelling", "training", "service", "api", "deploy", "changelog",
-                 "benchmarks/index", "benchmarks/queries", "benchmarks/methods", "benchmarks/pace",
-                 "benchmarks/learning", "benchmarks/trainer", "benchmarks/render", "benchmarks/service",
-                 "benchmarks/stats"):
+    for page in (
+        "index",
+        "getting-started",
+        "labelling",
+        "training",
+        "service",
+        "api",
+        "deploy",
+        "changelog",
+        "benchmarks/index",
+        "benchmarks/queries",
+        "benchmarks/methods",
+        "benchmarks/pace",
+        "benchmarks/learning",
+        "benchmarks/trainer",
+        "benchmarks/render",
+        "benchmarks/service",
+        "benchmarks/stats",
+    ):
         html = site / (page.removesuffix("index") + "index.html" if page.endswith("index") else f"{page}/index.html")
         assert html.exists(), f"docs/{page}.md did not become {html.relative_to(site)}"
 
@@ -92,8 +113,12 @@ def test_api_md_names_every_route_of_openapi_json(openapi):
     assert len(paths) >= 20
     missing_paths = [path for path in paths if path not in doc]
     assert not missing_paths, f"docs/api.md does not mention {missing_paths}"
-    missing_routes = [f"{method.upper()} {path}" for path, ops in paths.items() for method in ops
-                      if f"`{method.upper()} {path}`" not in doc]
+    missing_routes = [
+        f"{method.upper()} {path}"
+        for path, ops in paths.items()
+        for method in ops
+        if f"`{method.upper()} {path}`" not in doc
+    ]
     assert not missing_routes, f"docs/api.md's endpoint table lacks {missing_routes}"
 
 
@@ -154,7 +179,14 @@ def test_every_cli_command_has_its_help():
             yield name, command
 
     commands = dict(walk(group, "rlhf"))
-    assert {"rlhf serve", "rlhf train", "rlhf teacher", "rlhf demo", "rlhf token create", "rlhf media prune",
-            "rlhf render-policy"} <= set(commands)
+    assert {
+        "rlhf serve",
+        "rlhf train",
+        "rlhf teacher",
+        "rlhf demo",
+        "rlhf token create",
+        "rlhf media prune",
+        "rlhf render-policy",
+    } <= set(commands)
     for name, command in commands.items():
         assert (command.help or "").strip(), f"`{name}` has no docstring to be its help"

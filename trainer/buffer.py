@@ -22,7 +22,9 @@ from .sac import Batch
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, sim_state_dim: int, reward_members: int = 0) -> None:
+    def __init__(
+        self, capacity: int, obs_dim: int, action_dim: int, sim_state_dim: int, reward_members: int = 0
+    ) -> None:
         self.capacity = capacity
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.actions = np.zeros((capacity, action_dim), np.float32)
@@ -43,8 +45,18 @@ class ReplayBuffer:
     def size(self) -> int:
         return min(self.total, self.capacity)
 
-    def add(self, obs, action, reward: float, true_reward: float, next_obs, terminated: bool, sim_state,
-            member_rewards=None, pre_tanh=None) -> None:
+    def add(
+        self,
+        obs,
+        action,
+        reward: float,
+        true_reward: float,
+        next_obs,
+        terminated: bool,
+        sim_state,
+        member_rewards=None,
+        pre_tanh=None,
+    ) -> None:
         """`pre_tanh`: the policy's sample u of action = tanh(u); None for actions not drawn so
         (the random warm-up), whose u is atanh(action)."""
         row = self.total % self.capacity
@@ -90,14 +102,22 @@ class ReplayBuffer:
             raise IndexError("step no longer (or not yet) in the buffer")
         return t % self.capacity
 
-    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device,
-               spread_weight: float = 0.0) -> Batch:
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, device: torch.device, spread_weight: float = 0.0
+    ) -> Batch:
         """A uniform batch; with `spread_weight` > 0 its `critic_bonus` is that weight times the std
         over ensemble members of each row's reward (RUNE), from the members the buffer keeps."""
         return self._batch(rng.integers(0, self.size, size=batch_size), device, spread_weight)
 
-    def sample_hybrid(self, batch_size: int, rng: np.random.Generator, device: torch.device, recent_episodes: int,
-                      recent_fraction: float, spread_weight: float = 0.0) -> Batch:
+    def sample_hybrid(
+        self,
+        batch_size: int,
+        rng: np.random.Generator,
+        device: torch.device,
+        recent_episodes: int,
+        recent_fraction: float,
+        spread_weight: float = 0.0,
+    ) -> Batch:
         """QPA's hybrid experience replay: `recent_fraction` of the batch drawn uniformly from the
         steps since the start of the last `recent_episodes` finished episodes (the open episode's
         steps included), the rest uniformly from the whole buffer."""
@@ -170,8 +190,14 @@ class ReplayBuffer:
     def save(self, path: Path) -> None:
         np.savez(
             path,
-            obs=self.obs, actions=self.actions, pre_tanh=self.pre_tanh, next_obs=self.next_obs, rewards=self.rewards,
-            true_rewards=self.true_rewards, not_done=self.not_done, sim_states=self.sim_states,
+            obs=self.obs,
+            actions=self.actions,
+            pre_tanh=self.pre_tanh,
+            next_obs=self.next_obs,
+            rewards=self.rewards,
+            true_rewards=self.true_rewards,
+            not_done=self.not_done,
+            sim_states=self.sim_states,
             member_rewards=self.member_rewards,
             counters=np.array([self.total, self._open_episode_start, self.capacity, int(self.members_current)]),
             episode_starts=np.asarray(self.episode_starts, np.int64),
@@ -182,9 +208,23 @@ class ReplayBuffer:
     def load(cls, path: Path) -> ReplayBuffer:
         data = np.load(path)
         total, open_start, capacity, members_current = (int(x) for x in data["counters"])
-        buffer = cls(capacity, data["obs"].shape[1], data["actions"].shape[1], data["sim_states"].shape[1],
-                     data["member_rewards"].shape[1])
-        for name in ("obs", "actions", "next_obs", "rewards", "true_rewards", "not_done", "sim_states", "member_rewards"):
+        buffer = cls(
+            capacity,
+            data["obs"].shape[1],
+            data["actions"].shape[1],
+            data["sim_states"].shape[1],
+            data["member_rewards"].shape[1],
+        )
+        for name in (
+            "obs",
+            "actions",
+            "next_obs",
+            "rewards",
+            "true_rewards",
+            "not_done",
+            "sim_states",
+            "member_rewards",
+        ):
             getattr(buffer, name)[:] = data[name]
         # checkpoints from before the pre-tanh samples were kept: atanh of the stored actions
         buffer.pre_tanh[:] = data["pre_tanh"] if "pre_tanh" in data.files else _atanh(data["actions"])

@@ -157,12 +157,18 @@ class TrainConfig:
             raise ValueError("hybrid_replay_fraction must be in [0, 1] and hybrid_replay_episodes >= 1")
         if (self.surf.enabled or self.rune.enabled or self.mrn.enabled) and not self.uses_feedback:
             raise ValueError("--surf, --rune and --mrn change how a reward is learnt from labels: scheme sac has none")
-        if self.surf.enabled and not (0.5 <= self.surf.threshold <= 1.0 and self.surf.mu >= 1
-                                      and self.surf.unlabelled_ratio >= 0 and self.surf.window >= 0
-                                      and 0 <= self.surf.crop_range <= self.reward.segment_length // 2
-                                      and self.surf.update_multiplier >= 1):
-            raise ValueError("SURF needs threshold in [0.5, 1], mu >= 1, unlabelled_ratio >= 0, window >= 0, "
-                             "crop_range in [0, segment_length / 2] and update_multiplier >= 1")
+        if self.surf.enabled and not (
+            0.5 <= self.surf.threshold <= 1.0
+            and self.surf.mu >= 1
+            and self.surf.unlabelled_ratio >= 0
+            and self.surf.window >= 0
+            and 0 <= self.surf.crop_range <= self.reward.segment_length // 2
+            and self.surf.update_multiplier >= 1
+        ):
+            raise ValueError(
+                "SURF needs threshold in [0.5, 1], mu >= 1, unlabelled_ratio >= 0, window >= 0, "
+                "crop_range in [0, segment_length / 2] and update_multiplier >= 1"
+            )
         if self.rune.enabled and (self.rune.beta_init < 0 or not 0 <= self.rune.beta_decay < 1):
             raise ValueError("RUNE needs beta_init >= 0 and beta_decay in [0, 1)")
         if self.rune.enabled and self.reward.ensemble_size < 2:
@@ -197,9 +203,13 @@ def with_methods(config: TrainConfig, surf: bool = False, rune: bool = False, mr
     reward = config.reward
     if (rune or config.rune.enabled) and reward.ensemble_size < 2:
         reward = replace(reward, ensemble_size=3)
-    return replace(config, reward=reward, surf=replace(config.surf, enabled=config.surf.enabled or surf),
-                   rune=replace(config.rune, enabled=config.rune.enabled or rune),
-                   mrn=replace(config.mrn, enabled=config.mrn.enabled or mrn))
+    return replace(
+        config,
+        reward=reward,
+        surf=replace(config.surf, enabled=config.surf.enabled or surf),
+        rune=replace(config.rune, enabled=config.rune.enabled or rune),
+        mrn=replace(config.mrn, enabled=config.mrn.enabled or mrn),
+    )
 
 
 def with_qpa_settings(config: TrainConfig) -> TrainConfig:
@@ -210,8 +220,9 @@ def with_qpa_settings(config: TrainConfig) -> TrainConfig:
     run's budget, sessions, networks and reward epochs stay the preset's (see docs/training.md's QPA
     paragraph for where that departs from QPA's scripts)."""
     metaworld = _is_metaworld(config.env)
-    reward = replace(config.reward, ensemble_size=1, accuracy_stop=0.97 if metaworld else 0.98,
-                     crop_repeats=0 if metaworld else 20)
+    reward = replace(
+        config.reward, ensemble_size=1, accuracy_stop=0.97 if metaworld else 0.98, crop_repeats=0 if metaworld else 20
+    )
     return replace(config, recent_episodes=10, hybrid_replay_fraction=0.5, hybrid_replay_episodes=10, reward=reward)
 
 
@@ -224,8 +235,9 @@ def _preset(name: str, env: str) -> TrainConfig:
             sac = SACConfig(hidden_dim=1024, hidden_depth=2, batch_size=1024, actor_lr=lr, critic_lr=lr)
         return TrainConfig(env=env, sac=sac, device="auto")
     if name == "cpu":
-        sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, actor_lr=5e-4, critic_lr=5e-4,
-                        bf16=None, fused_adam=True)
+        sac = SACConfig(
+            hidden_dim=256, hidden_depth=2, batch_size=256, actor_lr=5e-4, critic_lr=5e-4, bf16=None, fused_adam=True
+        )
         return TrainConfig(
             env=env,
             steps=60_000,

@@ -63,9 +63,11 @@ class DMControlEnv:
             # domains with underscores (e.g. ball_in_cup_catch, point_mass_easy)
             matches = [(d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == name]
             if not matches:
-                raise ValueError(f"unknown dm_control task {name!r}: a domain_task of dm_control's suite, e.g. "
-                                 "walker_walk, cheetah_run, quadruped_walk, hopper_hop (a Meta-World task has "
-                                 "dashes: drawer-open)")
+                raise ValueError(
+                    f"unknown dm_control task {name!r}: a domain_task of dm_control's suite, e.g. "
+                    "walker_walk, cheetah_run, quadruped_walk, hopper_hop (a Meta-World task has "
+                    "dashes: drawer-open)"
+                )
             domain, task = matches[0]
         self.name = name
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
@@ -122,7 +124,9 @@ class MetaWorldEnv:
         task = name.removesuffix("-v3")
         key = f"{task}-v3-goal-observable"
         if key not in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE:
-            examples = ", ".join(sorted(k.removesuffix("-v3-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE)[:6])
+            examples = ", ".join(
+                sorted(k.removesuffix("-v3-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE)[:6]
+            )
             raise ValueError(f"unknown Meta-World task {name!r}: a Meta-World v3 task, e.g. {examples}")
         self.name = task
         self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key](seed=seed)
@@ -160,8 +164,9 @@ class MetaWorldEnv:
     def sim_state(self) -> np.ndarray:
         """qpos, qvel, the mocap poses and the episode's layout (`rand_vec`), end to end."""
         data = self._env.data
-        return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel(),
-                               self._env._last_rand_vec]).astype(np.float64)
+        return np.concatenate(
+            [data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel(), self._env._last_rand_vec]
+        ).astype(np.float64)
 
     def set_sim_state(self, state: np.ndarray) -> None:
         """Puts the simulator in `state` (for rendering): the layout first, when it differs."""
@@ -209,8 +214,11 @@ class GymnasiumEnv:
 
         self.name = name
         env_id = _gym_id(name)
-        kwargs = {} if render_size is None else {"render_mode": "rgb_array", "width": render_size[0],
-                                                  "height": render_size[1]}
+        kwargs = (
+            {}
+            if render_size is None
+            else {"render_mode": "rgb_array", "width": render_size[0], "height": render_size[1]}
+        )
         try:
             self._env = gym.make(env_id, **kwargs)
         except TypeError:  # an environment that takes no size: it renders at its own
@@ -219,11 +227,15 @@ class GymnasiumEnv:
             raise ValueError(f"Gymnasium cannot make {name!r}: {exc}") from None
         action_space, observation_space = self._env.action_space, self._env.observation_space
         if not isinstance(action_space, gym.spaces.Box):
-            raise ValueError(f"{name!r} has a {type(action_space).__name__} action space; the trainer (SAC) needs a "
-                             "continuous Box action space")
+            raise ValueError(
+                f"{name!r} has a {type(action_space).__name__} action space; the trainer (SAC) needs a "
+                "continuous Box action space"
+            )
         if not isinstance(observation_space, gym.spaces.Box):
-            raise ValueError(f"{name!r} has a {type(observation_space).__name__} observation space; the trainer needs "
-                             "a Box (flatten it with a gymnasium.wrappers.FlattenObservation in the registration)")
+            raise ValueError(
+                f"{name!r} has a {type(observation_space).__name__} observation space; the trainer needs "
+                "a Box (flatten it with a gymnasium.wrappers.FlattenObservation in the registration)"
+            )
         if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
             raise ValueError(f"{name!r}'s action space is unbounded; the trainer's actions live in [-1, 1]")
         self._action_low = action_space.low.astype(np.float64)
@@ -265,8 +277,9 @@ class GymnasiumEnv:
         scaled = self._action_low + (unit + 1.0) * 0.5 * (self._action_high - self._action_low)
         obs, reward, terminated, truncated, info = self._env.step(scaled.astype(self._env.action_space.dtype))
         success = float(info["success"]) if "success" in info else float("nan")
-        return StepResult(np.asarray(obs, dtype=np.float32).ravel(), float(reward), bool(terminated), bool(truncated),
-                          success)
+        return StepResult(
+            np.asarray(obs, dtype=np.float32).ravel(), float(reward), bool(terminated), bool(truncated), success
+        )
 
     def sim_state(self) -> np.ndarray:
         data = self.unwrapped_data
@@ -317,15 +330,19 @@ def _gym_id(name: str) -> str:
                 sys.path.append(os.getcwd())
                 importlib.import_module(module)
         except ImportError as exc:
-            raise ValueError(f"cannot import {module!r} for {name!r} ({exc}); install the package that registers "
-                             f"{env_id!r}, or put it on PYTHONPATH") from None
+            raise ValueError(
+                f"cannot import {module!r} for {name!r} ({exc}); install the package that registers "
+                f"{env_id!r}, or put it on PYTHONPATH"
+            ) from None
     if env_id not in gym.registry:
         import difflib
 
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise ValueError(f"unknown Gymnasium id {env_id!r}{hint} (MuJoCo tasks need gymnasium[mujoco]: "
-                         f"pip install 'gymnasium[mujoco]')")
+        raise ValueError(
+            f"unknown Gymnasium id {env_id!r}{hint} (MuJoCo tasks need gymnasium[mujoco]: "
+            f"pip install 'gymnasium[mujoco]')"
+        )
     return env_id
 
 

@@ -50,8 +50,20 @@ from .stopping import signals_held
 log = logging.getLogger("rlhf.trainer.loop")
 
 TRAIN_FIELDS = ["step", "episode", "return", "success", "queries", "labels", "reward_accuracy", "steps_per_s", "wall_s"]
-EVAL_FIELDS = ["step", "eval_return", "eval_success", "queries", "labels", "reward_accuracy", "sessions",
-               "onpolicy_accuracy", "onpolicy_rank_corr", "learned_return", "heldout_accuracy", "heldout_rank_corr"]
+EVAL_FIELDS = [
+    "step",
+    "eval_return",
+    "eval_success",
+    "queries",
+    "labels",
+    "reward_accuracy",
+    "sessions",
+    "onpolicy_accuracy",
+    "onpolicy_rank_corr",
+    "learned_return",
+    "heldout_accuracy",
+    "heldout_rank_corr",
+]
 ONPOLICY_PAIRS = 1000  # fresh pairs per evaluation for the on-policy reward diagnostic
 
 
@@ -86,8 +98,10 @@ class Trainer:
     def __init__(self, config: TrainConfig, out_dir: Path, label_source: LabelSource | None = None) -> None:
         self.config = config.validate()
         if not config.task_reward and label_source is None:
-            raise ValueError("a run with no task reward needs people's labels (a service label source): "
-                             "the in-process teacher judges by the task's reward")
+            raise ValueError(
+                "a run with no task reward needs people's labels (a service label source): "
+                "the in-process teacher judges by the task's reward"
+            )
         self.out_dir = Path(out_dir)
         self.device = resolve_device(config.device)
         if config.threads:
@@ -98,8 +112,13 @@ class Trainer:
         input_dim = self.env.obs_dim + self.env.action_dim
         self.agent = SAC(self.env.obs_dim, self.env.action_dim, config.sac, self.device)
         self.ensemble = RewardEnsemble(input_dim, config.reward, self.device)
-        self.buffer = ReplayBuffer(config.steps, self.env.obs_dim, self.env.action_dim, self.env.sim_state_dim,
-                                   reward_members=config.reward.ensemble_size)
+        self.buffer = ReplayBuffer(
+            config.steps,
+            self.env.obs_dim,
+            self.env.action_dim,
+            self.env.sim_state_dim,
+            reward_members=config.reward.ensemble_size,
+        )
         self.labels = LabelDataset(config.query_length, input_dim)
         # SURF's unlabelled pairs: the absolute start steps of their padded segments [U, 2] (the
         # buffer keeps every step of a run: its capacity is the run's length)
@@ -176,7 +195,9 @@ class Trainer:
             if config.uses_feedback and c.sessions > 0:
                 members = self.ensemble.predict_members(np.concatenate([obs, action])[None])[0]
                 reward = float(members.mean())
-            self.buffer.add(obs, action, reward, result.reward, result.obs, result.terminated, sim_state, members, pre_tanh)
+            self.buffer.add(
+                obs, action, reward, result.reward, result.obs, result.terminated, sim_state, members, pre_tanh
+            )
             episode_return += result.reward
             episode_success = max(episode_success, result.success) if self.env.has_success else math.nan
             obs = result.obs
@@ -194,8 +215,12 @@ class Trainer:
                 c.wall_s, clock = c.wall_s + now - clock, now
                 rate = (c.step - steps_at_start) / max(now - started, 1e-9)
                 self._log_train(episode_return, episode_success, rate)
-                bar.set_postfix(ret=f"{episode_return:.0f}", queries=f"{c.queries}/{config.budget}",
-                                acc=f"{c.reward_accuracy:.2f}", refresh=False)
+                bar.set_postfix(
+                    ret=f"{episode_return:.0f}",
+                    queries=f"{c.queries}/{config.budget}",
+                    acc=f"{c.reward_accuracy:.2f}",
+                    refresh=False,
+                )
                 obs = None
         if not self.eval_rows or self.eval_rows[-1]["step"] != c.step:  # a finished run resumed: evaluated already
             self.evaluate()
@@ -211,29 +236,42 @@ class Trainer:
         if config.rune.enabled and c.sessions > 0:
             spread_weight = rune.bonus_weight(c.step, config.rune.beta_init, config.rune.beta_decay)
         if config.hybrid_replay_fraction > 0 and c.sessions > 0 and c.queries < config.budget:
-            return self.buffer.sample_hybrid(config.sac.batch_size, self.rng, self.device,
-                                             config.hybrid_replay_episodes, config.hybrid_replay_fraction,
-                                             spread_weight)
+            return self.buffer.sample_hybrid(
+                config.sac.batch_size,
+                self.rng,
+                self.device,
+                config.hybrid_replay_episodes,
+                config.hybrid_replay_fraction,
+                spread_weight,
+            )
         return self.buffer.sample(config.sac.batch_size, self.rng, self.device, spread_weight)
 
     def _mrn_due(self) -> float:
         """MRN's bi-level step is due every `every_steps` env steps while the budget lasts (MRN's
         code: while total_feedback < max_feedback); returns the clock's reading then, else 0."""
         config, c = self.config, self.counters
-        due = (config.mrn.enabled and c.sessions > 0 and c.queries < config.budget
-               and c.step % config.mrn.every_steps == 0 and self._latest_labels() is not None)
+        due = (
+            config.mrn.enabled
+            and c.sessions > 0
+            and c.queries < config.budget
+            and c.step % config.mrn.every_steps == 0
+            and self._latest_labels() is not None
+        )
         return time.perf_counter() if due else 0.0
 
     def _latest_labels(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """The first [s, a] of each segment of the latest session's labelled pairs (MRN's outer
         loss uses the most recent `reward_batch` labels), skips left out, and their targets."""
-        keep = np.flatnonzero(~np.isnan(self.labels.answers[-self.config.queries_per_session:]))
+        keep = np.flatnonzero(~np.isnan(self.labels.answers[-self.config.queries_per_session :]))
         if len(keep) == 0:
             return None
         keep += max(0, len(self.labels) - self.config.queries_per_session)
         as_tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=self.device)
-        return (as_tensor(self.labels.first[keep, 0]), as_tensor(self.labels.second[keep, 0]),
-                as_tensor(self.labels.answers[keep]))
+        return (
+            as_tensor(self.labels.first[keep, 0]),
+            as_tensor(self.labels.second[keep, 0]),
+            as_tensor(self.labels.answers[keep]),
+        )
 
     def _mrn_step(self, batch):
         """MRN's step on the reward (trainer/mrn.py); the batch comes back relabelled by the moved reward."""
@@ -258,7 +296,8 @@ class Trainer:
         re-asks one. A scripted teacher answers within the session: sessions then keep their
         exact steps, as in PEBBLE."""
         return self.config.uses_feedback and (
-            getattr(self.label_source, "asynchronous", False) or self._answers_outstanding)
+            getattr(self.label_source, "asynchronous", False) or self._answers_outstanding
+        )
 
     def _session_if_due(self) -> bool:
         """The first session once pre-training is over (it ends pre-training), then one every
@@ -275,8 +314,11 @@ class Trainer:
             if self._room() <= 0:
                 if not c.deferring:
                     c.deferring, c.sessions_deferred = True, c.sessions_deferred + 1
-                    log.info("step %d: session deferred, %d queries unanswered (the cap); training goes on",
-                             c.step, len(self.pending))
+                    log.info(
+                        "step %d: session deferred, %d queries unanswered (the cap); training goes on",
+                        c.step,
+                        len(self.pending),
+                    )
                 return False
             return self.feedback_session(scheme=config.scheme)
         return False
@@ -299,25 +341,33 @@ class Trainer:
         if num <= 0 or len(self.buffer.stored_episodes(min_length=stored)[0]) == 0:
             return False
         selection = schemes.select(
-            scheme, self.buffer, self.ensemble, num, stored, self.rng,
-            recent_episodes=config.recent_episodes, pool_multiplier=config.pool_multiplier,
+            scheme,
+            self.buffer,
+            self.ensemble,
+            num,
+            stored,
+            self.rng,
+            recent_episodes=config.recent_episodes,
+            pool_multiplier=config.pool_multiplier,
             log_prob=self.log_prob,
         )
         queries = []
         for first, second, record in zip(selection.first, selection.second, selection.records):
             first, second = int(first) + pad, int(second) + pad  # the judged part's first steps
-            queries.append(PendingQuery(
-                key=c.next_query_key,
-                first_start=first,
-                second_start=second,
-                first_inputs=self.buffer.segment_inputs(np.array([first - pad]), stored)[0],
-                second_inputs=self.buffer.segment_inputs(np.array([second - pad]), stored)[0],
-                first_true_rewards=self.buffer.segment_true_rewards(np.array([first]), length)[0],
-                second_true_rewards=self.buffer.segment_true_rewards(np.array([second]), length)[0],
-                selection={**record, "session": c.sessions},
-                first_sim_states=self.buffer.segment_sim_states(first, length),
-                second_sim_states=self.buffer.segment_sim_states(second, length),
-            ))
+            queries.append(
+                PendingQuery(
+                    key=c.next_query_key,
+                    first_start=first,
+                    second_start=second,
+                    first_inputs=self.buffer.segment_inputs(np.array([first - pad]), stored)[0],
+                    second_inputs=self.buffer.segment_inputs(np.array([second - pad]), stored)[0],
+                    first_true_rewards=self.buffer.segment_true_rewards(np.array([first]), length)[0],
+                    second_true_rewards=self.buffer.segment_true_rewards(np.array([second]), length)[0],
+                    selection={**record, "session": c.sessions},
+                    first_sim_states=self.buffer.segment_sim_states(first, length),
+                    second_sim_states=self.buffer.segment_sim_states(second, length),
+                )
+            )
             c.next_query_key += 1
         if config.surf.enabled:  # SURF's unlabelled pairs of this session, uniform over the recent episodes
             starts, lengths = self.buffer.stored_episodes(last=config.recent_episodes, min_length=stored)
@@ -379,10 +429,22 @@ class Trainer:
             inputs = [self.buffer.segment_inputs(pairs[:, j], length) for j in (0, 1)]
             return tuple(x.reshape(*index.shape, *x.shape[1:]) for x in inputs)
 
-        return surf.fit_surf(self.ensemble, self.labels.first, self.labels.second, self.labels.answers, unlabelled,
-                             len(self.unlabelled), segment_length=config.reward.segment_length, window=s.window,
-                             threshold=s.threshold, mu=s.mu, lambda_u=s.lambda_u, crop_range=s.crop_range,
-                             update_multiplier=s.update_multiplier, rng=self.rng)
+        return surf.fit_surf(
+            self.ensemble,
+            self.labels.first,
+            self.labels.second,
+            self.labels.answers,
+            unlabelled,
+            len(self.unlabelled),
+            segment_length=config.reward.segment_length,
+            window=s.window,
+            threshold=s.threshold,
+            mu=s.mu,
+            lambda_u=s.lambda_u,
+            crop_range=s.crop_range,
+            update_multiplier=s.update_multiplier,
+            rng=self.rng,
+        )
 
     def _recent_step_reward(self, episodes: int = 10) -> float:
         starts, lengths = self.buffer.stored_episodes(last=episodes)
@@ -403,8 +465,10 @@ class Trainer:
         states: list[np.ndarray] = []
         for episode in range(config.eval_episodes):
             total, success, inputs, rewards = _rollout(
-                env, lambda obs: self.agent.act(obs, deterministic=True),
-                states if video is not None and episode == 0 else None)
+                env,
+                lambda obs: self.agent.act(obs, deterministic=True),
+                states if video is not None and episode == 0 else None,
+            )
             returns.append(total)
             successes.append(success)
             episodes.append((inputs, rewards))
@@ -420,12 +484,21 @@ class Trainer:
             **self._heldout_reward_quality(episodes),
             # the return under the learned reward (its own scale, not the task's): what a run
             # taught with no reward can show besides its videos
-            "learned_return": (float(np.mean([self.ensemble.predict(inputs).sum() for inputs, _ in episodes]))
-                               if config.uses_feedback else math.nan),
+            "learned_return": (
+                float(np.mean([self.ensemble.predict(inputs).sum() for inputs, _ in episodes]))
+                if config.uses_feedback
+                else math.nan
+            ),
         }
         if not config.task_reward:  # figures from the task's reward mean nothing for the behaviour taught
-            row.update(eval_return=math.nan, eval_success=math.nan, onpolicy_accuracy=math.nan,
-                       onpolicy_rank_corr=math.nan, heldout_accuracy=math.nan, heldout_rank_corr=math.nan)
+            row.update(
+                eval_return=math.nan,
+                eval_success=math.nan,
+                onpolicy_accuracy=math.nan,
+                onpolicy_rank_corr=math.nan,
+                heldout_accuracy=math.nan,
+                heldout_rank_corr=math.nan,
+            )
         self.eval_rows.append(row)
         _write_csv(self.out_dir / "eval.csv", EVAL_FIELDS, self.eval_rows)
         report = getattr(self.label_source, "report", None)
@@ -442,11 +515,14 @@ class Trainer:
         if not config.uses_feedback:
             return {"onpolicy_accuracy": math.nan, "onpolicy_rank_corr": math.nan}
         starts, lengths = self.buffer.stored_episodes(last=config.eval_episodes)
-        training = [(self.buffer.segment_inputs(np.array([s]), n)[0], self.buffer.segment_true_rewards(np.array([s]), n)[0])
-                    for s, n in zip(starts, lengths)]
+        training = [
+            (self.buffer.segment_inputs(np.array([s]), n)[0], self.buffer.segment_true_rewards(np.array([s]), n)[0])
+            for s, n in zip(starts, lengths)
+        ]
         rng = np.random.default_rng([config.seed, 2, self.counters.step])  # its own: the run's draws are untouched
-        return diagnostics.reward_quality(self.ensemble.predict, eval_episodes + training,
-                                          config.reward.segment_length, ONPOLICY_PAIRS, rng)
+        return diagnostics.reward_quality(
+            self.ensemble.predict, eval_episodes + training, config.reward.segment_length, ONPOLICY_PAIRS, rng
+        )
 
     def heldout_pool(self, eval_episodes: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
         """The held-out measure's episodes: this evaluation's, and `heldout_episodes` stochastic
@@ -465,16 +541,30 @@ class Trainer:
         if not config.uses_feedback or not config.task_reward:
             return {"heldout_accuracy": math.nan, "heldout_rank_corr": math.nan}
         rng = np.random.default_rng([config.seed, 3, self.counters.step])
-        return diagnostics.reward_quality(self.ensemble.predict, self.heldout_pool(eval_episodes),
-                                          config.reward.segment_length, ONPOLICY_PAIRS, rng, prefix="heldout")
+        return diagnostics.reward_quality(
+            self.ensemble.predict,
+            self.heldout_pool(eval_episodes),
+            config.reward.segment_length,
+            ONPOLICY_PAIRS,
+            rng,
+            prefix="heldout",
+        )
 
     def _log_train(self, episode_return: float, success: float, rate: float) -> None:
         c = self.counters
-        self.train_rows.append({
-            "step": c.step, "episode": c.episode, "return": episode_return, "success": success,
-            "queries": c.queries, "labels": c.labels, "reward_accuracy": c.reward_accuracy, "steps_per_s": round(rate, 1),
-            "wall_s": round(c.wall_s, 1),
-        })
+        self.train_rows.append(
+            {
+                "step": c.step,
+                "episode": c.episode,
+                "return": episode_return,
+                "success": success,
+                "queries": c.queries,
+                "labels": c.labels,
+                "reward_accuracy": c.reward_accuracy,
+                "steps_per_s": round(rate, 1),
+                "wall_s": round(c.wall_s, 1),
+            }
+        )
         _write_csv(self.out_dir / "train.csv", TRAIN_FIELDS, self.train_rows[-1:], append=True)
 
     # checkpoints
@@ -492,23 +582,26 @@ class Trainer:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         self.buffer.save(tmp / "buffer.npz")
-        torch.save({
-            "config": asdict(self.config),
-            "counters": asdict(self.counters),
-            "agent": self.agent.state_dict(),
-            "ensemble": self.ensemble.state_dict(),
-            "labels": self.labels.state(),
-            "pending": self.pending,
-            "entropy_stats": self.entropy_stats.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "label_source": self.label_source.state_dict() if hasattr(self.label_source, "state_dict") else None,
-            "unlabelled": self.unlabelled,
-            "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
-            "env_rng": self.env.rng_state(),
-            "eval_rows": self.eval_rows,
-            "train_rows": self.train_rows,
-        }, tmp / f"{checkpoint.STATE}.part")
+        torch.save(
+            {
+                "config": asdict(self.config),
+                "counters": asdict(self.counters),
+                "agent": self.agent.state_dict(),
+                "ensemble": self.ensemble.state_dict(),
+                "labels": self.labels.state(),
+                "pending": self.pending,
+                "entropy_stats": self.entropy_stats.state_dict(),
+                "rng": self.rng.bit_generator.state,
+                "label_source": self.label_source.state_dict() if hasattr(self.label_source, "state_dict") else None,
+                "unlabelled": self.unlabelled,
+                "torch_rng": torch.get_rng_state(),
+                "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
+                "env_rng": self.env.rng_state(),
+                "eval_rows": self.eval_rows,
+                "train_rows": self.train_rows,
+            },
+            tmp / f"{checkpoint.STATE}.part",
+        )
         os.replace(tmp / f"{checkpoint.STATE}.part", tmp / checkpoint.STATE)  # the folder is complete from here on
         return checkpoint.publish(self.out_dir)
 
@@ -519,8 +612,10 @@ class Trainer:
         state = torch.load(path, weights_only=False)
         if config_differences(state["config"], asdict(self.config)):
             differences = "; ".join(config_differences(state["config"], asdict(self.config)))
-            raise ValueError(f"{path} was written by a run with another configuration ({differences}); "
-                             "resume it with the options it was started with")
+            raise ValueError(
+                f"{path} was written by a run with another configuration ({differences}); "
+                "resume it with the options it was started with"
+            )
         self.buffer = ReplayBuffer.load(path.parent / "buffer.npz")
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
@@ -543,8 +638,14 @@ class Trainer:
         return True
 
 
-def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress: bool = True,
-          label_source: LabelSource | None = None) -> Counters:
+def train(
+    config: TrainConfig,
+    out_dir: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    label_source: LabelSource | None = None,
+) -> Counters:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, out_dir, label_source)
@@ -565,12 +666,20 @@ def train(config: TrainConfig, out_dir: Path, *, resume: bool = False, progress:
         close = getattr(trainer.label_source, "close", None)
         if close is not None:  # a run cut short (stopped, failed) does not wait for its uploads
             close(wait=finished)
-    summary = {**asdict(counters), "method": config.method, "final_eval": trainer.eval_rows[-1],
-               "pending": len(trainer.pending),
-               # which numerics the run had: SAC's bf16 autocast is on only where the CPU has fast bf16
-               "machine": {"cpu": _cpu_model(), "sac_bf16": trainer.agent.bf16,
-                           "onpolicy_bf16": trainer.log_prob.keywords["bf16"],
-                           "cpu_flags": _cpu_flags(), "torch": torch.__version__}}
+    summary = {
+        **asdict(counters),
+        "method": config.method,
+        "final_eval": trainer.eval_rows[-1],
+        "pending": len(trainer.pending),
+        # which numerics the run had: SAC's bf16 autocast is on only where the CPU has fast bf16
+        "machine": {
+            "cpu": _cpu_model(),
+            "sac_bf16": trainer.agent.bf16,
+            "onpolicy_bf16": trainer.log_prob.keywords["bf16"],
+            "cpu_flags": _cpu_flags(),
+            "torch": torch.__version__,
+        },
+    }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return counters
 

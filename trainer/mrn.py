@@ -25,8 +25,9 @@ from .reward_model import RewardEnsemble
 from .sac import SAC, Batch
 
 
-def unrolled_critic(critic: nn.Module, rewards: torch.Tensor, batch: Batch, target_v: torch.Tensor,
-                    discount: float, lr: float) -> dict[str, torch.Tensor]:
+def unrolled_critic(
+    critic: nn.Module, rewards: torch.Tensor, batch: Batch, target_v: torch.Tensor, discount: float, lr: float
+) -> dict[str, torch.Tensor]:
     """theta' after one SGD step of the critic's loss on `batch` with `rewards` [B, 1] (kept in the
     graph: theta' is a function of whatever `rewards` depends on)."""
     params = {name: p.detach().clone().requires_grad_(True) for name, p in critic.named_parameters()}
@@ -37,18 +38,34 @@ def unrolled_critic(critic: nn.Module, rewards: torch.Tensor, batch: Batch, targ
     return {name: p - lr * g for (name, p), g in zip(params.items(), grads)}
 
 
-def outer_loss(critic: nn.Module, params: dict[str, torch.Tensor], first_inputs: torch.Tensor,
-               second_inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+def outer_loss(
+    critic: nn.Module,
+    params: dict[str, torch.Tensor],
+    first_inputs: torch.Tensor,
+    second_inputs: torch.Tensor,
+    targets: torch.Tensor,
+) -> torch.Tensor:
     """Bradley-Terry cross-entropy of labelled pairs with the critic's Q at `params` of each
     segment's first [s, a] ([N, D] each) as the logits; targets P[second better]; each twin's loss
     summed."""
     q_first = functional_call(critic, params, (first_inputs,)).squeeze(-1)  # [2, N]
     q_second = functional_call(critic, params, (second_inputs,)).squeeze(-1)
-    return F.binary_cross_entropy_with_logits(q_second - q_first, targets.expand_as(q_first), reduction="none").mean(1).sum()
+    return (
+        F.binary_cross_entropy_with_logits(q_second - q_first, targets.expand_as(q_first), reduction="none")
+        .mean(1)
+        .sum()
+    )
 
 
-def bilevel_update(agent: SAC, ensemble: RewardEnsemble, batch: Batch, first_inputs: torch.Tensor,
-                   second_inputs: torch.Tensor, targets: torch.Tensor, outer_weight: float) -> float:
+def bilevel_update(
+    agent: SAC,
+    ensemble: RewardEnsemble,
+    batch: Batch,
+    first_inputs: torch.Tensor,
+    second_inputs: torch.Tensor,
+    targets: torch.Tensor,
+    outer_weight: float,
+) -> float:
     """One MRN step on the reward ensemble (module docstring); returns the outer loss. The agent is
     not changed: the caller's SAC update follows, with the moved reward."""
     config = agent.config

@@ -91,20 +91,38 @@ def _quadruped_raise_leg_achieved(physics) -> bool:
     return bool(height >= QUADRUPED_STAND_HEIGHT and upright >= 0.9 and toe >= QUADRUPED_RAISED_TOE)
 
 
-OBJECTIVES: dict[str, Objective] = {o.name: o for o in (
-    Objective("walker-backward", "walker", "walker_walk",
-              "Teach the walker to walk backwards: upright, torso high, moving to the left of the screen "
-              "(backwards) at a steady pace. Prefer the clip where it moves backwards more while staying up.",
-              _walker_backward_reward, _walker_backward_achieved),
-    Objective("cheetah-backward", "cheetah", "cheetah_run",
-              "Teach the cheetah to run backwards: prefer the clip where it moves faster towards its tail "
-              "(to the left of the screen), whatever its posture.",
-              _cheetah_backward_reward, _cheetah_backward_achieved),
-    Objective("quadruped-raise-leg", "quadruped", "quadruped_walk",
-              "Teach the quadruped to stand on three legs and raise its right hind leg (the paper's user "
-              "study): prefer the clip where it stands upright with that foot higher off the ground.",
-              _quadruped_raise_leg_reward, _quadruped_raise_leg_achieved),
-)}
+OBJECTIVES: dict[str, Objective] = {
+    o.name: o
+    for o in (
+        Objective(
+            "walker-backward",
+            "walker",
+            "walker_walk",
+            "Teach the walker to walk backwards: upright, torso high, moving to the left of the screen "
+            "(backwards) at a steady pace. Prefer the clip where it moves backwards more while staying up.",
+            _walker_backward_reward,
+            _walker_backward_achieved,
+        ),
+        Objective(
+            "cheetah-backward",
+            "cheetah",
+            "cheetah_run",
+            "Teach the cheetah to run backwards: prefer the clip where it moves faster towards its tail "
+            "(to the left of the screen), whatever its posture.",
+            _cheetah_backward_reward,
+            _cheetah_backward_achieved,
+        ),
+        Objective(
+            "quadruped-raise-leg",
+            "quadruped",
+            "quadruped_walk",
+            "Teach the quadruped to stand on three legs and raise its right hind leg (the paper's user "
+            "study): prefer the clip where it stands upright with that foot higher off the ground.",
+            _quadruped_raise_leg_reward,
+            _quadruped_raise_leg_achieved,
+        ),
+    )
+}
 
 
 def make_task_env(env: str, seed: int, objective: str | None = None) -> Env:
@@ -121,8 +139,10 @@ def objective_for(name: str, env: str) -> Objective:
         raise ValueError(f"unknown objective {name!r}; choose from {', '.join(OBJECTIVES)}")
     objective = OBJECTIVES[name]
     if env.partition("_")[0] != objective.domain:
-        raise ValueError(f"objective {name!r} reads the {objective.domain} domain's body; {env!r} is not a "
-                         f"{objective.domain} task (e.g. --env {objective.task})")
+        raise ValueError(
+            f"objective {name!r} reads the {objective.domain} domain's body; {env!r} is not a "
+            f"{objective.domain} task (e.g. --env {objective.task})"
+        )
     return objective
 
 

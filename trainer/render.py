@@ -93,7 +93,9 @@ def simplify_meshes(model, min_faces: int = 500, keep: float = 0.1) -> tuple[int
         vertices = model.mesh_vert[start : start + num_vertices].astype(np.float64)
         points, reduced = fast_simplification.simplify(vertices, faces, target_reduction=1.0 - target / count)
         snapped = cKDTree(vertices).query(points)[1][reduced]
-        snapped = snapped[(snapped[:, 0] != snapped[:, 1]) & (snapped[:, 1] != snapped[:, 2]) & (snapped[:, 0] != snapped[:, 2])]
+        snapped = snapped[
+            (snapped[:, 0] != snapped[:, 1]) & (snapped[:, 1] != snapped[:, 2]) & (snapped[:, 0] != snapped[:, 2])
+        ]
         if len(snapped) == 0:
             continue
         model.mesh_face[first : first + len(snapped)] = snapped
@@ -195,9 +197,11 @@ def check_renderable(env) -> None:
     if not isinstance(env, GymnasiumEnv):
         return
     if not env.renderable:
-        raise ValueError(f"{env.name!r} is not MuJoCo-based: its pairs cannot be rendered from saved states. Train it "
-                         "with the in-process teacher (no --server), or bring a MuJoCo environment "
-                         "(gymnasium.envs.mujoco.MujocoEnv)")
+        raise ValueError(
+            f"{env.name!r} is not MuJoCo-based: its pairs cannot be rendered from saved states. Train it "
+            "with the in-process teacher (no --server), or bring a MuJoCo environment "
+            "(gymnasium.envs.mujoco.MujocoEnv)"
+        )
     modes = env._env.metadata.get("render_modes", [])
     if "rgb_array" not in modes:
         raise ValueError(f"{env.name!r} cannot render off-screen: its render modes are {modes}, not rgb_array")
@@ -221,8 +225,15 @@ def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
     os.close(fd)
     try:
         writer = imageio_ffmpeg.write_frames(
-            path, (width, height), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
-            quality=None, macro_block_size=16, ffmpeg_log_level="error",
+            path,
+            (width, height),
+            fps=fps,
+            codec="libx264",
+            pix_fmt_in="rgb24",
+            pix_fmt_out="yuv420p",
+            quality=None,
+            macro_block_size=16,
+            ffmpeg_log_level="error",
             output_params=["-movflags", "+faststart", "-preset", "veryfast", "-crf", "23", "-g", str(len(frames))],
         )
         writer.send(None)

@@ -75,8 +75,16 @@ class TeacherStats:
 
 
 class RestTeacher:
-    def __init__(self, client: ServiceClient, preset: str, *, run_id: int | None = None, seed: int = 0,
-                 poll_s: float = 0.5, pace: Pace | None = None) -> None:
+    def __init__(
+        self,
+        client: ServiceClient,
+        preset: str,
+        *,
+        run_id: int | None = None,
+        seed: int = 0,
+        poll_s: float = 0.5,
+        pace: Pace | None = None,
+    ) -> None:
         if preset not in teachers.TEACHERS:
             raise ValueError(f"unknown teacher {preset!r}; choose from {', '.join(teachers.TEACHERS)}")
         self.client = client
@@ -94,16 +102,19 @@ class RestTeacher:
         # taught with no reward (which have no true rewards to answer by) and stores its labels as
         # a person's
         if role != "teacher":
-            raise ServiceError(f"the token's role is {role!r}; a scripted teacher needs a 'teacher' token "
-                               f"(it reads the segments' true rewards, and its labels are stored as scripted)")
+            raise ServiceError(
+                f"the token's role is {role!r}; a scripted teacher needs a 'teacher' token "
+                f"(it reads the segments' true rewards, and its labels are stored as scripted)"
+            )
 
     def answer(self, query: dict) -> str:
         left, right = query["segments"]
         if left.get("true_rewards") is None or right.get("true_rewards") is None:
             raise ServiceError(f"query {query['id']} has no true rewards: the trainer did not send them")
         limits = teachers.thresholds(self.config, query.get("reference_step_reward") or 0.0, left["length"])
-        answer = teachers.label_pairs(np.array([left["true_rewards"]]), np.array([right["true_rewards"]]),
-                                      self.config, limits, self.rng)[0]
+        answer = teachers.label_pairs(
+            np.array([left["true_rewards"]]), np.array([right["true_rewards"]]), self.config, limits, self.rng
+        )[0]
         return choice_for(answer)
 
     def label_one(self) -> bool:

@@ -65,8 +65,10 @@ class RunResult:
         single = obs.ndim == 1
         obs, action = np.atleast_2d(obs), np.atleast_2d(action)
         if obs.shape[1] != self.obs_dim or action.shape[1] != self.agent.action_dim or len(obs) != len(action):
-            raise ValueError(f"expected observations [N, {self.obs_dim}] and actions [N, {self.agent.action_dim}], "
-                             f"got {list(obs.shape)} and {list(action.shape)}")
+            raise ValueError(
+                f"expected observations [N, {self.obs_dim}] and actions [N, {self.agent.action_dim}], "
+                f"got {list(obs.shape)} and {list(action.shape)}"
+            )
         values = self.ensemble.predict(np.concatenate([obs, action], axis=1))
         return values[0] if single else values
 
@@ -132,8 +134,9 @@ def policy_episode_states(run: RunResult, seed: int, max_steps: int | None = Non
     return np.asarray(states), true_return, learned_return
 
 
-def render_policy(run: RunResult, out: str | Path, *, episodes: int = 1, seed: int = 0,
-                  max_steps: int | None = None, size: int = 224) -> list[dict]:
+def render_policy(
+    run: RunResult, out: str | Path, *, episodes: int = 1, seed: int = 0, max_steps: int | None = None, size: int = 224
+) -> list[dict]:
     """An MP4 of `episodes` deterministic episodes of the run's policy, one after the other;
     returns each episode's steps and returns (true and learned)."""
     from .render import SegmentRenderer, VideoSpec, encode_mp4
@@ -144,8 +147,15 @@ def render_policy(run: RunResult, out: str | Path, *, episodes: int = 1, seed: i
         for episode in range(episodes):
             states, true_return, learned_return = policy_episode_states(run, seed + episode, max_steps)
             clips.append(renderer.frames(states))
-            summary.append({"episode": episode, "seed": seed + episode, "steps": len(states) - 1,
-                            "return": true_return, "learned_return": learned_return})
+            summary.append(
+                {
+                    "episode": episode,
+                    "seed": seed + episode,
+                    "steps": len(states) - 1,
+                    "return": true_return,
+                    "learned_return": learned_return,
+                }
+            )
         fps = renderer.fps
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_bytes(encode_mp4(np.concatenate(clips), fps))

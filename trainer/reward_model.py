@@ -35,8 +35,9 @@ class RewardConfig:
     crop_shorter_by: tuple[int, int] = (5, 15)
 
 
-def crop_masks(num_pairs: int, length: int, repeats: int, shorter_by: tuple[int, int],
-               rng: np.random.Generator) -> np.ndarray:
+def crop_masks(
+    num_pairs: int, length: int, repeats: int, shorter_by: tuple[int, int], rng: np.random.Generator
+) -> np.ndarray:
     """Masks [2, repeats, num_pairs, length] of QPA's temporal crops: per repeat and pair one crop
     length L drawn from length - shorter_by[1] .. length - shorter_by[0] (inclusive), shared by both
     segments, and a start of its own for each segment, so that mask[j] covers L consecutive steps."""
@@ -47,7 +48,9 @@ def crop_masks(num_pairs: int, length: int, repeats: int, shorter_by: tuple[int,
     return (steps >= starts[..., None]) & (steps < (starts + crop)[..., None])
 
 
-def bradley_terry_loss(returns_first: torch.Tensor, returns_second: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+def bradley_terry_loss(
+    returns_first: torch.Tensor, returns_second: torch.Tensor, targets: torch.Tensor
+) -> torch.Tensor:
     """Cross-entropy of the Bradley-Terry model; `targets` is P[second better] (0.5 for equal)."""
     return F.binary_cross_entropy_with_logits(returns_second - returns_first, targets.expand_as(returns_first))
 
@@ -147,7 +150,9 @@ class RewardEnsemble:
                 else:
                     returns_first, returns_second = step_first.sum(-1), step_second.sum(-1)  # [E, b]
                     mask = strict[index]
-                loss = F.binary_cross_entropy_with_logits(returns_second - returns_first, batch_targets, reduction="none")
+                loss = F.binary_cross_entropy_with_logits(
+                    returns_second - returns_first, batch_targets, reduction="none"
+                )
                 loss = loss.mean(1).sum()  # each member's mean, summed: members learn independently
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -163,8 +168,9 @@ class RewardEnsemble:
                 break
         return FitResult(epoch, accuracy, loss_value, num_pairs)
 
-    def _cropped_returns(self, step_first: torch.Tensor, step_second: torch.Tensor,
-                         rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def _cropped_returns(
+        self, step_first: torch.Tensor, step_second: torch.Tensor, rng: np.random.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """QPA's crops as masks on per-step rewards: [E, b, H] each -> [E, repeats * b] each."""
         ensemble, b, length = step_first.shape
         masks = crop_masks(ensemble * b, length, self.config.crop_repeats, self.config.crop_shorter_by, rng)

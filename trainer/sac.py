@@ -109,7 +109,9 @@ class SAC:
         self.device = device
         self.bf16 = fast_bf16(device) if config.bf16 is None else config.bf16
         self.action_dim = action_dim
-        self.actor = Actor(obs_dim, action_dim, config.hidden_dim, config.hidden_depth, config.log_std_bounds).to(device)
+        self.actor = Actor(obs_dim, action_dim, config.hidden_dim, config.hidden_depth, config.log_std_bounds).to(
+            device
+        )
         self.critic = self._make_critic(obs_dim, action_dim).to(device)
         self.critic_target = copy.deepcopy(self.critic)
         self.log_alpha = torch.tensor(math.log(config.init_temperature), device=device, requires_grad=True)
@@ -147,21 +149,26 @@ class SAC:
         return self.act_with_pre_tanh(obs, deterministic, generator)[0]
 
     @torch.no_grad()
-    def act_with_pre_tanh(self, obs, deterministic: bool = False,
-                          generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def act_with_pre_tanh(
+        self, obs, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """An action a = tanh(u) and its pre-tanh sample u (the mean, when deterministic);
         `generator`: draw the noise from it, leaving torch's global stream (the run's) untouched."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         mean, log_std = self.actor.distribution_params(obs_t)
         # drawn either way, as Actor.sample does: one stream of draws
-        noise = torch.randn_like(mean) if generator is None else torch.randn(
-            mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        noise = (
+            torch.randn_like(mean)
+            if generator is None
+            else torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        )
         pre_tanh = mean if deterministic else mean + log_std.exp() * noise
         return torch.tanh(pre_tanh)[0].cpu().numpy(), pre_tanh[0].cpu().numpy()
 
     @torch.no_grad()
-    def policy_log_prob(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536, bf16: bool = False,
-                        pre_tanh: bool = False) -> np.ndarray:
+    def policy_log_prob(
+        self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65_536, bf16: bool = False, pre_tanh: bool = False
+    ) -> np.ndarray:
         """log pi(a|s) of stored (squashed) actions under the current policy, for DUO's O(tau);
         with `pre_tanh`, `actions` are the pre-tanh samples u of a = tanh(u), which is exact also
         where tanh saturates (atanh of a clamped action is not).
@@ -221,8 +228,11 @@ class SAC:
             (actor_loss + alpha_loss).backward()
             self.actor_optimizer.step()
             self.alpha_optimizer.step()
-            metrics |= {"actor_loss": actor_loss.detach(), "alpha": self.alpha.detach(),
-                        "entropy": -log_prob.detach().mean()}
+            metrics |= {
+                "actor_loss": actor_loss.detach(),
+                "alpha": self.alpha.detach(),
+                "entropy": -log_prob.detach().mean(),
+            }
 
         if self.num_updates % config.target_update_every == 0:
             soft_update(self.critic_target, self.critic, config.tau)

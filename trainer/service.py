@@ -63,8 +63,15 @@ class ServiceError(RuntimeError):
 
 
 class ServiceClient:
-    def __init__(self, url: str, token: str, *, timeout_s: float = 30.0, retry_for_s: float = 600.0,
-                 http: httpx.Client | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        token: str,
+        *,
+        timeout_s: float = 30.0,
+        retry_for_s: float = 600.0,
+        http: httpx.Client | None = None,
+    ) -> None:
         self.url = url.rstrip("/")
         self.retry_for_s = retry_for_s
         self._http = http or httpx.Client(base_url=self.url, timeout=timeout_s)
@@ -94,8 +101,9 @@ class ServiceClient:
                     return response
                 problem = f"HTTP {response.status_code}"
             if time.monotonic() + delay > deadline:
-                raise ServiceError(f"{method} {path}: the service at {self.url} did not answer for "
-                                   f"{retry_for_s:.0f} s ({problem})")
+                raise ServiceError(
+                    f"{method} {path}: the service at {self.url} did not answer for {retry_for_s:.0f} s ({problem})"
+                )
             log.warning("%s %s: %s; retrying in %.1f s", method, path, problem, delay)
             time.sleep(delay)
             delay = min(delay * 2, 10.0)
@@ -103,11 +111,25 @@ class ServiceClient:
     def me(self) -> dict:
         return self.request("GET", "/api/v1/me").json()
 
-    def create_run(self, env: str, method: str, name: str | None, config: dict, *, labels_per_query: int = 1,
-                   max_skips: int | None = None, task_reward: bool = True) -> dict:
+    def create_run(
+        self,
+        env: str,
+        method: str,
+        name: str | None,
+        config: dict,
+        *,
+        labels_per_query: int = 1,
+        max_skips: int | None = None,
+        task_reward: bool = True,
+    ) -> dict:
         """A new service run; `max_skips` None takes the service's default."""
-        body = {"env": env, "method": method, "config": config, "labels_per_query": labels_per_query,
-                "task_reward": task_reward}
+        body = {
+            "env": env,
+            "method": method,
+            "config": config,
+            "labels_per_query": labels_per_query,
+            "task_reward": task_reward,
+        }
         body |= {"name": name} if name else {}
         body |= {"max_skips": max_skips} if max_skips is not None else {}
         return self.request("POST", "/api/v1/runs", json=body).json()
@@ -115,23 +137,39 @@ class ServiceClient:
     def get_run(self, run_id: int) -> dict:
         return self.request("GET", f"/api/v1/runs/{run_id}").json()
 
-    def post_batch(self, run_id: int, queries: list[dict], key: str, *, step: int | None = None,
-                   updates: int | None = None, withdraw_superseded: bool = False) -> dict:
+    def post_batch(
+        self,
+        run_id: int,
+        queries: list[dict],
+        key: str,
+        *,
+        step: int | None = None,
+        updates: int | None = None,
+        withdraw_superseded: bool = False,
+    ) -> dict:
         body: dict = {"queries": queries}
         body |= {"step": step, "updates": updates} if step is not None else {}
         body |= {"withdraw_superseded": True} if withdraw_superseded else {}
-        return self.request("POST", f"/api/v1/runs/{run_id}/batches", json=body, headers={"Idempotency-Key": key}).json()
+        return self.request(
+            "POST", f"/api/v1/runs/{run_id}/batches", json=body, headers={"Idempotency-Key": key}
+        ).json()
 
     def put_progress(self, run_id: int, step: int, updates: int) -> None:
         """One try, briefly: progress only dates answers, and the next one is a second away."""
-        self.request("PUT", f"/api/v1/runs/{run_id}/progress", json={"step": step, "updates": updates},
-                     retry_for_s=0, timeout=2.0)
+        self.request(
+            "PUT",
+            f"/api/v1/runs/{run_id}/progress",
+            json={"step": step, "updates": updates},
+            retry_for_s=0,
+            timeout=2.0,
+        )
 
     def put_video(self, query_id: int, side: str, data: bytes) -> bool:
         """Upload one video; False when the query's videos were already fixed (a re-upload)."""
         try:
-            self.request("PUT", f"/api/v1/queries/{query_id}/videos/{side}", content=data,
-                         headers={"Content-Type": "video/mp4"})
+            self.request(
+                "PUT", f"/api/v1/queries/{query_id}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}
+            )
         except ServiceError as exc:
             if ": 409 " in str(exc):
                 return False
@@ -140,8 +178,13 @@ class ServiceClient:
 
     def put_evaluation_video(self, run_id: int, step: int, queries: int, labels: int, data: bytes) -> None:
         """The policy's video at an evaluation (again at the same step replaces it)."""
-        self.request("PUT", f"/api/v1/runs/{run_id}/evaluations/{step}/video", content=data,
-                     params={"queries": queries, "labels": labels}, headers={"Content-Type": "video/mp4"})
+        self.request(
+            "PUT",
+            f"/api/v1/runs/{run_id}/evaluations/{step}/video",
+            content=data,
+            params={"queries": queries, "labels": labels},
+            headers={"Content-Type": "video/mp4"},
+        )
 
     def batches(self, run_id: int) -> list[dict]:
         return self.request("GET", f"/api/v1/runs/{run_id}/batches").json()
@@ -238,8 +281,15 @@ def _render_worker(env_name: str, width: int, height: int, url: str, token: str,
                 encoded = time.perf_counter()
                 for side, data in zip(("left", "right"), videos):
                     client.put_video(job.query_id, side, data)
-                results.put(RenderDone(job.query_id, True, render_s=rendered - started, encode_s=encoded - rendered,
-                                       upload_s=time.perf_counter() - encoded))
+                results.put(
+                    RenderDone(
+                        job.query_id,
+                        True,
+                        render_s=rendered - started,
+                        encode_s=encoded - rendered,
+                        upload_s=time.perf_counter() - encoded,
+                    )
+                )
             except Exception as exc:  # reported to the trainer, which logs it; the worker goes on
                 results.put(RenderDone(job.query_id, False, error=f"{type(exc).__name__}: {exc}"))
     client.close()
@@ -250,8 +300,13 @@ def _render_policy(job: PolicyJob, renderer, client: ServiceClient, encode_mp4) 
     try:
         stride = max(1, math.ceil(renderer.step_rate / renderer.fps))
         frames = renderer.frames(job.states[::stride])
-        client.put_evaluation_video(job.run_id, job.step, job.queries, job.labels,
-                                    encode_mp4(frames, max(1, round(renderer.step_rate / stride))))
+        client.put_evaluation_video(
+            job.run_id,
+            job.step,
+            job.queries,
+            job.labels,
+            encode_mp4(frames, max(1, round(renderer.step_rate / stride))),
+        )
         return PolicyDone(job.step, True)
     except Exception as exc:  # reported to the trainer, which logs it; the worker goes on
         return PolicyDone(job.step, False, f"{type(exc).__name__}: {exc}")
@@ -266,7 +321,8 @@ class RenderWorker:
         self._process = context.Process(
             target=_render_worker,
             args=(env_name, width, height, url, token, self._jobs, self._results, self._cancelled),
-            name="rlhf-render", daemon=True,
+            name="rlhf-render",
+            daemon=True,
         )
         self._process.start()
         self.outstanding: set[int] = set()
@@ -307,8 +363,10 @@ class RenderWorker:
             finished.append(result)
         self.done += finished
         if not self._process.is_alive() and self.outstanding:
-            raise ServiceError(f"the render worker exited (code {self._process.exitcode}) with "
-                               f"{len(self.outstanding)} pair(s) not uploaded")
+            raise ServiceError(
+                f"the render worker exited (code {self._process.exitcode}) with "
+                f"{len(self.outstanding)} pair(s) not uploaded"
+            )
         return finished
 
     def wait(self, timeout_s: float, *, policy: bool = False) -> bool:
@@ -405,8 +463,14 @@ class ServiceLabelSource:
             return []
         body = [self._query_body(q, context) for q in queries]
         key = f"session-{self.state.batches_posted}"
-        batch = self.client.post_batch(self.run_id, body, key=key, step=context.step, updates=context.updates,
-                                       withdraw_superseded=self.withdraw_superseded)
+        batch = self.client.post_batch(
+            self.run_id,
+            body,
+            key=key,
+            step=context.step,
+            updates=context.updates,
+            withdraw_superseded=self.withdraw_superseded,
+        )
         stored = [[s["start_step"] for s in q["segments"]] for q in batch["queries"]]
         if stored != [[s["start_step"] for s in q["segments"]] for q in body]:
             # a repeated session (after a resume) must be the same session, or labels would be misplaced
@@ -451,7 +515,10 @@ class ServiceLabelSource:
 
     def _query_body(self, query: PendingQuery, context: SessionContext) -> dict:
         segments = []
-        for start, rewards in ((query.first_start, query.first_true_rewards), (query.second_start, query.second_true_rewards)):
+        for start, rewards in (
+            (query.first_start, query.first_true_rewards),
+            (query.second_start, query.second_true_rewards),
+        ):
             segment = {"start_step": int(start), "length": int(len(rewards))}
             if self.send_true_rewards:
                 segment["true_rewards"] = [float(r) for r in rewards]
@@ -496,8 +563,11 @@ class ServiceLabelSource:
             if bar is not None:
                 bar.close()
             if self.state.keys:
-                log.warning("%d queries still unanswered after %.0f s; training on, they are folded in later",
-                            len(self.state.keys), self.timeout_s)
+                log.warning(
+                    "%d queries still unanswered after %.0f s; training on, they are folded in later",
+                    len(self.state.keys),
+                    self.timeout_s,
+                )
         elif self.renderer is not None:
             self.renderer.poll()
         answered, self.state.answered = self.state.answered, []
@@ -539,7 +609,9 @@ class ServiceLabelSource:
             return
         self._status_checked = time.monotonic()
         waiting_in = {self.state.query_batch.get(q) for q in self.state.keys} - {None}
-        closed = [b["id"] for b in self.client.batches(self.run_id) if b["id"] in waiting_in and b["status"] == "closed"]
+        closed = [
+            b["id"] for b in self.client.batches(self.run_id) if b["id"] in waiting_in and b["status"] == "closed"
+        ]
         expired = [q["id"] for b in closed for q in self.client.batch(b)["queries"] if q["status"] == "expired"]
         if not expired:
             return
@@ -566,17 +638,31 @@ class ServiceLabelSource:
 
     def state_dict(self) -> dict:
         s = self.state
-        return {"run_id": s.run_id, "after": s.after, "batches_posted": s.batches_posted, "keys": dict(s.keys),
-                "skips": dict(s.skips), "answered": list(s.answered), "pending_queries": dict(self.pending_queries),
-                "targets": {k: list(v) for k, v in s.targets.items()}, "query_batch": dict(s.query_batch)}
+        return {
+            "run_id": s.run_id,
+            "after": s.after,
+            "batches_posted": s.batches_posted,
+            "keys": dict(s.keys),
+            "skips": dict(s.skips),
+            "answered": list(s.answered),
+            "pending_queries": dict(self.pending_queries),
+            "targets": {k: list(v) for k, v in s.targets.items()},
+            "query_batch": dict(s.query_batch),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if state["run_id"] != self.run_id:
             raise ValueError(f"the checkpoint belongs to service run {state['run_id']}, not {self.run_id}")
-        self.state = SourceState(state["run_id"], state["after"], state["batches_posted"], dict(state["keys"]),
-                                 dict(state["skips"]), list(state["answered"]),
-                                 {k: list(v) for k, v in state.get("targets", {}).items()},
-                                 dict(state.get("query_batch", {})))
+        self.state = SourceState(
+            state["run_id"],
+            state["after"],
+            state["batches_posted"],
+            dict(state["keys"]),
+            dict(state["skips"]),
+            list(state["answered"]),
+            {k: list(v) for k, v in state.get("targets", {}).items()},
+            dict(state.get("query_batch", {})),
+        )
         self.pending_queries = dict(state["pending_queries"])
         for query_id, query in self.pending_queries.items():  # uploads lost in the crash; a repeat is harmless
             self._render(query_id, query)

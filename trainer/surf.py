@@ -31,8 +31,9 @@ from .reward_model import FitResult, RewardEnsemble, crop_masks
 UnlabelledInputs = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
-def surf_crop_masks(num_pairs: int, padded_length: int, segment_length: int, crop_range: int,
-                    rng: np.random.Generator) -> np.ndarray:
+def surf_crop_masks(
+    num_pairs: int, padded_length: int, segment_length: int, crop_range: int, rng: np.random.Generator
+) -> np.ndarray:
     """Masks [2, num_pairs, padded_length]: per pair one crop length in segment_length -+ crop_range
     (inclusive, at most the padded length), shared by both segments, and a start of each's own."""
     longest = min(padded_length, segment_length + crop_range)
@@ -40,8 +41,9 @@ def surf_crop_masks(num_pairs: int, padded_length: int, segment_length: int, cro
     return crop_masks(num_pairs, padded_length, 1, (padded_length - longest, padded_length - shortest), rng)[:, 0]
 
 
-def pseudo_labels(returns_first: torch.Tensor, returns_second: torch.Tensor,
-                  threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+def pseudo_labels(
+    returns_first: torch.Tensor, returns_second: torch.Tensor, threshold: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Each member's own hard label (1.0: second better) from its summed rewards, and the mask of
     the pairs it is at least `threshold` sure of (max of the two-way softmax)."""
     logits = returns_second - returns_first
@@ -49,10 +51,23 @@ def pseudo_labels(returns_first: torch.Tensor, returns_second: torch.Tensor,
     return (logits > 0).to(returns_first.dtype), confidence >= threshold
 
 
-def fit_surf(ensemble: RewardEnsemble, first: np.ndarray, second: np.ndarray, targets: np.ndarray,
-             unlabelled: UnlabelledInputs, num_unlabelled: int, *, segment_length: int, window: int,
-             threshold: float, mu: int, lambda_u: float, crop_range: int, update_multiplier: int,
-             rng: np.random.Generator) -> FitResult:
+def fit_surf(
+    ensemble: RewardEnsemble,
+    first: np.ndarray,
+    second: np.ndarray,
+    targets: np.ndarray,
+    unlabelled: UnlabelledInputs,
+    num_unlabelled: int,
+    *,
+    segment_length: int,
+    window: int,
+    threshold: float,
+    mu: int,
+    lambda_u: float,
+    crop_range: int,
+    update_multiplier: int,
+    rng: np.random.Generator,
+) -> FitResult:
     """SURF's semi-supervised training (module docstring). first/second: labelled padded segments
     [N, P, D]; targets P[second better] (0.5 equal, NaN skip: left out); `unlabelled(index)` gives
     the unlabelled pairs' padded inputs, of which there are `num_unlabelled`."""
@@ -77,16 +92,21 @@ def fit_surf(ensemble: RewardEnsemble, first: np.ndarray, second: np.ndarray, ta
         returns_first, returns_second = _cropped(step_first, step_second, segment_length, crop_range, rng)
         batch_targets = targets_t[index]
         # each member's mean over its batch, summed over members (they learn independently)
-        loss = F.binary_cross_entropy_with_logits(returns_second - returns_first, batch_targets,
-                                                  reduction="none").mean(1).sum()
+        loss = (
+            F.binary_cross_entropy_with_logits(returns_second - returns_first, batch_targets, reduction="none")
+            .mean(1)
+            .sum()
+        )
         if unlabelled_order is not None:
-            u_first, u_second = (torch.as_tensor(x, dtype=torch.float32, device=device)
-                                 for x in unlabelled(unlabelled_order.next()))
+            u_first, u_second = (
+                torch.as_tensor(x, dtype=torch.float32, device=device) for x in unlabelled(unlabelled_order.next())
+            )
             u_step_first, u_step_second = ensemble.own_rewards(u_first), ensemble.own_rewards(u_second)
             with torch.no_grad():
                 judged = slice(window, padded - window)
-                labels, mask = pseudo_labels(u_step_first[..., judged].sum(-1), u_step_second[..., judged].sum(-1),
-                                             threshold)
+                labels, mask = pseudo_labels(
+                    u_step_first[..., judged].sum(-1), u_step_second[..., judged].sum(-1), threshold
+                )
             u_returns_first, u_returns_second = _cropped(u_step_first, u_step_second, segment_length, crop_range, rng)
             u_loss = F.binary_cross_entropy_with_logits(u_returns_second - u_returns_first, labels, reduction="none")
             loss = loss + lambda_u * (u_loss * mask).mean(1).sum()
@@ -102,8 +122,9 @@ def fit_surf(ensemble: RewardEnsemble, first: np.ndarray, second: np.ndarray, ta
     return FitResult(steps, accuracy, float(np.mean(losses)), num_pairs)
 
 
-def _cropped(step_first: torch.Tensor, step_second: torch.Tensor, segment_length: int, crop_range: int,
-             rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def _cropped(
+    step_first: torch.Tensor, step_second: torch.Tensor, segment_length: int, crop_range: int, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Cropped returns [E, b] of per-step rewards [E, b, P]: a crop of its own for every member's pair."""
     members, b, padded = step_first.shape
     masks = surf_crop_masks(members * b, padded, segment_length, crop_range, rng).reshape(2, members, b, padded)
@@ -125,7 +146,7 @@ class _Cycler:
 
     def next(self) -> np.ndarray:
         stop = min(self.start + self.batch, self.size)
-        index = self.order[:, self.start:stop]
+        index = self.order[:, self.start : stop]
         self.start = stop
         if stop == self.size:
             self._shuffle()

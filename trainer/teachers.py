@@ -69,9 +69,7 @@ def thresholds(config: TeacherConfig, mean_step_reward: float, segment_length: i
     )
 
 
-def preference_probability(
-    rewards_first: np.ndarray, rewards_second: np.ndarray, config: TeacherConfig
-) -> np.ndarray:
+def preference_probability(rewards_first: np.ndarray, rewards_second: np.ndarray, config: TeacherConfig) -> np.ndarray:
     """P[second better] before the mistake and equal rules: 0, 1 or 0.5 (rational) or a sigmoid."""
     horizon = rewards_first.shape[-1]
     weights = config.gamma ** np.arange(horizon - 1, -1, -1, dtype=np.float64)

@@ -51,29 +51,48 @@ def aggregate(runs: list[Run]) -> list[dict]:
         scheme = members[0].scheme
         accuracy = [run_accuracy(c) for c in curves]
         row = {
-            "part": part, "env": env, "label": label, "scheme": scheme, "teacher": members[0].teacher,
+            "part": part,
+            "env": env,
+            "label": label,
+            "scheme": scheme,
+            "teacher": members[0].teacher,
             "budget": 0 if scheme == "sac" else members[0].budget,
             "queries_per_session": 0 if scheme == "sac" else members[0].queries_per_session,
-            "seeds": len(members), "final_step": min(c[-1]["step"] for c in curves),
+            "seeds": len(members),
+            "final_step": min(c[-1]["step"] for c in curves),
             # SAC's numerics per seed, from machine.json (bf16 autocast where the CPU is fast at it);
             # runs from before machine.json was kept are counted as unrecorded
             **sac_numerics(members),
             "metric": "success rate" if "-" in env else "return",
-            "final_mean": round(mean, 3), "final_ci_low": round(mean_low, 3), "final_ci_high": round(mean_high, 3),
-            "final_iqm": round(iqm, 3), "iqm_ci_low": round(iqm_low, 3), "iqm_ci_high": round(iqm_high, 3),
+            "final_mean": round(mean, 3),
+            "final_ci_low": round(mean_low, 3),
+            "final_ci_high": round(mean_high, 3),
+            "final_iqm": round(iqm, 3),
+            "iqm_ci_low": round(iqm_low, 3),
+            "iqm_ci_high": round(iqm_high, 3),
             "final_std": round(float(np.std(finals, ddof=1)), 3) if len(finals) > 1 else "",
-            "queries_asked_min": min(asked), "queries_asked_max": max(asked),
+            "queries_asked_min": min(asked),
+            "queries_asked_max": max(asked),
             "budget_spent": "" if scheme == "sac" else all(a == members[0].budget for a in asked),
             "sessions_to_spend": round(float(np.mean([c[-1]["sessions"] for c in curves])), 1),
             "onpolicy_accuracy_mean": round(float(np.nanmean(accuracy)), 4) if np.isfinite(accuracy).any() else "",
             "onpolicy_accuracy_final": round(float(np.nanmean([c[-1]["onpolicy_accuracy"] for c in curves])), 4)
-            if scheme != "sac" else "",
-            "duo_p_improvement": "", "duo_p_low": "", "duo_p_high": "",
+            if scheme != "sac"
+            else "",
+            "duo_p_improvement": "",
+            "duo_p_low": "",
+            "duo_p_high": "",
             # the mechanism on pairs no label or candidate touched (issue 37; runs since then)
-            **{f"{key}_mean": mean_or_blank([run_accuracy(c, key=key) for c in curves]) if scheme != "sac" else ""
-               for key in ("onpolicy_rank_corr", "heldout_accuracy", "heldout_rank_corr")},
-            "p_over_duo": "", "p_over_duo_low": "", "p_over_duo_high": "",
-            "p_over_qpa": "", "p_over_qpa_low": "", "p_over_qpa_high": "",
+            **{
+                f"{key}_mean": mean_or_blank([run_accuracy(c, key=key) for c in curves]) if scheme != "sac" else ""
+                for key in ("onpolicy_rank_corr", "heldout_accuracy", "heldout_rank_corr")
+            },
+            "p_over_duo": "",
+            "p_over_duo_low": "",
+            "p_over_duo_high": "",
+            "p_over_qpa": "",
+            "p_over_qpa_low": "",
+            "p_over_qpa_high": "",
         }
         duo = [m for (p, e, lab), m in grouped.items() if e == env and lab == "duo"]
         if scheme not in ("duo", "sac") and duo:  # DUO's probability of improvement over this row
@@ -100,12 +119,18 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
     (`verdict`). A row decides the default only where it is ahead, resolved, of both."""
     rows = []
     for env in METHOD_TASKS:
-        comparators = {name: grouped.get(("methods", env, method_run(env, name, 0).label), []) for name in ("duo", "qpa")}
+        comparators = {
+            name: grouped.get(("methods", env, method_run(env, name, 0).label), []) for name in ("duo", "qpa")
+        }
         for (part, e, _label), members in grouped.items():
             if part != "methods" or e != env or members[0].scheme in comparators:
                 continue
-            row = {"env": env, "method": members[0].scheme, "seeds": len(members),
-                   "mean": round(float(np.mean(final_scores(members))), 1)}
+            row = {
+                "env": env,
+                "method": members[0].scheme,
+                "seeds": len(members),
+                "mean": round(float(np.mean(final_scores(members))), 1),
+            }
             found = {}
             for name, other in comparators.items():
                 paired = paired_stats(members, other, env) if other else None
@@ -116,11 +141,16 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
             ahead = holm([f[2] for f in found.values()]) if found else []
             behind = holm([f[3] for f in found.values()]) if found else []
             for (name, (d, stats, _, _)), p_ahead, p_behind in zip(found.items(), ahead, behind):
-                row |= {f"{name}_seeds": stats["seeds"], f"{name}_differences": stats["differences"],
-                        f"{name}_mean_difference": stats["mean_difference"], f"{name}_wins": stats["wins"],
-                        f"{name}_first_5000_steps_shared": stats["first_5000_steps_shared"],
-                        f"{name}_holm_p_ahead": round(p_ahead, 4), f"{name}_holm_p_behind": round(p_behind, 4),
-                        f"{name}_verdict": verdict(float(d.mean()), p_ahead, p_behind)}
+                row |= {
+                    f"{name}_seeds": stats["seeds"],
+                    f"{name}_differences": stats["differences"],
+                    f"{name}_mean_difference": stats["mean_difference"],
+                    f"{name}_wins": stats["wins"],
+                    f"{name}_first_5000_steps_shared": stats["first_5000_steps_shared"],
+                    f"{name}_holm_p_ahead": round(p_ahead, 4),
+                    f"{name}_holm_p_behind": round(p_behind, 4),
+                    f"{name}_verdict": verdict(float(d.mean()), p_ahead, p_behind),
+                }
             row["decides_default"] = all(row.get(f"{name}_verdict") == "ahead (resolved)" for name in comparators)
             rows.append(row)
     write_csv("methods.csv", rows, empty_header="env")
@@ -133,6 +163,7 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
     baseline to DUO, DUO's lead was its timing; if DUO still leads the spread baseline, it was
     the selection. P(spread > 20 a session) and P(DUO > spread) with bootstrap intervals, and
     the mean on-policy accuracy of each (the mechanism: does a spread reward age less?)."""
+
     def accuracy(members: list[Run]) -> float:
         return round(float(np.nanmean([run_accuracy(read_curve(r.result)) for r in members])), 4)
 
@@ -144,13 +175,20 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         burst, duo = grouped.get((main_part, env, spread[0].scheme), []), grouped.get((main_part, env, "duo"), [])
         if not burst or not duo:
             continue
-        row = {"env": env, "scheme": spread[0].scheme, "per_session": spread[0].per_session,
-               "seeds": len(spread), "burst_seeds": len(burst),
-               "metric": "success rate" if "-" in env else "return",
-               "burst_mean": round(float(np.mean(final_scores(burst))), 3),
-               "spread_mean": round(float(np.mean(final_scores(spread))), 3),
-               "duo_mean": round(float(np.mean(final_scores(duo))), 3),
-               "burst_accuracy": accuracy(burst), "spread_accuracy": accuracy(spread), "duo_accuracy": accuracy(duo)}
+        row = {
+            "env": env,
+            "scheme": spread[0].scheme,
+            "per_session": spread[0].per_session,
+            "seeds": len(spread),
+            "burst_seeds": len(burst),
+            "metric": "success rate" if "-" in env else "return",
+            "burst_mean": round(float(np.mean(final_scores(burst))), 3),
+            "spread_mean": round(float(np.mean(final_scores(spread))), 3),
+            "duo_mean": round(float(np.mean(final_scores(duo))), 3),
+            "burst_accuracy": accuracy(burst),
+            "spread_accuracy": accuracy(spread),
+            "duo_accuracy": accuracy(duo),
+        }
         for name, (x, y) in (("spread_p", (spread, burst)), ("duo_p", (duo, spread))):
             p, low, high = probability_of_improvement(final_scores(x), final_scores(y))
             row |= {name: round(p, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3)}
@@ -159,14 +197,31 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         # control part) where that one, not duo's own, shared the spread run's first 5000 steps
         reruns = {r.seed: r for r in grouped.get(("control", env, "duo, rerun"), [])}
         spread_start = {r.seed: return_at(r, 5000) for r in spread}
-        duo_beside = [reruns[r.seed] if r.seed in reruns and r.seed in spread_start
-                      and return_at(r, 5000) != spread_start[r.seed]
-                      and return_at(reruns[r.seed], 5000) == spread_start[r.seed] else r for r in duo]
+        duo_beside = [
+            reruns[r.seed]
+            if r.seed in reruns
+            and r.seed in spread_start
+            and return_at(r, 5000) != spread_start[r.seed]
+            and return_at(reruns[r.seed], 5000) == spread_start[r.seed]
+            else r
+            for r in duo
+        ]
         for name, (x, y) in (("spread_minus_burst", (spread, burst)), ("duo_minus_spread", (duo_beside, spread))):
             _, stats = paired_stats(x, y, env, min_seeds=1) or (None, {})
-            row |= {f"{name}_{key}": stats.get(key, "") for key in
-                    ("differences", "mean_difference", "wins", "sign_flip_p", "first_5000_steps_shared",
-                     "seeds_compared", "other_host_seeds", "one_host_pairs", "one_host_wins")}
+            row |= {
+                f"{name}_{key}": stats.get(key, "")
+                for key in (
+                    "differences",
+                    "mean_difference",
+                    "wins",
+                    "sign_flip_p",
+                    "first_5000_steps_shared",
+                    "seeds_compared",
+                    "other_host_seeds",
+                    "one_host_pairs",
+                    "one_host_wins",
+                )
+            }
         rows.append(row)
     write_csv("spread.csv", rows, empty_header="env")
     return rows
@@ -182,23 +237,33 @@ def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     `best`)."""
     from scipy import stats
 
-    tasks = [(part, env) for part, env in TASKS.items()
-             if all(len(grouped.get((part, env, "SAC, true reward" if s == "sac" else s), [])) >= len(SEEDS)
-                    for s in MAIN_SCHEMES)]
+    tasks = [
+        (part, env)
+        for part, env in TASKS.items()
+        if all(
+            len(grouped.get((part, env, "SAC, true reward" if s == "sac" else s), [])) >= len(SEEDS)
+            for s in MAIN_SCHEMES
+        )
+    ]
     if not tasks:
         return []
 
     def normalised(members: list[Run], part: str, env: str) -> np.ndarray:
         return final_scores(members) / sac_scale(grouped, part, env)
 
-    cells = {scheme: {env: normalised(grouped[(part, env, scheme)], part, env) for part, env in tasks}
-             for scheme in MAIN_SCHEMES if scheme != "sac"}
+    cells = {
+        scheme: {env: normalised(grouped[(part, env, scheme)], part, env) for part, env in tasks}
+        for scheme in MAIN_SCHEMES
+        if scheme != "sac"
+    }
     best = best_variant()
     if best:
         cells[f"{best} (DUO's best variant)"] = {
-            env: normalised(members, main, env) for (part, env, label), members in grouped.items()
-            for main, e in tasks if e == env and label == best and part in ("variants", "best")
-            and len(members) >= len(SEEDS)}
+            env: normalised(members, main, env)
+            for (part, env, label), members in grouped.items()
+            for main, e in tasks
+            if e == env and label == best and part in ("variants", "best") and len(members) >= len(SEEDS)
+        }
     rng = np.random.default_rng(0)
 
     def resample(per_task: dict[str, np.ndarray]) -> dict[str, np.ndarray]:  # (reps, seeds) per task
@@ -212,19 +277,29 @@ def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
         draws = resample(per_task)
         drawn = np.concatenate(list(draws.values()), axis=1)
         iqm_draws, mean_draws = stats.trim_mean(drawn, 0.25, axis=1), drawn.mean(axis=1)
-        row = {"scheme": scheme, "tasks": ",".join(per_task), "runs": len(pooled),
-               "iqm": round(float(stats.trim_mean(pooled, 0.25)), 3),
-               "iqm_low": round(float(np.percentile(iqm_draws, 2.5)), 3),
-               "iqm_high": round(float(np.percentile(iqm_draws, 97.5)), 3),
-               "mean": round(float(pooled.mean()), 3), "mean_low": round(float(np.percentile(mean_draws, 2.5)), 3),
-               "mean_high": round(float(np.percentile(mean_draws, 97.5)), 3),
-               "duo_p": "", "duo_p_low": "", "duo_p_high": ""}
+        row = {
+            "scheme": scheme,
+            "tasks": ",".join(per_task),
+            "runs": len(pooled),
+            "iqm": round(float(stats.trim_mean(pooled, 0.25)), 3),
+            "iqm_low": round(float(np.percentile(iqm_draws, 2.5)), 3),
+            "iqm_high": round(float(np.percentile(iqm_draws, 97.5)), 3),
+            "mean": round(float(pooled.mean()), 3),
+            "mean_low": round(float(np.percentile(mean_draws, 2.5)), 3),
+            "mean_high": round(float(np.percentile(mean_draws, 97.5)), 3),
+            "duo_p": "",
+            "duo_p_low": "",
+            "duo_p_high": "",
+        }
         if scheme != "duo":
             duo, duo_draws = cells["duo"], resample(cells["duo"])
             p = np.mean([poi(duo[env], per_task[env]) for env in per_task])
             p_draws = np.mean([poi(duo_draws[env], draws[env]) for env in per_task], axis=0)
-            row |= {"duo_p": round(float(p), 3), "duo_p_low": round(float(np.percentile(p_draws, 2.5)), 3),
-                    "duo_p_high": round(float(np.percentile(p_draws, 97.5)), 3)}
+            row |= {
+                "duo_p": round(float(p), 3),
+                "duo_p_low": round(float(np.percentile(p_draws, 2.5)), 3),
+                "duo_p_high": round(float(np.percentile(p_draws, 97.5)), 3),
+            }
         rows.append(row)
     write_csv("across.csv", rows)
     return rows
@@ -256,10 +331,24 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             if paired is None:
                 continue
             d, stats = paired
-            rows.append({"env": env, "baseline": scheme} | {
-                {"wins": "duo_wins"}.get(key, key): value for key, value in stats.items()
-                if key in ("seeds", "differences", "mean_difference", "ci_low", "ci_high", "wins", "sign_flip_p",
-                           "first_5000_steps_shared")})
+            rows.append(
+                {"env": env, "baseline": scheme}
+                | {
+                    {"wins": "duo_wins"}.get(key, key): value
+                    for key, value in stats.items()
+                    if key
+                    in (
+                        "seeds",
+                        "differences",
+                        "mean_difference",
+                        "ci_low",
+                        "ci_high",
+                        "wins",
+                        "sign_flip_p",
+                        "first_5000_steps_shared",
+                    )
+                }
+            )
             if (scale := sac_scale(grouped, part, env)) is not None:
                 pooled.setdefault(scheme, []).append((env, d / scale))
     for scheme, parts in pooled.items():
@@ -268,12 +357,20 @@ def paired_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         d = np.concatenate([x for _, x in parts])
         rng = np.random.default_rng(0)  # stratified: each task's seeds resampled within the task
         draws = np.concatenate([x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))] for _, x in parts], axis=1).mean(1)
-        rows.append({"env": "all: " + ", ".join(env for env, _ in parts), "baseline": scheme, "seeds": len(d),
-                     "differences": "", "mean_difference": round(float(d.mean()), 3),
-                     "ci_low": round(float(np.percentile(draws, 2.5)), 3),
-                     "ci_high": round(float(np.percentile(draws, 97.5)), 3),
-                     "duo_wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
-                     "first_5000_steps_shared": ""})
+        rows.append(
+            {
+                "env": "all: " + ", ".join(env for env, _ in parts),
+                "baseline": scheme,
+                "seeds": len(d),
+                "differences": "",
+                "mean_difference": round(float(d.mean()), 3),
+                "ci_low": round(float(np.percentile(draws, 2.5)), 3),
+                "ci_high": round(float(np.percentile(draws, 97.5)), 3),
+                "duo_wins": int((d > 0).sum()),
+                "sign_flip_p": round(sign_flip_p(d), 4),
+                "first_5000_steps_shared": "",
+            }
+        )
     for env in dict.fromkeys(r["env"] for r in rows):  # DUO is set against several baselines: Holm per task
         family = [r for r in rows if r["env"] == env]
         for r, adjusted in zip(family, holm([r["sign_flip_p"] for r in family])):
@@ -293,26 +390,43 @@ def control_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
     for main, env in TASKS.items():
         duo = {r.seed: r for r in grouped.get((main, env, "duo"), [])}
         rerun = {r.seed: r for r in grouped.get(("control", env, "duo, rerun"), [])}
-        variants = {scheme: {r.seed: r for (part, e, label), members in grouped.items()
-                             if e == env and label == scheme and part in ("variants", "best") for r in members}
-                    for scheme in VARIANTS}
+        variants = {
+            scheme: {
+                r.seed: r
+                for (part, e, label), members in grouped.items()
+                if e == env and label == scheme and part in ("variants", "best")
+                for r in members
+            }
+            for scheme in VARIANTS
+        }
         for seed in SEEDS:
             if seed not in rerun and not (seed in duo and any(seed in runs for runs in variants.values())):
                 continue
-            row = {"env": env, "seed": seed,
-                   "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
-                   "duo_rerun": float(final_scores([rerun[seed]])[0]) if seed in rerun else math.nan,
-                   "rerun_shares_duos_start": seed in rerun and seed in duo
-                                              and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000)}
+            row = {
+                "env": env,
+                "seed": seed,
+                "duo": float(final_scores([duo[seed]])[0]) if seed in duo else math.nan,
+                "duo_rerun": float(final_scores([rerun[seed]])[0]) if seed in rerun else math.nan,
+                "rerun_shares_duos_start": seed in rerun
+                and seed in duo
+                and return_at(duo[seed], 5000) == return_at(rerun[seed], 5000),
+            }
             for scheme in VARIANTS:
                 run = variants[scheme].get(seed)
                 # set beside the duo run of its host: the rerun, or duo's own run, whichever shared its start
-                beside = next((r for r in (rerun.get(seed), duo.get(seed)) if run and r
-                               and return_at(r, 5000) == return_at(run, 5000)), None)
+                beside = next(
+                    (
+                        r
+                        for r in (rerun.get(seed), duo.get(seed))
+                        if run and r and return_at(r, 5000) == return_at(run, 5000)
+                    ),
+                    None,
+                )
                 row[scheme] = float(final_scores([run])[0]) if run else math.nan
                 row[f"{scheme}_shares_duos_start"] = beside is not None
-                row[f"{scheme}_is_duos_curve"] = beside is not None and filecmp.cmp(run.result, beside.result,
-                                                                                   shallow=False)
+                row[f"{scheme}_is_duos_curve"] = beside is not None and filecmp.cmp(
+                    run.result, beside.result, shallow=False
+                )
             rows.append(row)
     write_csv("control.csv", rows, empty_header="env")
     return rows
@@ -329,28 +443,53 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
     at least 0.5. Anything less keeps duo the default and the variant a named option. Also written:
     each variant's mean on-policy accuracy beside duo's, the mechanism the variant is meant to help."""
     best = best_variant()
-    duo, cheetah_duo = grouped.get(("walker", "walker_walk", "duo"), []), grouped.get(("cheetah", "cheetah_run", "duo"), [])
+    duo, cheetah_duo = (
+        grouped.get(("walker", "walker_walk", "duo"), []),
+        grouped.get(("cheetah", "cheetah_run", "duo"), []),
+    )
     duo_accuracy = round(float(np.nanmean([run_accuracy(read_curve(r.result)) for r in duo])), 4) if duo else ""
     rows = []
     for scheme in VARIANTS:
         members = grouped.get(("variants", "walker_walk", scheme), [])
-        row: dict = {"variant": scheme, "walker_seeds": len(members), "walker_mean": "", "walker_p": "",
-                     "walker_p_low": "", "walker_p_high": "", "onpolicy_accuracy_mean": "",
-                     "duo_onpolicy_accuracy_mean": "", "cheetah_seeds": 0, "cheetah_mean": "", "cheetah_p": "",
-                     "cheetah_p_low": "", "cheetah_p_high": "", "decision": ""}
+        row: dict = {
+            "variant": scheme,
+            "walker_seeds": len(members),
+            "walker_mean": "",
+            "walker_p": "",
+            "walker_p_low": "",
+            "walker_p_high": "",
+            "onpolicy_accuracy_mean": "",
+            "duo_onpolicy_accuracy_mean": "",
+            "cheetah_seeds": 0,
+            "cheetah_mean": "",
+            "cheetah_p": "",
+            "cheetah_p_low": "",
+            "cheetah_p_high": "",
+            "decision": "",
+        }
         walker_low = math.nan
         if members and duo:
             p, walker_low, high = probability_of_improvement(final_scores(members), final_scores(duo))
-            row |= {"walker_mean": round(float(np.mean(final_scores(members))), 1), "walker_p": round(p, 3),
-                    "walker_p_low": round(walker_low, 3), "walker_p_high": round(high, 3),
-                    "onpolicy_accuracy_mean": round(float(np.nanmean([run_accuracy(read_curve(r.result))
-                                                                      for r in members])), 4),
-                    "duo_onpolicy_accuracy_mean": duo_accuracy}
+            row |= {
+                "walker_mean": round(float(np.mean(final_scores(members))), 1),
+                "walker_p": round(p, 3),
+                "walker_p_low": round(walker_low, 3),
+                "walker_p_high": round(high, 3),
+                "onpolicy_accuracy_mean": round(
+                    float(np.nanmean([run_accuracy(read_curve(r.result)) for r in members])), 4
+                ),
+                "duo_onpolicy_accuracy_mean": duo_accuracy,
+            }
         cheetah = grouped.get(("best", "cheetah_run", scheme), [])
         if cheetah and cheetah_duo:
             p, low, high = probability_of_improvement(final_scores(cheetah), final_scores(cheetah_duo))
-            row |= {"cheetah_seeds": len(cheetah), "cheetah_mean": round(float(np.mean(final_scores(cheetah))), 1),
-                    "cheetah_p": round(p, 3), "cheetah_p_low": round(low, 3), "cheetah_p_high": round(high, 3)}
+            row |= {
+                "cheetah_seeds": len(cheetah),
+                "cheetah_mean": round(float(np.mean(final_scores(cheetah))), 1),
+                "cheetah_p": round(p, 3),
+                "cheetah_p_low": round(low, 3),
+                "cheetah_p_high": round(high, 3),
+            }
         if len(duo) < len(SEEDS):
             row["decision"] = f"waits: duo has {len(duo)} of {len(SEEDS)} seeds on walker_walk"
         elif len(members) < len(SEEDS):
@@ -360,12 +499,16 @@ def variant_decisions(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
         elif scheme != best:
             row["decision"] = f"stays a named variant: {best} has the higher mean on walker_walk"
         elif not (row["walker_p"] >= ADOPT_P and walker_low > 0.5):  # the interval's end unrounded
-            row["decision"] = (f"stays a named variant: P(> duo) {row['walker_p']:.2f} [{row['walker_p_low']:.2f}, "
-                               f"{row['walker_p_high']:.2f}] on walker_walk does not clear {ADOPT_P} with a low end above 0.5")
+            row["decision"] = (
+                f"stays a named variant: P(> duo) {row['walker_p']:.2f} [{row['walker_p_low']:.2f}, "
+                f"{row['walker_p_high']:.2f}] on walker_walk does not clear {ADOPT_P} with a low end above 0.5"
+            )
         elif row["cheetah_seeds"] < len(SEEDS) or len(cheetah_duo) < len(SEEDS):
             row["decision"] = "clears the bar on walker_walk; waits for its cheetah_run seeds"
         elif row["cheetah_p"] < 0.5:
-            row["decision"] = f"stays a named variant: better on walker_walk, not on cheetah_run (P {row['cheetah_p']:.2f})"
+            row["decision"] = (
+                f"stays a named variant: better on walker_walk, not on cheetah_run (P {row['cheetah_p']:.2f})"
+            )
         else:
             row["decision"] = "becomes the default: clears the bar on walker_walk and holds on cheetah_run"
         rows.append(row)
@@ -400,14 +543,20 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
         row = {"env": env, "runs": len(runs), "metric": "success rate" if metaworld else "return"}
         heldout_acc = np.array([run_accuracy(c, key="heldout_accuracy") for _, c in runs])
         row["heldout_runs"] = int(np.isfinite(heldout_acc).sum())
-        for name, x, y in (("mean_accuracy_vs_final", mean_acc, final),
-                           ("heldout_accuracy_vs_final", heldout_acc, final),
-                           ("early_accuracy_vs_final", early_acc, final),
-                           ("early_accuracy_vs_half_time", early_acc, at_half)):
+        for name, x, y in (
+            ("mean_accuracy_vs_final", mean_acc, final),
+            ("heldout_accuracy_vs_final", heldout_acc, final),
+            ("early_accuracy_vs_final", early_acc, final),
+            ("early_accuracy_vs_half_time", early_acc, at_half),
+        ):
             keep = np.isfinite(x) & np.isfinite(y)
             rho, low, high, p = rank_correlation(x[keep], y[keep])
-            row |= {f"{name}_rho": round(rho, 3), f"{name}_low": round(low, 3), f"{name}_high": round(high, 3),
-                    f"{name}_p": float(f"{p:.2g}") if np.isfinite(p) else math.nan}
+            row |= {
+                f"{name}_rho": round(rho, 3),
+                f"{name}_low": round(low, 3),
+                f"{name}_high": round(high, 3),
+                f"{name}_p": float(f"{p:.2g}") if np.isfinite(p) else math.nan,
+            }
         within = []
         for label in dict.fromkeys(labels[env]):
             picked = np.array([x == label for x in labels[env]]) & np.isfinite(mean_acc) & np.isfinite(final)

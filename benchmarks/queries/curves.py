@@ -23,13 +23,20 @@ def _float(value: str | None) -> float:
 
 def read_curve(path: Path) -> list[dict]:
     with open(path) as handle:
-        return [{"step": int(r["step"]), "eval_return": float(r["eval_return"]), "queries": int(r["queries"]),
-                 "sessions": int(r.get("sessions") or 0), "success": _float(r.get("eval_success")),
-                 "onpolicy_accuracy": _float(r.get("onpolicy_accuracy")),
-                 "onpolicy_rank_corr": _float(r.get("onpolicy_rank_corr")),
-                 "heldout_accuracy": _float(r.get("heldout_accuracy")),
-                 "heldout_rank_corr": _float(r.get("heldout_rank_corr"))}
-                for r in csv.DictReader(handle)]
+        return [
+            {
+                "step": int(r["step"]),
+                "eval_return": float(r["eval_return"]),
+                "queries": int(r["queries"]),
+                "sessions": int(r.get("sessions") or 0),
+                "success": _float(r.get("eval_success")),
+                "onpolicy_accuracy": _float(r.get("onpolicy_accuracy")),
+                "onpolicy_rank_corr": _float(r.get("onpolicy_rank_corr")),
+                "heldout_accuracy": _float(r.get("heldout_accuracy")),
+                "heldout_rank_corr": _float(r.get("heldout_rank_corr")),
+            }
+            for r in csv.DictReader(handle)
+        ]
 
 
 def heldout_rows(curve: list[dict]) -> bool:
@@ -52,8 +59,11 @@ def run_accuracy(curve: list[dict], until_step: int | None = None, key: str = "o
     """A run's mean on-policy accuracy (or another mechanism column, `key`) over its evaluations
     after its first label (up to `until_step`), as the summary's `onpolicy_accuracy_mean`; nan
     where it has none."""
-    values = [p[key] for p in curve if p["queries"] > 0 and np.isfinite(p[key])
-              and (until_step is None or p["step"] <= until_step)]
+    values = [
+        p[key]
+        for p in curve
+        if p["queries"] > 0 and np.isfinite(p[key]) and (until_step is None or p["step"] <= until_step)
+    ]
     return float(np.mean(values)) if values else math.nan
 
 
@@ -65,10 +75,17 @@ def mean_or_blank(values: list[float]) -> float | str:
 
 def sac_numerics(members: list[Run]) -> dict[str, int]:
     """How many of a cell's seeds ran SAC under bf16 autocast, in float32, or left no record."""
-    kept = [json.loads(path.read_text()).get("sac_bf16") if (path := r.result.with_suffix(".machine.json")).exists()
-            else None for r in members]
-    return {"sac_bf16_runs": kept.count(True), "sac_float32_runs": kept.count(False),
-            "sac_numerics_unrecorded": sum(k is None for k in kept)}
+    kept = [
+        json.loads(path.read_text()).get("sac_bf16")
+        if (path := r.result.with_suffix(".machine.json")).exists()
+        else None
+        for r in members
+    ]
+    return {
+        "sac_bf16_runs": kept.count(True),
+        "sac_float32_runs": kept.count(False),
+        "sac_numerics_unrecorded": sum(k is None for k in kept),
+    }
 
 
 def groups(runs: list[Run]) -> dict[tuple[str, str, str], list[Run]]:

@@ -9,8 +9,10 @@ from . import paths
 from .curves import read_curve
 from .runner import BUDGET, TASKS, Run
 
-SPREAD_PAIRS = (("duo_minus_spread", "DUO - baseline at DUO's pace"),
-                ("spread_minus_burst", "at DUO's pace - at 20 a session"))
+SPREAD_PAIRS = (
+    ("duo_minus_spread", "DUO - baseline at DUO's pace"),
+    ("spread_minus_burst", "at DUO's pace - at 20 a session"),
+)
 
 
 def spread_points(rows: list[dict]) -> list[dict]:
@@ -23,8 +25,16 @@ def spread_points(rows: list[dict]) -> list[dict]:
                 continue
             other = set(str(row[f"{name}_other_host_seeds"]).split())
             for d, seed in zip(row[f"{name}_differences"].split(), str(row[f"{name}_seeds_compared"]).split()):
-                points.append({"env": row["env"], "scheme": row["scheme"], "comparison": name, "seed": int(seed),
-                               "difference": float(d), "same_start": seed not in other})
+                points.append(
+                    {
+                        "env": row["env"],
+                        "scheme": row["scheme"],
+                        "comparison": name,
+                        "seed": int(seed),
+                        "difference": float(d),
+                        "same_start": seed not in other,
+                    }
+                )
     return points
 
 
@@ -51,24 +61,29 @@ def plot_spread(rows: list[dict]) -> None:
                 mine = [p for p in points if (p["env"], p["scheme"], p["comparison"]) == (env, scheme, name)]
                 for p in mine:
                     x = k + (p["seed"] - 2) * 0.12
-                    ax.scatter([x], [p["difference"]], s=36, color=f"C{k}",
-                               facecolors=f"C{k}" if p["same_start"] else "none")
-                    ax.annotate(str(p["seed"]), (x, p["difference"]), fontsize=7, xytext=(3, 3),
-                                textcoords="offset points")
+                    ax.scatter(
+                        [x], [p["difference"]], s=36, color=f"C{k}", facecolors=f"C{k}" if p["same_start"] else "none"
+                    )
+                    ax.annotate(
+                        str(p["seed"]), (x, p["difference"]), fontsize=7, xytext=(3, 3), textcoords="offset points"
+                    )
                 if mine:
                     ax.hlines(np.mean([p["difference"] for p in mine]), k - 0.3, k + 0.3, color=f"C{k}", lw=2)
             ax.set_xticks(range(len(schemes)), schemes)
             ax.set(title=f"{env}: {title}", ylabel=f"difference in final {metric}")
             ax.grid(alpha=0.3, axis="y")
-    fig.suptitle("spread pairs seed by seed (label: seed; filled: the pair shared its start; "
-                 "hollow: it did not; bar: mean)", fontsize=10)
+    fig.suptitle(
+        "spread pairs seed by seed (label: seed; filled: the pair shared its start; hollow: it did not; bar: mean)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(paths.RESULTS / "spread-pairs.png", dpi=110)
     plt.close(fig)
 
 
-def plot_mechanism(env: str, runs: list[tuple[str, list[dict]]], accuracy: np.ndarray, final: np.ndarray,
-                   row: dict) -> None:
+def plot_mechanism(
+    env: str, runs: list[tuple[str, list[dict]]], accuracy: np.ndarray, final: np.ndarray, row: dict
+) -> None:
     """One point per preference run: its mean on-policy accuracy against its final score."""
     import matplotlib
 
@@ -80,11 +95,13 @@ def plot_mechanism(env: str, runs: list[tuple[str, list[dict]]], accuracy: np.nd
     for scheme in schemes:
         picked = np.array([s == scheme for s, _ in runs])
         ax.scatter(accuracy[picked], final[picked], label=f"{scheme} ({picked.sum()})", s=28)
-    ax.set(xlabel="reward's accuracy on fresh on-policy pairs (mean over the run, after the first label)",
-           ylabel=f"final {row['metric']}",
-           title=f"{env}: Spearman rho {row['mean_accuracy_vs_final_rho']:.2f} "
-                 f"[{row['mean_accuracy_vs_final_low']:.2f}, {row['mean_accuracy_vs_final_high']:.2f}], "
-                 f"{row['runs']} runs")
+    ax.set(
+        xlabel="reward's accuracy on fresh on-policy pairs (mean over the run, after the first label)",
+        ylabel=f"final {row['metric']}",
+        title=f"{env}: Spearman rho {row['mean_accuracy_vs_final_rho']:.2f} "
+        f"[{row['mean_accuracy_vs_final_low']:.2f}, {row['mean_accuracy_vs_final_high']:.2f}], "
+        f"{row['runs']} runs",
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -108,8 +125,11 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
     for (part, env), series in figures.items():
         metric, metric_name = ("success", "success rate") if "-" in env else ("eval_return", "true return")
         if part in ("variants", "control", "best", "spread"):  # beside DUO and the baselines of the main part
-            series = series + [(label, m) for (p, e, label), m in grouped.items()
-                               if e == env and p in TASKS and (label == "duo" or part == "spread")]
+            series = series + [
+                (label, m)
+                for (p, e, label), m in grouped.items()
+                if e == env and p in TASKS and (label == "duo" or part == "spread")
+            ]
         fig, axes = plt.subplots(4, 2, figsize=(13, 17))
         (by_steps, by_queries), (accuracy, rank_corr), (accuracy_by_steps, spending), (heldout, heldout_rank) = axes
         for label, members in series:
@@ -118,7 +138,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
             n = min(len(c) for c in curves)
             returns = np.array([[p[metric] for p in c][:n] for c in curves])
             queries = np.array([[p["queries"] for p in c][:n] for c in curves]).mean(0)
-            line, = by_steps.plot(steps[:n], returns.mean(0), label=f"{label} (n={len(members)})")
+            (line,) = by_steps.plot(steps[:n], returns.mean(0), label=f"{label} (n={len(members)})")
             low, high = _band(returns)
             by_steps.fill_between(steps[:n], low, high, alpha=0.12, color=line.get_color())
             if members[0].scheme == "sac":
@@ -126,29 +146,54 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
             style = dict(color=line.get_color(), marker=".")
             by_queries.plot(queries, returns.mean(0), **style)
             spending.plot(steps[:n], queries, **style)
-            for ax, x, key in ((accuracy, queries, "onpolicy_accuracy"), (rank_corr, queries, "onpolicy_rank_corr"),
-                               (accuracy_by_steps, steps[:n], "onpolicy_accuracy"),
-                               (heldout, queries, "heldout_accuracy"), (heldout_rank, queries, "heldout_rank_corr")):
+            for ax, x, key in (
+                (accuracy, queries, "onpolicy_accuracy"),
+                (rank_corr, queries, "onpolicy_rank_corr"),
+                (accuracy_by_steps, steps[:n], "onpolicy_accuracy"),
+                (heldout, queries, "heldout_accuracy"),
+                (heldout_rank, queries, "heldout_rank_corr"),
+            ):
                 values = np.array([[p[key] for p in c][:n] for c in curves])
                 if np.isfinite(values).any():
                     ax.plot(x, np.nanmean(values, 0), **style)
                     low, high = _band(values)
                     ax.fill_between(x, low, high, alpha=0.12, color=line.get_color())
-        by_steps.set(xlabel="environment steps", ylabel=f"{metric_name} (deterministic evaluation)",
-                     title=f"{env}: {part}, budget {BUDGET} (band: 95% bootstrap CI of the mean)")
+        by_steps.set(
+            xlabel="environment steps",
+            ylabel=f"{metric_name} (deterministic evaluation)",
+            title=f"{env}: {part}, budget {BUDGET} (band: 95% bootstrap CI of the mean)",
+        )
         by_queries.set(xlabel="queries asked so far", ylabel=metric_name, title="the same runs against queries asked")
-        accuracy.set(xlabel="queries asked so far", ylabel="accuracy on fresh on-policy pairs",
-                     title="the reward where the policy goes: preference accuracy")
-        rank_corr.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
-                      title="predicted against true per-step reward, on-policy")
-        accuracy_by_steps.set(xlabel="environment steps", ylabel="accuracy on fresh on-policy pairs",
-                              title="the same accuracy against steps: how the reward ages")
-        spending.set(xlabel="environment steps", ylabel="queries asked so far (mean over seeds)",
-                     title="when the budget is spent")
-        heldout.set(xlabel="queries asked so far", ylabel="accuracy on held-out pairs",
-                    title="held out: pairs from rollouts no label or candidate touched (runs since issue 37)")
-        heldout_rank.set(xlabel="queries asked so far", ylabel="Spearman rank correlation",
-                         title="held out: predicted against true per-step reward")
+        accuracy.set(
+            xlabel="queries asked so far",
+            ylabel="accuracy on fresh on-policy pairs",
+            title="the reward where the policy goes: preference accuracy",
+        )
+        rank_corr.set(
+            xlabel="queries asked so far",
+            ylabel="Spearman rank correlation",
+            title="predicted against true per-step reward, on-policy",
+        )
+        accuracy_by_steps.set(
+            xlabel="environment steps",
+            ylabel="accuracy on fresh on-policy pairs",
+            title="the same accuracy against steps: how the reward ages",
+        )
+        spending.set(
+            xlabel="environment steps",
+            ylabel="queries asked so far (mean over seeds)",
+            title="when the budget is spent",
+        )
+        heldout.set(
+            xlabel="queries asked so far",
+            ylabel="accuracy on held-out pairs",
+            title="held out: pairs from rollouts no label or candidate touched (runs since issue 37)",
+        )
+        heldout_rank.set(
+            xlabel="queries asked so far",
+            ylabel="Spearman rank correlation",
+            title="held out: predicted against true per-step reward",
+        )
         for ax in axes.flat:
             ax.grid(alpha=0.3)
         by_steps.legend(fontsize=8)

@@ -25,38 +25,62 @@ from .runner import PARTS, SEEDS, TOTAL_STEPS, VARIANTS, plan, status_lines
 
 
 def markdown(summary: list[dict]) -> str:
-    lines = ["| part | env | run | seeds | final return, mean [95% CI] | IQM [95% CI] | queries asked | "
-             "on-policy accuracy (mean over the run) | P(DUO > this) [95% CI] |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| part | env | run | seeds | final return, mean [95% CI] | IQM [95% CI] | queries asked | "
+        "on-policy accuracy (mean over the run) | P(DUO > this) [95% CI] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for s in summary:
         digits = 2 if s["metric"] == "success rate" else 0
         fmt = lambda v: "-" if v in ("", None) or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"  # noqa: E731
-        asked = "-" if s["scheme"] == "sac" else (
-            f"{s['queries_asked_min']}" if s["queries_asked_min"] == s["queries_asked_max"]
-            else f"{s['queries_asked_min']}-{s['queries_asked_max']}")
-        p = "" if s["duo_p_improvement"] == "" else (
-            "-" if math.isnan(s["duo_p_improvement"]) else
-            f"{s['duo_p_improvement']:.2f} [{s['duo_p_low']:.2f}, {s['duo_p_high']:.2f}]")
+        asked = (
+            "-"
+            if s["scheme"] == "sac"
+            else (
+                f"{s['queries_asked_min']}"
+                if s["queries_asked_min"] == s["queries_asked_max"]
+                else f"{s['queries_asked_min']}-{s['queries_asked_max']}"
+            )
+        )
+        p = (
+            ""
+            if s["duo_p_improvement"] == ""
+            else (
+                "-"
+                if math.isnan(s["duo_p_improvement"])
+                else f"{s['duo_p_improvement']:.2f} [{s['duo_p_low']:.2f}, {s['duo_p_high']:.2f}]"
+            )
+        )
         accuracy = "" if s["onpolicy_accuracy_mean"] == "" else f"{s['onpolicy_accuracy_mean']:.3f}"
-        lines.append(f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | {fmt(s['final_mean'])} "
-                     f"[{fmt(s['final_ci_low'])}, {fmt(s['final_ci_high'])}] | {fmt(s['final_iqm'])} "
-                     f"[{fmt(s['iqm_ci_low'])}, {fmt(s['iqm_ci_high'])}] | {asked} | {accuracy} | {p} |")
+        lines.append(
+            f"| {s['part']} | {s['env']} | {s['label']} | {s['seeds']} | {fmt(s['final_mean'])} "
+            f"[{fmt(s['final_ci_low'])}, {fmt(s['final_ci_high'])}] | {fmt(s['final_iqm'])} "
+            f"[{fmt(s['iqm_ci_low'])}, {fmt(s['iqm_ci_high'])}] | {asked} | {accuracy} | {p} |"
+        )
     return "\n".join(lines)
 
 
 def methods_lines(rows: list[dict]) -> str:
-    lines = ["| env | method | seeds | final return, mean | - DUO per seed | vs DUO (Holm) | - QPA at DUO's pace per seed "
-             "| vs QPA (Holm) | changes the default |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| env | method | seeds | final return, mean | - DUO per seed | vs DUO (Holm) | - QPA at DUO's pace per seed "
+        "| vs QPA (Holm) | changes the default |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         cells = []
         for name in ("duo", "qpa"):
             if f"{name}_verdict" not in r:
                 cells += ["-", "-"]
                 continue
-            cells += [r[f"{name}_differences"], f"{r[f'{name}_verdict']}: mean {r[f'{name}_mean_difference']:+.0f}, "
-                      f"p ahead {r[f'{name}_holm_p_ahead']:.3f}, p behind {r[f'{name}_holm_p_behind']:.3f}"]
-        lines.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {r['mean']:.0f} | {' | '.join(cells)} | "
-                     f"{'yes' if r['decides_default'] else 'no'} |")
+            cells += [
+                r[f"{name}_differences"],
+                f"{r[f'{name}_verdict']}: mean {r[f'{name}_mean_difference']:+.0f}, "
+                f"p ahead {r[f'{name}_holm_p_ahead']:.3f}, p behind {r[f'{name}_holm_p_behind']:.3f}",
+            ]
+        lines.append(
+            f"| {r['env']} | {r['method']} | {r['seeds']} | {r['mean']:.0f} | {' | '.join(cells)} | "
+            f"{'yes' if r['decides_default'] else 'no'} |"
+        )
     if not rows:
         lines.append("| no method run has finished yet | | | | | | | | |")
     return "\n".join(lines)
@@ -68,19 +92,23 @@ def spread_lines(rows: list[dict]) -> str:
             return "-"
         return f"{row[name]:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}]"
 
-    lines = ["| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
-             "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
-             "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p; * did not share its start) "
-             "| DUO - spread, per seed (sign-flip p; * did not share its start) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| env | baseline | per session at DUO's spread | seeds | final return (success on Meta-World): 20 a session | at DUO's spread "
+        "| P(spread > 20 a session) | on-policy accuracy: 20 a session, spread (DUO's) | DUO's final return "
+        "| P(DUO > spread) | spread - 20 a session, per seed (sign-flip p; * did not share its start) "
+        "| DUO - spread, per seed (sign-flip p; * did not share its start) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
 
     def seeds(row: dict, name: str) -> str:
         if not row[f"{name}_differences"]:
             return "-"
         # a pair that did not share its first 5000 steps (it crossed hosts) is starred
         other = set(str(row[f"{name}_other_host_seeds"]).split())
-        marked = " ".join(d + ("*" if seed in other else "") for d, seed in
-                          zip(row[f"{name}_differences"].split(), str(row[f"{name}_seeds_compared"]).split()))
+        marked = " ".join(
+            d + ("*" if seed in other else "")
+            for d, seed in zip(row[f"{name}_differences"].split(), str(row[f"{name}_seeds_compared"]).split())
+        )
         # one pair's p (0.5 or 1) says nothing
         p = f"p {row[f'{name}_sign_flip_p']:.3f}" if " " in row[f"{name}_differences"] else ""
         pairs = row[f"{name}_one_host_pairs"]
@@ -90,40 +118,51 @@ def spread_lines(rows: list[dict]) -> str:
 
     for r in rows:
         d = 2 if r["metric"] == "success rate" else 0
-        lines.append(f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.{d}f} | "
-                     f"{r['spread_mean']:.{d}f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
-                     f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} | "
-                     f"{seeds(r, 'spread_minus_burst')} | {seeds(r, 'duo_minus_spread')} |")
+        lines.append(
+            f"| {r['env']} | {r['scheme']} | {r['per_session']} | {r['seeds']} | {r['burst_mean']:.{d}f} | "
+            f"{r['spread_mean']:.{d}f} | {p(r, 'spread_p')} | {r['burst_accuracy']:.3f}, "
+            f"{r['spread_accuracy']:.3f} ({r['duo_accuracy']:.3f}) | {r['duo_mean']:.{d}f} | {p(r, 'duo_p')} | "
+            f"{seeds(r, 'spread_minus_burst')} | {seeds(r, 'duo_minus_spread')} |"
+        )
     if not rows:
         lines.append("| no spread run has finished yet | | | | | | | | | | | |")
     return "\n".join(lines)
 
 
 def across_lines(rows: list[dict]) -> str:
-    lines = ["| scheme | tasks | runs | final return as a fraction of SAC's: IQM [95% CI] | mean [95% CI] | "
-             "P(DUO > this), averaged over tasks [95% CI] |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| scheme | tasks | runs | final return as a fraction of SAC's: IQM [95% CI] | mean [95% CI] | "
+        "P(DUO > this), averaged over tasks [95% CI] |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         p = "" if r["duo_p"] == "" else f"{r['duo_p']:.2f} [{r['duo_p_low']:.2f}, {r['duo_p_high']:.2f}]"
-        lines.append(f"| {r['scheme']} | {r['tasks'].replace(',', ', ')} | {r['runs']} | {r['iqm']:.2f} "
-                     f"[{r['iqm_low']:.2f}, {r['iqm_high']:.2f}] | {r['mean']:.2f} [{r['mean_low']:.2f}, "
-                     f"{r['mean_high']:.2f}] | {p} |")
+        lines.append(
+            f"| {r['scheme']} | {r['tasks'].replace(',', ', ')} | {r['runs']} | {r['iqm']:.2f} "
+            f"[{r['iqm_low']:.2f}, {r['iqm_high']:.2f}] | {r['mean']:.2f} [{r['mean_low']:.2f}, "
+            f"{r['mean_high']:.2f}] | {p} |"
+        )
     if not rows:
         lines.append("| no task has all its main runs yet | | | | | |")
     return "\n".join(lines)
 
 
 def paired_lines(rows: list[dict]) -> str:
-    lines = ["| env | baseline | seeds | first 5000 steps shared | DUO - baseline per seed | mean [95% CI] | "
-             "DUO better on | sign-flip p (one-sided) | Holm-corrected over the task's baselines |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| env | baseline | seeds | first 5000 steps shared | DUO - baseline per seed | mean [95% CI] | "
+        "DUO better on | sign-flip p (one-sided) | Holm-corrected over the task's baselines |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         shared = {True: "yes", False: "no", "": ""}[r["first_5000_steps_shared"]]
         pooled = r["env"].startswith("all")
-        lines.append(f"| {r['env']} | {r['baseline']} | {r['seeds']} | {shared} | {r['differences'] or '-'} | "
-                     f"{r['mean_difference']:.{2 if pooled else 0}f} [{r['ci_low']:.{2 if pooled else 0}f}, "
-                     f"{r['ci_high']:.{2 if pooled else 0}f}]{' of SAC' if pooled else ''} | "
-                     f"{r['duo_wins']} of {r['seeds']} | {r['sign_flip_p']:.3f} | {r['holm_p']:.3f} "
-                     f"({'resolved' if r['holm_p'] < 0.05 else 'leans'}) |")
+        lines.append(
+            f"| {r['env']} | {r['baseline']} | {r['seeds']} | {shared} | {r['differences'] or '-'} | "
+            f"{r['mean_difference']:.{2 if pooled else 0}f} [{r['ci_low']:.{2 if pooled else 0}f}, "
+            f"{r['ci_high']:.{2 if pooled else 0}f}]{' of SAC' if pooled else ''} | "
+            f"{r['duo_wins']} of {r['seeds']} | {r['sign_flip_p']:.3f} | {r['holm_p']:.3f} "
+            f"({'resolved' if r['holm_p'] < 0.05 else 'leans'}) |"
+        )
     if not rows:
         lines.append("| no pair of runs yet | | | | | | | | |")
     return "\n".join(lines)
@@ -133,14 +172,23 @@ def control_lines(rows: list[dict]) -> str:
     def cell(row: dict, scheme: str) -> str:
         if math.isnan(row[scheme]):
             return "-"
-        return f"{row[scheme]:.0f}" + (" (= duo)" if row[f"{scheme}_is_duos_curve"] else
-                                       "" if row[f"{scheme}_shares_duos_start"] else " (other host)")
+        return f"{row[scheme]:.0f}" + (
+            " (= duo)"
+            if row[f"{scheme}_is_duos_curve"]
+            else ""
+            if row[f"{scheme}_shares_duos_start"]
+            else " (other host)"
+        )
 
-    lines = ["| env | seed | duo | duo again, a later host | " + " | ".join(VARIANTS) + " |",
-             "| --- | --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |"]
+    lines = [
+        "| env | seed | duo | duo again, a later host | " + " | ".join(VARIANTS) + " |",
+        "| --- | --- | --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |",
+    ]
     for r in rows:
         duo, again = ("-" if math.isnan(r[k]) else f"{r[k]:.0f}" for k in ("duo", "duo_rerun"))
-        lines.append(f"| {r['env']} | {r['seed']} | {duo} | {again} | " + " | ".join(cell(r, v) for v in VARIANTS) + " |")
+        lines.append(
+            f"| {r['env']} | {r['seed']} | {duo} | {again} | " + " | ".join(cell(r, v) for v in VARIANTS) + " |"
+        )
     if not rows:
         lines.append("| no control run has finished yet | | | | " + " | ".join("" for _ in VARIANTS) + " |")
     return "\n".join(lines)
@@ -155,33 +203,47 @@ def variant_lines(rows: list[dict]) -> str:
     def mean(value: float | str) -> str:
         return "-" if value == "" else f"{value:.0f}"
 
-    lines = ["| variant | walker_walk seeds | final return | P(variant > duo) | on-policy accuracy (duo's) | "
-             "cheetah_run seeds | final return | P(variant > duo) | decision |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| variant | walker_walk seeds | final return | P(variant > duo) | on-policy accuracy (duo's) | "
+        "cheetah_run seeds | final return | P(variant > duo) | decision |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
-        accuracy = ("-" if r["onpolicy_accuracy_mean"] == ""
-                    else f"{r['onpolicy_accuracy_mean']:.3f} ({r['duo_onpolicy_accuracy_mean']:.3f})")
-        lines.append(f"| {r['variant']} | {r['walker_seeds']} | {mean(r['walker_mean'])} | {p(r, 'walker')} | "
-                     f"{accuracy} | {r['cheetah_seeds']} | {mean(r['cheetah_mean'])} | {p(r, 'cheetah')} | "
-                     f"{r['decision']} |")
+        accuracy = (
+            "-"
+            if r["onpolicy_accuracy_mean"] == ""
+            else f"{r['onpolicy_accuracy_mean']:.3f} ({r['duo_onpolicy_accuracy_mean']:.3f})"
+        )
+        lines.append(
+            f"| {r['variant']} | {r['walker_seeds']} | {mean(r['walker_mean'])} | {p(r, 'walker')} | "
+            f"{accuracy} | {r['cheetah_seeds']} | {mean(r['cheetah_mean'])} | {p(r, 'cheetah')} | "
+            f"{r['decision']} |"
+        )
     return "\n".join(lines)
 
 
 def mechanism_lines(rows: list[dict]) -> str:
     def cell(row: dict, name: str) -> str:
         rho = row[f"{name}_rho"]
-        return "-" if not np.isfinite(rho) else (
-            f"{rho:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}], p {row[f'{name}_p']:.2g}")
+        return (
+            "-"
+            if not np.isfinite(rho)
+            else (f"{rho:.2f} [{row[f'{name}_low']:.2f}, {row[f'{name}_high']:.2f}], p {row[f'{name}_p']:.2g}")
+        )
 
-    lines = ["| env | preference runs | mean on-policy accuracy vs final | first-half accuracy vs final | "
-             "first-half accuracy vs half-time | mean accuracy vs final within each scheme's seeds | "
-             "held-out accuracy vs final (runs with it) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| env | preference runs | mean on-policy accuracy vs final | first-half accuracy vs final | "
+        "first-half accuracy vs half-time | mean accuracy vs final within each scheme's seeds | "
+        "held-out accuracy vs final (runs with it) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for row in rows:
-        lines.append(f"| {row['env']} | {row['runs']} | {cell(row, 'mean_accuracy_vs_final')} | "
-                     f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} | "
-                     f"{row['within_schemes'] or '-'} | {cell(row, 'heldout_accuracy_vs_final')} "
-                     f"({row['heldout_runs']}) |")
+        lines.append(
+            f"| {row['env']} | {row['runs']} | {cell(row, 'mean_accuracy_vs_final')} | "
+            f"{cell(row, 'early_accuracy_vs_final')} | {cell(row, 'early_accuracy_vs_half_time')} | "
+            f"{row['within_schemes'] or '-'} | {cell(row, 'heldout_accuracy_vs_final')} "
+            f"({row['heldout_runs']}) |"
+        )
     return "\n".join(lines)
 
 
@@ -224,12 +286,16 @@ def report(readme: bool = False) -> None:
     print(markdown(summary))
     unspent = [s for s in summary if s["budget_spent"] is False]
     for s in unspent:
-        print(f"[bench-queries] NOT a same-budget comparison: {s['env']} {s['label']} asked "
-              f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}")
+        print(
+            f"[bench-queries] NOT a same-budget comparison: {s['env']} {s['label']} asked "
+            f"{s['queries_asked_min']}-{s['queries_asked_max']} of {s['budget']}"
+        )
     for s in summary:
         if s["final_step"] < TOTAL_STEPS:
-            print(f"[bench-queries] {s['env']} {s['label']}: a run ended at step {s['final_step']}, "
-                  f"short of {TOTAL_STEPS}; its final score is not the others'")
+            print(
+                f"[bench-queries] {s['env']} {s['label']}: a run ended at step {s['final_step']}, "
+                f"short of {TOTAL_STEPS}; its final score is not the others'"
+            )
     mechanism = mechanism_vs_outcome(groups(everything))
     print(mechanism_lines(mechanism))
     spread = spread_comparison(groups(everything))

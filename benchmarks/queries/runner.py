@@ -37,8 +37,19 @@ MAIN_SCHEMES = ("duo", "entropy", "disagreement", "uniform", "qpa", "sac")
 BASELINES = ("entropy", "disagreement", "uniform", "qpa")
 VARIANTS = ("duo-sign", "duo-pretanh", "duo-kq", "duo-ev90")
 TASKS = {"walker": "walker_walk", "cheetah": "cheetah_run", "quadruped": "quadruped_walk", "drawer": "drawer-open"}
-PARTS = ("walker", "cheetah", "spread", "variants", "control", "best", "methods", "headline", "gym", "quadruped",
-         "drawer")
+PARTS = (
+    "walker",
+    "cheetah",
+    "spread",
+    "variants",
+    "control",
+    "best",
+    "methods",
+    "headline",
+    "gym",
+    "quadruped",
+    "drawer",
+)
 GYM_TASK = "Hopper-v5"  # the gym part's Gymnasium task (issue 41): does the answer for dm_control carry over?
 METHODS = ("surf", "rune", "mrn")  # the paper's other baselines, each with its own code's selection
 COMPOSITIONS = ("duo+surf", "duo+rune")  # duo+mrn joins them once MRN beats PEBBLE's schemes (mrn_beats_pebble)
@@ -79,8 +90,11 @@ class Run:
         if self.scheme == "sac":
             return f"sac-s{self.seed}"
         batch = f"-q{self.per_session}" if self.per_session else ""
-        return (f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}" + ("-rerun" if self.rerun else "")
-                + ("-f32" if self.pinned else ""))
+        return (
+            f"{self.scheme}-{self.teacher}-b{self.budget}{batch}-s{self.seed}"
+            + ("-rerun" if self.rerun else "")
+            + ("-f32" if self.pinned else "")
+        )
 
     @property
     def label(self) -> str:
@@ -88,7 +102,9 @@ class Run:
             return "SAC, true reward"
         teacher = "" if self.teacher == "oracle" else f", {self.teacher}"
         batch = f", {self.per_session} per session" if self.per_session else ""
-        return f"{self.scheme}{teacher}{batch}" + (", rerun" if self.rerun else "") + (", float32" if self.pinned else "")
+        return (
+            f"{self.scheme}{teacher}{batch}" + (", rerun" if self.rerun else "") + (", float32" if self.pinned else "")
+        )
 
     @property
     def result(self) -> Path:
@@ -96,13 +112,33 @@ class Run:
 
     def command(self) -> list[str]:
         scheme, *composed = self.scheme.split("+")  # duo+surf: --scheme duo --surf
-        cmd = ["--preset", "cpu", "--env", self.env, "--scheme", scheme, "--seed", str(self.seed),
-               "--threads", "1", "--no-progress", "--steps", str(TOTAL_STEPS)]
+        cmd = [
+            "--preset",
+            "cpu",
+            "--env",
+            self.env,
+            "--scheme",
+            scheme,
+            "--seed",
+            str(self.seed),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--steps",
+            str(TOTAL_STEPS),
+        ]
         cmd += [f"--{name}" for name in composed] + (["--no-bf16"] if self.pinned else [])
         if self.scheme != "sac":
-            cmd += ["--teacher", self.teacher, "--budget", str(self.budget),
-                    "--queries-per-session", str(self.queries_per_session),
-                    "--session-every-steps", str(SESSION_EVERY)]
+            cmd += [
+                "--teacher",
+                self.teacher,
+                "--budget",
+                str(self.budget),
+                "--queries-per-session",
+                str(self.queries_per_session),
+                "--session-every-steps",
+                str(SESSION_EVERY),
+            ]
         return cmd
 
 
@@ -155,10 +191,14 @@ def mrn_beats_pebble(env: str) -> bool | None:
     until all of them are in."""
     mrn = cell_mean(env, "mrn")
     part = next((p for p, e in TASKS.items() if e == env), None)
-    pebble = [Run(part, env, s, "oracle", BUDGET, seed) for s in ("entropy", "disagreement", "uniform") for seed in SEEDS]
+    pebble = [
+        Run(part, env, s, "oracle", BUDGET, seed) for s in ("entropy", "disagreement", "uniform") for seed in SEEDS
+    ]
     if mrn is None or not all(r.result.exists() for r in pebble):
         return None
-    return all(mrn > float(np.mean(final_scores(pebble[i:i + len(SEEDS)]))) for i in range(0, len(pebble), len(SEEDS)))
+    return all(
+        mrn > float(np.mean(final_scores(pebble[i : i + len(SEEDS)]))) for i in range(0, len(pebble), len(SEEDS))
+    )
 
 
 def compositions(env: str) -> tuple[str, ...]:
@@ -210,15 +250,21 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
                 if duo_spread(env) is None:  # QPA's pace is DUO's: waits for the task's duo runs
                     continue
                 extra = [f"qpa+{x}" for x in helped_duo(env)]
-                runs += [method_run(env, s, seed) for seed in seeds
-                         for s in ("duo", "qpa", *METHODS, *compositions(env), *extra)]
+                runs += [
+                    method_run(env, s, seed)
+                    for seed in seeds
+                    for s in ("duo", "qpa", *METHODS, *compositions(env), *extra)
+                ]
         elif part == "headline":
             best = best_composition()
             if best is not None:  # waits for the compositions' five seeds
                 runs += [method_run("walker_walk", s, seed) for seed in HEADLINE_SEEDS for s in (best, "duo", "qpa")]
         elif part == "gym":  # duo and qpa against SAC on a Gymnasium task, float32 like the methods part
-            runs += [Run(part, GYM_TASK, s, "oracle", BUDGET, seed, pinned=True) for seed in seeds
-                     for s in ("duo", "qpa", "sac")]
+            runs += [
+                Run(part, GYM_TASK, s, "oracle", BUDGET, seed, pinned=True)
+                for seed in seeds
+                for s in ("duo", "qpa", "sac")
+            ]
         elif part == "spread":
             for env in TASKS.values():
                 per_session = duo_spread(env)
@@ -249,8 +295,13 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     with open(out / "log.txt", "a") as log:
         # The trainer gets SIGTERM (it checkpoints and stops) when this script ends, however it ends:
         # a stopped benchmark leaves no run going on alone.
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=paths.ROOT,
-                                preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None)
+        proc = subprocess.Popen(
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=paths.ROOT,
+            preexec_fn=ends_with_parent(os.getpid()) if sys.platform == "linux" else None,
+        )
         while True:
             try:
                 code = proc.wait(timeout=PROGRESS_EVERY_S)
@@ -270,14 +321,23 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
     shutil.copyfile(out / "eval.csv", part)
     os.replace(part, run.result)
     asked = read_curve(run.result)[-1]["queries"]
-    spent = "" if run.scheme == "sac" else (
-        f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
+    spent = (
+        ""
+        if run.scheme == "sac"
+        else (f", {asked} of {run.budget} queries asked" + ("" if asked == run.budget else " (BUDGET NOT SPENT)"))
+    )
     say(f"[{tag}] done {run.env} {run.name} in {minutes:.1f} min{spent}")
     return True
 
 
-def run_all(parts: list[str], seeds: list[int], jobs: int, max_runs: int | None, runs_dir: Path,
-            execute_run: Callable[[Run, Path], bool] = execute) -> int:
+def run_all(
+    parts: list[str],
+    seeds: list[int],
+    jobs: int,
+    max_runs: int | None,
+    runs_dir: Path,
+    execute_run: Callable[[Run, Path], bool] = execute,
+) -> int:
     """Keep `jobs` runs going until the plan is done, interrupted runs (those with a checkpoint
     under `runs_dir`) first and then in the plan's order: each time one ends the plan is read again
     (the spread and best parts' runs appear once the runs they follow are in), so a core never
@@ -353,8 +413,11 @@ def time_left(runs: list[Run], jobs: int) -> str:
             per_env.setdefault(r.env, []).append(seconds)
     known = [r for r in todo if r.env in per_env]
     hours = sum(float(np.median(per_env[r.env])) for r in known) / max(jobs, 1) / 3600
-    basis = ", ".join(f"{env} {np.median(v) / 60:.0f} min a run (median of {len(v)})" for env, v in per_env.items()
-                      if any(r.env == env for r in todo))
+    basis = ", ".join(
+        f"{env} {np.median(v) / 60:.0f} min a run (median of {len(v)})"
+        for env, v in per_env.items()
+        if any(r.env == env for r in todo)
+    )
     untimed = sorted({r.env for r in todo} - set(per_env))
     text = f"{len(todo)} runs to go: about {hours:.1f} h at --jobs {jobs}" + (f" ({basis})" if basis else "")
     if untimed:
@@ -376,8 +439,13 @@ def record_answers(out: Path, run: Run) -> None:
     except (OSError, KeyError, RuntimeError) as error:  # the curve is kept all the same
         say(f"[bench-queries] {run.env} {run.name}: answers not recorded ({error})")
         return
-    counts = {"answers": int(answers.size), "skip": int(np.isnan(answers).sum()), "equal": int((answers == 0.5).sum()),
-              "first": int((answers == 0.0).sum()), "second": int((answers == 1.0).sum())}
+    counts = {
+        "answers": int(answers.size),
+        "skip": int(np.isnan(answers).sum()),
+        "equal": int((answers == 0.5).sum()),
+        "first": int((answers == 0.0).sum()),
+        "second": int((answers == 1.0).sum()),
+    }
     answers_path(run).write_text(json.dumps(counts) + "\n")
 
 
@@ -392,8 +460,10 @@ def progress(train_csv: Path, total: int | None = TOTAL_STEPS) -> str:
         return "starting"
     last = rows[-1]
     of = f" of {total:,}" if total else ""
-    return (f"step {int(last['step']):,}{of}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} asked, "
-            f"{last['labels']} answered")
+    return (
+        f"step {int(last['step']):,}{of}, {float(last['steps_per_s']):.0f} steps/s, {last['queries']} asked, "
+        f"{last['labels']} answered"
+    )
 
 
 def checkpoint_note(run: Run, runs_dir: Path) -> str:
@@ -429,8 +499,10 @@ def saturated_steps(buffer_npz: Path, gap: float = 0.5) -> tuple[int, int, float
 
 
 def saturation_lines(runs_dir: Path) -> str:
-    lines = ["| env | run | steps where atanh(clamped action) misses u by > 0.5 | steps stored | largest abs(u) |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "| env | run | steps where atanh(clamped action) misses u by > 0.5 | steps stored | largest abs(u) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for path in sorted(runs_dir.glob("*/*/checkpoint/buffer.npz")):
         try:
             missed, size, largest = saturated_steps(path)
@@ -465,13 +537,26 @@ def status_lines(seeds: tuple[int, ...] = SEEDS) -> str:
                 rows.append((f"spread, {env}", runs, len(BASELINES) * len(seeds), note))
         elif part == "best":
             best = best_variant()
-            rows.append((part, plan([part], list(seeds)), len(seeds),
-                         f"{best} on cheetah_run" if best else "waits for all the variants' runs"))
+            rows.append(
+                (
+                    part,
+                    plan([part], list(seeds)),
+                    len(seeds),
+                    f"{best} on cheetah_run" if best else "waits for all the variants' runs",
+                )
+            )
         elif part == "headline":
             best = best_composition()
-            rows.append((part, plan([part], list(seeds)), 3 * len(HEADLINE_SEEDS),
-                         f"seeds 5-9 of {best}, duo and qpa on walker_walk" if best
-                         else "waits for the compositions' five seeds on walker_walk"))
+            rows.append(
+                (
+                    part,
+                    plan([part], list(seeds)),
+                    3 * len(HEADLINE_SEEDS),
+                    f"seeds 5-9 of {best}, duo and qpa on walker_walk"
+                    if best
+                    else "waits for the compositions' five seeds on walker_walk",
+                )
+            )
         else:
             runs = plan([part], list(seeds))
             rows.append((part, runs, len(runs), ""))
@@ -497,11 +582,15 @@ def list_plan(parts: list[str], seeds: list[int], runs_dir: Path, jobs: int) -> 
     part waits for, and how long the rest takes."""
     runs = plan(parts, seeds)
     for r in runs:
-        print(f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}"
-              + ("" if r.result.exists() else checkpoint_note(r, runs_dir)))
+        print(
+            f"{'done' if r.result.exists() else 'todo'}  {r.part:<9} {r.env:<12} {r.name}"
+            + ("" if r.result.exists() else checkpoint_note(r, runs_dir))
+        )
     unset = [e for e in TASKS.values() if duo_spread(e) is None]
     waiting = [f"spread: {', '.join(unset)} wait for their duo runs"] if "spread" in parts and unset else []
     waiting += [] if "best" not in parts or best_variant() else ["best: waits for the variants' runs"]
-    print(f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
-          + (f" ({'; '.join(waiting)})" if waiting else ""))
+    print(
+        f"{sum(r.result.exists() for r in runs)} of {len(runs)} finished"
+        + (f" ({'; '.join(waiting)})" if waiting else "")
+    )
     print(time_left(runs, jobs))

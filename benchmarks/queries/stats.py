@@ -25,8 +25,9 @@ def interval(scores: np.ndarray, statistic: str, seed: int = 0) -> tuple[float, 
         return value, math.nan, math.nan
     if np.ptp(scores) == 0:  # every seed alike (a success rate of 0 on each): every resample is too
         return value, value, value
-    ci = stats.bootstrap((scores,), fn, n_resamples=BOOTSTRAP_REPS, method="percentile",
-                         random_state=np.random.default_rng(seed)).confidence_interval
+    ci = stats.bootstrap(
+        (scores,), fn, n_resamples=BOOTSTRAP_REPS, method="percentile", random_state=np.random.default_rng(seed)
+    ).confidence_interval
     return value, float(ci.low), float(ci.high)
 
 
@@ -42,7 +43,9 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0) -> t
     if len(x) < 2 or len(y) < 2:
         return math.nan, math.nan, math.nan
     rng = np.random.default_rng(seed)
-    draws = poi(x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))], y[rng.integers(0, len(y), (BOOTSTRAP_REPS, len(y)))])
+    draws = poi(
+        x[rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))], y[rng.integers(0, len(y), (BOOTSTRAP_REPS, len(y)))]
+    )
     return float(poi(x, y)), float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
@@ -97,14 +100,21 @@ def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tu
         draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
         low, high = round(float(np.percentile(draws, 2.5)), digits), round(float(np.percentile(draws, 97.5)), digits)
     shared = [return_at(x[s], 5000) == return_at(y[s], 5000) for s in seeds]
-    return d, {"seeds": len(seeds), "differences": " ".join(f"{v:.{2 if '-' in env else 0}f}" for v in d),
-               "mean_difference": round(float(d.mean()), digits), "ci_low": low, "ci_high": high,
-               "wins": int((d > 0).sum()), "sign_flip_p": round(sign_flip_p(d), 4),
-               "first_5000_steps_shared": all(shared),
-               # seed by seed: which pairs crossed hosts, and the wins among those that did not
-               "seeds_compared": " ".join(map(str, seeds)),
-               "other_host_seeds": " ".join(str(s) for s, same in zip(seeds, shared) if not same),
-               "one_host_pairs": sum(shared), "one_host_wins": int(sum(v > 0 for v, same in zip(d, shared) if same))}
+    return d, {
+        "seeds": len(seeds),
+        "differences": " ".join(f"{v:.{2 if '-' in env else 0}f}" for v in d),
+        "mean_difference": round(float(d.mean()), digits),
+        "ci_low": low,
+        "ci_high": high,
+        "wins": int((d > 0).sum()),
+        "sign_flip_p": round(sign_flip_p(d), 4),
+        "first_5000_steps_shared": all(shared),
+        # seed by seed: which pairs crossed hosts, and the wins among those that did not
+        "seeds_compared": " ".join(map(str, seeds)),
+        "other_host_seeds": " ".join(str(s) for s, same in zip(seeds, shared) if not same),
+        "one_host_pairs": sum(shared),
+        "one_host_wins": int(sum(v > 0 for v, same in zip(d, shared) if same)),
+    }
 
 
 def rank_correlation(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float, float]:
@@ -116,7 +126,9 @@ def rank_correlation(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float
         return math.nan, math.nan, math.nan, math.nan
     result = stats.spearmanr(x, y)
     rng = np.random.default_rng(seed)
-    draws = [stats.spearmanr(x[i], y[i]).statistic if np.ptp(x[i]) and np.ptp(y[i]) else math.nan
-             for i in rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))]  # a draw of one repeated run has no rho
+    draws = [
+        stats.spearmanr(x[i], y[i]).statistic if np.ptp(x[i]) and np.ptp(y[i]) else math.nan
+        for i in rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))
+    ]  # a draw of one repeated run has no rho
     low, high = np.nanpercentile(draws, [2.5, 97.5])
     return float(result.statistic), float(low), float(high), float(result.pvalue)

@@ -22,15 +22,17 @@ def upgrade() -> None:
     with op.batch_alter_table("segments") as batch:
         batch.add_column(sa.Column("true_return", sa.Float(), nullable=True))
     # Existing segments: the sum of their stored rewards, read and written a chunk at a time.
-    segments = sa.table("segments", sa.column("id", sa.Integer), sa.column("true_rewards", sa.JSON),
-                        sa.column("true_return", sa.Float))
+    segments = sa.table(
+        "segments", sa.column("id", sa.Integer), sa.column("true_rewards", sa.JSON), sa.column("true_return", sa.Float)
+    )
     connection = op.get_bind()
     last = 0
     while True:
         rows = connection.execute(
             sa.select(segments.c.id, segments.c.true_rewards)
             .where(segments.c.id > last, segments.c.true_rewards.is_not(None))
-            .order_by(segments.c.id).limit(CHUNK)
+            .order_by(segments.c.id)
+            .limit(CHUNK)
         ).all()
         if not rows:
             break
@@ -41,7 +43,9 @@ def upgrade() -> None:
                 updates.append({"segment_id": row.id, "value": float(sum(rewards))})
         if updates:
             connection.execute(
-                segments.update().where(segments.c.id == sa.bindparam("segment_id")).values(true_return=sa.bindparam("value")),
+                segments.update()
+                .where(segments.c.id == sa.bindparam("segment_id"))
+                .values(true_return=sa.bindparam("value")),
                 updates,
             )
         last = rows[-1].id

@@ -33,8 +33,9 @@ def upgrade() -> None:
         batch.add_column(sa.Column("age_s", sa.Float(), nullable=True))
     with op.batch_alter_table("queries") as batch:
         batch.add_column(sa.Column("withdrawn_by", sa.Integer(), nullable=True))
-        batch.create_foreign_key(op.f("fk_queries_withdrawn_by_batches"), "batches", ["withdrawn_by"], ["id"],
-                                 ondelete="SET NULL")
+        batch.create_foreign_key(
+            op.f("fk_queries_withdrawn_by_batches"), "batches", ["withdrawn_by"], ["id"], ondelete="SET NULL"
+        )
         batch.create_index(op.f("ix_queries_withdrawn_by"), ["withdrawn_by"], unique=False)
         batch.drop_constraint(op.f("ck_queries_status"), type_="check")
         batch.create_check_constraint(op.f("ck_queries_status"), STATUSES)

@@ -33,10 +33,18 @@ def log_in(data: schemas.SessionCreate, request: Request, response: Response, se
         raise HTTPException(401, "that token is not valid, or it was revoked", {"WWW-Authenticate": "Bearer"})
     settings = request.app.state.settings
     annotator = session.get(Annotator, principal.id)
-    cookie = sessions.make_cookie(request.app.state.media.secret, principal.id, annotator.session_epoch,
-                                  settings.session_s)
-    response.set_cookie(sessions.COOKIE, cookie, max_age=settings.session_s, httponly=True, samesite="strict", path="/",
-                        secure=request.url.scheme == "https")
+    cookie = sessions.make_cookie(
+        request.app.state.media.secret, principal.id, annotator.session_epoch, settings.session_s
+    )
+    response.set_cookie(
+        sessions.COOKIE,
+        cookie,
+        max_age=settings.session_s,
+        httponly=True,
+        samesite="strict",
+        path="/",
+        secure=request.url.scheme == "https",
+    )
     return schemas.Whoami.model_validate(annotator)
 
 
@@ -53,15 +61,24 @@ def log_out(request: Request, session: WriteSession) -> Response:
                 session.commit()
                 request.app.state.token_cache.forget_annotator(signed[0])
         except (OperationalError, PoolTimeoutError):  # this browser is logged out all the same
-            response = JSONResponse({"detail": "logged out in this browser, but the database is unavailable, so "
-                                     "the session still works in other browsers: log in and out again later to end it there"},
-                                    status_code=503, headers={"Retry-After": "1"})
+            response = JSONResponse(
+                {
+                    "detail": "logged out in this browser, but the database is unavailable, so "
+                    "the session still works in other browsers: log in and out again later to end it there"
+                },
+                status_code=503,
+                headers={"Retry-After": "1"},
+            )
     response.delete_cookie(sessions.COOKIE, path="/")
     return response
 
 
-@router.post("/annotators", status_code=status.HTTP_201_CREATED, response_model=schemas.AnnotatorCreated,
-             responses=error_responses(401, 403, 422, 503))
+@router.post(
+    "/annotators",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.AnnotatorCreated,
+    responses=error_responses(401, 403, 422, 503),
+)
 def create_annotator(data: schemas.AnnotatorCreate, caller: AdminDep, session: WriteSession):
     """Make an annotator and its token. The token is in this answer only."""
     annotator, token = repo.create_annotator(session, data.name, data.role)
@@ -74,8 +91,11 @@ def list_annotators(caller: AdminDep, session: ReadSession):
     return [schemas.AnnotatorPublic.model_validate(a) for a in repo.list_annotators(session)]
 
 
-@router.post("/annotators/{annotator_id}/revoke", response_model=schemas.AnnotatorPublic,
-             responses=error_responses(401, 403, 404, 409, 422, 503))
+@router.post(
+    "/annotators/{annotator_id}/revoke",
+    response_model=schemas.AnnotatorPublic,
+    responses=error_responses(401, 403, 404, 409, 422, 503),
+)
 def revoke_annotator(annotator_id: Id, caller: AdminDep, session: WriteSession, request: Request):
     annotator = repo.revoke_annotator(session, annotator_id, caller)
     session.commit()

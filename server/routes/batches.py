@@ -18,7 +18,9 @@ def _batch_view(session, caller, batch_id: int, media, settings) -> schemas.Batc
     labels = repo.labels_of_queries(session, [q.id for q in batch.queries])
     now = utcnow()
     queries = [views.query_public(q, caller, media, settings.media_url_ttl_s, now, labels[q.id]) for q in batch.queries]
-    return views.batch_public(batch, repo.loaded_batch_counts(batch), queries, repo.withdrew(session, [batch.id])[batch.id])
+    return views.batch_public(
+        batch, repo.loaded_batch_counts(batch), queries, repo.withdrew(session, [batch.id])[batch.id]
+    )
 
 
 @router.get("/{batch_id}", response_model=schemas.BatchPublic, responses=error_responses(401, 403, 404, 422, 503))
@@ -26,8 +28,9 @@ def get_batch(batch_id: Id, caller: TrainerDep, session: ReadSession, media: Med
     return _batch_view(session, caller, batch_id, media, settings)
 
 
-@router.post("/{batch_id}/close", response_model=schemas.BatchPublic,
-             responses=error_responses(401, 403, 404, 422, 503))
+@router.post(
+    "/{batch_id}/close", response_model=schemas.BatchPublic, responses=error_responses(401, 403, 404, 422, 503)
+)
 def close_batch(batch_id: Id, caller: TrainerDep, session: WriteSession, media: MediaDep, settings: SettingsDep):
     """Stop waiting: every query of the batch without a final label becomes `expired`."""
     batch = repo.get_batch(session, caller, batch_id)

@@ -22,7 +22,10 @@ router = APIRouter(prefix="/api/v1/queries", tags=["queries"])
 @router.get(
     "/next",
     response_model=schemas.AssignedQuery,
-    responses={204: {"description": "No query is ready for this annotator."}, **error_responses(401, 403, 404, 422, 503)},
+    responses={
+        204: {"description": "No query is ready for this annotator."},
+        **error_responses(401, 403, 404, 422, 503),
+    },
 )
 async def next_query(
     request: Request,
@@ -43,8 +46,9 @@ def _lease(state, caller: Principal, run_id: int | None, exclude: list[int]) -> 
     settings = state.settings
     # (`next` is one statement on PostgreSQL: repo.next_query)
     with state.db.connection(write=True, single=True) as connection:
-        lease = repo.next_query(connection, caller, run_id, settings.lease_s, exclude,
-                                with_truth=caller.role in views.SEES_TRUE_REWARDS)
+        lease = repo.next_query(
+            connection, caller, run_id, settings.lease_s, exclude, with_truth=caller.role in views.SEES_TRUE_REWARDS
+        )
         if lease is None:
             return None
         body = views.assigned_public(lease, caller, state.media, settings.media_url_ttl_s).model_dump_json()
@@ -60,12 +64,18 @@ def waiting(
 ):
     """How many queries the caller could be given now (for the labelling page's progress)."""
     total, runs = repo.waiting_count(session, caller, run_id)
-    return schemas.Waiting(ready=total, runs=[
-        schemas.RunWaiting(run_id=run.id, name=run.name, env=run.env, ready=ready) for run, ready in runs])
+    return schemas.Waiting(
+        ready=total,
+        runs=[schemas.RunWaiting(run_id=run.id, name=run.name, env=run.env, ready=ready) for run, ready in runs],
+    )
 
 
-@router.post("/{query_id}/labels", status_code=status.HTTP_201_CREATED, response_model=schemas.LabelPublic,
-             responses=error_responses(401, 403, 404, 409, 422, 503))
+@router.post(
+    "/{query_id}/labels",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.LabelPublic,
+    responses=error_responses(401, 403, 404, 409, 422, 503),
+)
 async def post_label(query_id: Id, data: schemas.LabelIn, caller: LabelerDep, request: Request):
     """`choice` refers to the sides as `next` showed them; the stored `outcome` to the posted segments."""
     body = await request.app.state.db.run_write(_label, request.app.state.db, caller, query_id, data)

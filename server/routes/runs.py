@@ -23,8 +23,12 @@ router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
 RUN_ERRORS = error_responses(401, 403, 404, 422, 503)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunPublic,
-             responses=error_responses(401, 403, 422, 503))
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.RunPublic,
+    responses=error_responses(401, 403, 422, 503),
+)
 def create_run(data: schemas.RunCreate, caller: TrainerDep, session: WriteSession, settings: SettingsDep):
     run = repo.create_run(session, caller, data, settings.max_skips_per_query)
     session.commit()
@@ -49,8 +53,24 @@ def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session:
     return repo.run_public(session, [run])[0]
 
 
-@router.put("/{run_id}/progress", response_model=schemas.ProgressPublic,
-            responses=error_responses(401, 403, 404, 409, 422, 503))
+@router.put(
+    "/{run_id}/instructions",
+    response_model=schemas.InstructionsPublic,
+    responses=error_responses(401, 403, 404, 409, 422, 503),
+)
+def put_instructions(run_id: Id, data: schemas.InstructionsIn, caller: AdminDep, session: WriteSession):
+    """New labelling instructions (Markdown without HTML): the run's version goes up by one, and
+    the pairs handed out from now on show them. Refused input (empty, too long, HTML) changes nothing."""
+    run = repo.get_run(session, caller, run_id, lock="update")
+    repo.set_instructions(session, run, data.instructions, data.version)
+    answer = schemas.InstructionsPublic(run_id=run.id, instructions=run.instructions, version=run.instructions_version)
+    session.commit()
+    return answer
+
+
+@router.put(
+    "/{run_id}/progress", response_model=schemas.ProgressPublic, responses=error_responses(401, 403, 404, 409, 422, 503)
+)
 def put_progress(run_id: Id, data: schemas.ProgressIn, caller: TrainerDep, session: WriteSession):
     """Where the trainer is (env steps, SAC updates): each label records its query's age from it."""
     run = repo.get_run(session, caller, run_id, lock="update")  # its status, then the report
@@ -60,8 +80,12 @@ def put_progress(run_id: Id, data: schemas.ProgressIn, caller: TrainerDep, sessi
     return schemas.ProgressPublic(run_id=run.id, step=data.step, updates=data.updates, at=now)
 
 
-@router.post("/{run_id}/metrics", status_code=status.HTTP_201_CREATED, response_model=schemas.MetricsAccepted,
-             responses=RUN_ERRORS)
+@router.post(
+    "/{run_id}/metrics",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.MetricsAccepted,
+    responses=RUN_ERRORS,
+)
 def post_metrics(run_id: Id, data: schemas.MetricsIn, caller: TrainerDep, session: WriteSession):
     run = repo.get_run(session, caller, run_id)
     stored = repo.add_metrics(session, run, data)
@@ -100,7 +124,7 @@ def create_batch(
     idempotency_key: Annotated[str | None, Header(max_length=64, min_length=1)] = None,
 ):
     run = repo.get_run(session, caller, run_id, lock="update")  # checked under the lock: a run being finished
-    if run.status != "running":                                   # gets no batch after its close
+    if run.status != "running":  # gets no batch after its close
         raise repo.Conflict(f"run {run_id} is {run.status}: it takes no new batches")
     batch, created = repo.create_batch(session, run, data, idempotency_key)
     withdrew = repo.withdrew(session, [batch.id])[batch.id]
@@ -126,12 +150,16 @@ def label_feed(
     run_id: Id,
     caller: TrainerDep,
     session: ReadSession,
-    after: Annotated[int, Query(ge=0, le=schemas.DB_INT_MAX, description="Return labels with id greater than this.")] = 0,
+    after: Annotated[
+        int, Query(ge=0, le=schemas.DB_INT_MAX, description="Return labels with id greater than this.")
+    ] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
 ):
     run = repo.get_run(session, caller, run_id)
     labels = repo.label_feed(session, run, after, limit)
-    return schemas.LabelFeed(labels=[views.label_public(x) for x in labels], next_after=labels[-1].id if labels else after)
+    return schemas.LabelFeed(
+        labels=[views.label_public(x) for x in labels], next_after=labels[-1].id if labels else after
+    )
 
 
 @router.get("/{run_id}/stats", response_model=schemas.RunStats, responses=RUN_ERRORS)
@@ -191,7 +219,9 @@ def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Requ
 
     filename = f"run-{run.id}.jsonl"
     return StreamingResponse(
-        lines(), media_type="application/x-ndjson", headers={"Content-Disposition": f'attachment; filename="{filename}"'}
+        lines(),
+        media_type="application/x-ndjson",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
 
 
@@ -214,12 +244,23 @@ async def put_evaluation_video(
     """A video of the policy at an evaluation (one deterministic episode); again at the same
     step replaces it."""
     data, content_type = await read_video(request, settings.max_video_bytes)
-    return await run_in_threadpool(_store_evaluation, request, caller, run_id, step, queries, labels, data,
-                                   content_type, media, settings)
+    return await run_in_threadpool(
+        _store_evaluation, request, caller, run_id, step, queries, labels, data, content_type, media, settings
+    )
 
 
-def _store_evaluation(request: Request, caller, run_id: int, step: int, queries: int, labels: int, data: bytes,
-                      content_type: str, media, settings) -> schemas.EvaluationPublic:
+def _store_evaluation(
+    request: Request,
+    caller,
+    run_id: int,
+    step: int,
+    queries: int,
+    labels: int,
+    data: bytes,
+    content_type: str,
+    media,
+    settings,
+) -> schemas.EvaluationPublic:
     db = request.app.state.db
     with db.session(write=False) as session:  # refuse before writing a file that would not be used
         run = repo.get_run(session, caller, run_id)

@@ -37,18 +37,23 @@ def test_intervals_hold_the_statistic_and_iqm_resists_an_outlier():
 
 def test_rank_correlation_orders_and_refuses_too_few_pairs():
     x = np.arange(8.0)
-    rho, low, high, p = stats.rank_correlation(x, x ** 3)
+    rho, low, high, p = stats.rank_correlation(x, x**3)
     assert rho == pytest.approx(1.0) and low == pytest.approx(1.0) and high == pytest.approx(1.0) and p < 0.01
     assert stats.rank_correlation(x, -x)[0] == pytest.approx(-1.0)
     assert all(math.isnan(v) for v in stats.rank_correlation(x[:3], x[:3]))
 
 
-def _curve(path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float],
-           sessions: int = 1) -> None:
+def _curve(
+    path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float], sessions: int = 1
+) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = ["step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,onpolicy_accuracy,onpolicy_rank_corr"]
-    lines += [f"{s},{r},nan,{q},{q},1.0,{sessions},{a},0.5"
-              for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)]
+    lines = [
+        "step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,onpolicy_accuracy,onpolicy_rank_corr"
+    ]
+    lines += [
+        f"{s},{r},nan,{q},{q},1.0,{sessions},{a},0.5"
+        for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)
+    ]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -63,8 +68,13 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
             # before the first label the accuracy does not count (counted, it would reverse the
             # order); half time's return is the opposite order of the final one, so the third
             # correlation is negative
-            _curve(run.result, steps, [0, 50, 100], [0.95 - 0.1 * seed, accuracy, accuracy],
-                   [0, 100 - 10 * accuracy, 1000 * accuracy])
+            _curve(
+                run.result,
+                steps,
+                [0, 50, 100],
+                [0.95 - 0.1 * seed, accuracy, accuracy],
+                [0, 100 - 10 * accuracy, 1000 * accuracy],
+            )
             runs.append(run)
     sac = runner.Run("walker", "walker_walk", "sac", "oracle", 100, 0)  # no learned reward: left out
     _curve(sac.result, steps, [0, 0, 0], [math.nan] * 3, [0, 500, 900])
@@ -76,8 +86,13 @@ def test_mechanism_vs_outcome_correlates_each_runs_accuracy_with_its_return(tmp_
     assert row["within_schemes"] == "duo 1.00; uniform 1.00"
     # a scheme whose better rewards ended with worse policies shows it on its own
     for run in runs[1::2]:
-        _curve(run.result, steps, [0, 50, 100], [0.95, 0.5 + 0.02 * run.seed, 0.5 + 0.02 * run.seed],
-               [0, 0, 500 - 10 * run.seed])
+        _curve(
+            run.result,
+            steps,
+            [0, 50, 100],
+            [0.95, 0.5 + 0.02 * run.seed, 0.5 + 0.02 * run.seed],
+            [0, 0, 500 - 10 * run.seed],
+        )
     [row] = compare.mechanism_vs_outcome(curves.groups([*runs, sac]))
     assert row["within_schemes"] == "duo 1.00; uniform -1.00"
     assert (tmp_path / "mechanism.csv").read_text().count("\n") == 2
@@ -98,8 +113,7 @@ def test_duo_spread_waits_for_all_five_duo_runs_of_the_task(tmp_path, monkeypatc
     last = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 4)
     _curve(last.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, 2], 8)
     assert runner.duo_spread("walker_walk") == 8  # 100 / mean(10, 12, 14, 16, 8) = 100 / 12
-    spread = [r for r in runner.plan(["spread"], list(runner.SEEDS))
-              if r.env == "walker_walk" and r.part == "spread"]
+    spread = [r for r in runner.plan(["spread"], list(runner.SEEDS)) if r.env == "walker_walk" and r.part == "spread"]
     assert len(spread) == 20 and {r.per_session for r in spread} == {8} and spread[0].name.endswith("-q8-s0")
 
 
@@ -107,8 +121,11 @@ def test_the_best_variant_runs_on_cheetah_once_every_variant_has_five_seeds(tmp_
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
     finals = {"duo-sign": 200, "duo-pretanh": 260, "duo-kq": 250, "duo-ev90": 100}
-    variants = [runner.Run("variants", "walker_walk", scheme, "oracle", 100, seed)
-                for scheme in runner.VARIANTS for seed in runner.SEEDS]
+    variants = [
+        runner.Run("variants", "walker_walk", scheme, "oracle", 100, seed)
+        for scheme in runner.VARIANTS
+        for seed in runner.SEEDS
+    ]
     for run in variants[:-1]:
         _curve(run.result, steps, [0, 100, 100], [0.5] * 3, [0, 1, finals[run.scheme] + run.seed])
     assert runner.best_variant() is None and runner.plan(["best"], list(runner.SEEDS)) == []
@@ -128,8 +145,9 @@ def test_plot_sets_the_accuracy_against_steps_beside_when_the_budget_is_spent(tm
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     saved = []
     real_savefig = matplotlib.figure.Figure.savefig
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
-                        lambda fig, path, **kw: (saved.append(fig), real_savefig(fig, path, **kw)))
+    monkeypatch.setattr(
+        matplotlib.figure.Figure, "savefig", lambda fig, path, **kw: (saved.append(fig), real_savefig(fig, path, **kw))
+    )
     steps = [0, 30_000, 60_000]
     runs = []
     for seed in range(2):
@@ -173,9 +191,13 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
     runs("walker", "walker_walk", "duo", [100, 101, 102, 103, 104], accuracy=0.6)
     (tmp_path / "runs" / "walker_walk").joinpath("duo-sign-oracle-b100-s1.csv").unlink()
     for seed in (2, 3, 4):
-        (tmp_path / "runs" / "walker_walk").joinpath(f"duo-sign-oracle-b100-s{seed}.csv").unlink()  # one seed: a mean, no interval yet
-    assert "| duo-sign | 1 | 200 | - | 0.700 (0.600) | 0 | - | - | waits: 1 of 5 seeds on walker_walk |" in \
-        report.variant_lines(list(decisions().values()))
+        (tmp_path / "runs" / "walker_walk").joinpath(
+            f"duo-sign-oracle-b100-s{seed}.csv"
+        ).unlink()  # one seed: a mean, no interval yet
+    assert (
+        "| duo-sign | 1 | 200 | - | 0.700 (0.600) | 0 | - | - | waits: 1 of 5 seeds on walker_walk |"
+        in report.variant_lines(list(decisions().values()))
+    )
     runs("variants", "walker_walk", "duo-sign", [200, 201, 202, 203, 204], accuracy=0.7)
     runs("variants", "walker_walk", "duo-pretanh", [150] * 5)
     runs("variants", "walker_walk", "duo-kq", [90] * 5)
@@ -192,12 +214,16 @@ def test_variant_decisions_follow_the_rule_fixed_before_the_runs(tmp_path, monke
     assert rows["duo-sign"]["decision"] == "clears the bar on walker_walk; waits for its cheetah_run seeds"
     runs("cheetah", "cheetah_run", "duo", [100, 101, 102, 103, 104])
     runs("best", "cheetah_run", "duo-sign", [90, 91, 92, 93, 94])  # chosen on walker, worse on cheetah
-    assert decisions()["duo-sign"]["decision"].startswith("stays a named variant: better on walker_walk, not on cheetah_run")
+    assert decisions()["duo-sign"]["decision"].startswith(
+        "stays a named variant: better on walker_walk, not on cheetah_run"
+    )
     runs("best", "cheetah_run", "duo-sign", [120, 121, 122, 123, 124])
     rows = decisions()
     assert rows["duo-sign"]["decision"].startswith("becomes the default")
     assert rows["duo-sign"]["cheetah_seeds"] == 5 and rows["duo-sign"]["cheetah_p"] == 1.0
-    assert "| duo-sign | 5 | 202 | 1.00 [1.00, 1.00] | 0.700 (0.600) | 5 | 122 |" in report.variant_lines(list(rows.values()))
+    assert "| duo-sign | 5 | 202 | 1.00 [1.00, 1.00] | 0.700 (0.600) | 5 | 122 |" in report.variant_lines(
+        list(rows.values())
+    )
     # the best variant only a little ahead of duo on walker: below the bar, duo stays the default
     runs("variants", "walker_walk", "duo-sign", [99, 103, 105, 100, 106])
     runs("variants", "walker_walk", "duo-pretanh", [98] * 5)
@@ -211,14 +237,35 @@ def test_bench_pace_reports_on_policy_accuracy_from_each_runs_kept_curve(tmp_pat
 
     runs = tmp_path / "runs" / "walker_walk"
     runs.mkdir(parents=True)
-    base = {"env": "walker_walk", "preset": "cpu", "pace": "10", "final_step": 60_000, "asked": 100, "answered": 100,
-            "withdrawn": 0, "sessions": 10, "sessions_deferred": 0, "labels_in_service": 100, "age_steps_mean": 500,
-            "age_steps_median": 400, "age_updates_mean": 510, "age_s_mean": 10, "age_s_median": 8, "minutes": 20}
+    base = {
+        "env": "walker_walk",
+        "preset": "cpu",
+        "pace": "10",
+        "final_step": 60_000,
+        "asked": 100,
+        "answered": 100,
+        "withdrawn": 0,
+        "sessions": 10,
+        "sessions_deferred": 0,
+        "labels_in_service": 100,
+        "age_steps_mean": 500,
+        "age_steps_median": 400,
+        "age_updates_mean": 510,
+        "age_s_mean": 10,
+        "age_s_median": 8,
+        "minutes": 20,
+    }
     for seed, accuracy in enumerate((0.6, 0.7)):
         run = bench_pace.Run("cap", seed, "walker_walk", "cpu", "10", None, tmp_path)
         run.result.write_text(json.dumps(base | {"arm": "cap", "seed": seed, "final_return": 100.0 * seed}))
         # before the first label (0 queries) the accuracy is not the scheme's: left out
-        _curve(run.result.with_suffix(".eval.csv"), [0, 30_000, 60_000], [0, 100, 100], [0.1, accuracy, accuracy], [0, 1, 2])
+        _curve(
+            run.result.with_suffix(".eval.csv"),
+            [0, 30_000, 60_000],
+            [0, 100, 100],
+            [0.1, accuracy, accuracy],
+            [0, 1, 2],
+        )
     old = bench_pace.Run("no-cap", 0, "walker_walk", "cpu", "10", None, tmp_path)  # a result without its curve
     old.result.write_text(json.dumps(base | {"arm": "no-cap", "seed": 0, "final_return": 50.0}))
     rows = {r["arm"]: r for r in bench_pace.aggregate(tmp_path, "walker_walk")}
@@ -235,8 +282,12 @@ def test_bench_pace_keeps_a_finished_runs_curve_and_accuracy(tmp_path):
     out.mkdir()
     (out / "summary.json").write_text(json.dumps({"queries": 100, "labels": 100, "sessions": 10}))
     _curve(out / "eval.csv", [0, 30_000, 60_000], [0, 100, 100], [0.1, 0.6, 0.8], [0, 1, 250])
-    pace = {"labels": 100, "age_steps": {"mean": 500, "median": 400}, "age_updates": {"mean": 510},
-            "age_s": {"mean": 10, "median": 8}}
+    pace = {
+        "labels": 100,
+        "age_steps": {"mean": 500, "median": 400},
+        "age_updates": {"mean": 510},
+        "age_s": {"mean": 10, "median": 8},
+    }
     run = bench_pace.Run("cap", 0, "walker_walk", "cpu", "10", None, tmp_path / "results")
     assert bench_pace.record(run, out, pace, 20.0)
     result = json.loads(run.result.read_text())
@@ -248,9 +299,11 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 5000, 60_000]
     for seed in runner.SEEDS:
-        for part, scheme, per_session, final, accuracy in (("walker", "duo", 0, 300 + seed, 0.66),
-                                                           ("walker", "uniform", 0, 100 + 3 * seed, 0.55),
-                                                           ("spread", "uniform", 7, 200 + seed, 0.62)):
+        for part, scheme, per_session, final, accuracy in (
+            ("walker", "duo", 0, 300 + seed, 0.66),
+            ("walker", "uniform", 0, 100 + 3 * seed, 0.55),
+            ("spread", "uniform", 7, 200 + seed, 0.62),
+        ):
             run = runner.Run(part, "walker_walk", scheme, "oracle", 100, seed, per_session=per_session)
             # duo spent its 100 in 14 sessions: the spread runs ask 100 / 14, 7 a session; a seed's
             # runs share their first 5000 steps
@@ -274,8 +327,10 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     assert row["duo_minus_spread_differences"] == "100 100 100 100 100"
     assert row["duo_minus_spread_sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
     assert row["spread_minus_burst_first_5000_steps_shared"] is True
-    assert ("| walker_walk | uniform | 7 | 5 | 106 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
-            "1.00 [1.00, 1.00] | 100 98 96 94 92 (p 0.031) | 100 100 100 100 100 (p 0.031) |") in report.spread_lines([row])
+    assert (
+        "| walker_walk | uniform | 7 | 5 | 106 | 202 | 1.00 [1.00, 1.00] | 0.550, 0.620 (0.660) | 302 | "
+        "1.00 [1.00, 1.00] | 100 98 96 94 92 (p 0.031) | 100 100 100 100 100 (p 0.031) |"
+    ) in report.spread_lines([row])
     assert (tmp_path / "spread.csv").read_text().count("\n") == 2
     # one seed in, on another host than the run it is set beside: no p, and the host said
     other_host = runner.Run("spread", "walker_walk", "uniform", "oracle", 100, 0, per_session=7)
@@ -291,21 +346,32 @@ def test_spread_runs_are_set_beside_the_same_scheme_at_20_a_session_and_beside_d
     _curve(rerun.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 400], sessions=14)
     later = runner.Run("spread", "walker_walk", "uniform", "oracle", 100, 1, per_session=7)
     _curve(later.result, steps, [0, 0, 100], [0.5, 0.6, 0.6], [0, 42, 250], sessions=14)
-    [two] = compare.spread_comparison(curves.groups(runner.plan(
-        ["walker", "spread", "control"], list(runner.SEEDS))))
+    [two] = compare.spread_comparison(curves.groups(runner.plan(["walker", "spread", "control"], list(runner.SEEDS))))
     assert two["duo_minus_spread_differences"] == "150 150"  # 300 - 150 on seed 0, 400 - 250 (not 301 - 250) on 1
-    assert two["spread_minus_burst_differences"] == "50 147" and two["duo_minus_spread_first_5000_steps_shared"] is False
+    assert (
+        two["spread_minus_burst_differences"] == "50 147" and two["duo_minus_spread_first_5000_steps_shared"] is False
+    )
     # the pair on one host is told from the one that crossed: seed 1's spread run shares the
     # rerun's start, not the start of seed 1 at 20 a session
     assert "| 50* 147* (p 0.250) | 150* 150 (p 0.250; one host: 1 of 1 ahead) |" in report.spread_lines([two])
     # the figure's points: each seed's difference, filled where its pair shared the start
     points = {(p["comparison"], p["seed"]): (p["difference"], p["same_start"]) for p in plots.spread_points([two])}
-    assert points == {("duo_minus_spread", 0): (150.0, False), ("duo_minus_spread", 1): (150.0, True),
-                      ("spread_minus_burst", 0): (50.0, False), ("spread_minus_burst", 1): (147.0, False)}
+    assert points == {
+        ("duo_minus_spread", 0): (150.0, False),
+        ("duo_minus_spread", 1): (150.0, True),
+        ("spread_minus_burst", 0): (50.0, False),
+        ("spread_minus_burst", 1): (147.0, False),
+    }
     plots.plot_spread([two])
     assert (tmp_path / "spread-pairs.png").stat().st_size > 10_000
     # a Meta-World task's success rates keep their two digits
-    drawer = row | {"env": "drawer-open", "metric": "success rate", "burst_mean": 0.2, "spread_mean": 0.6, "duo_mean": 0.4}
+    drawer = row | {
+        "env": "drawer-open",
+        "metric": "success rate",
+        "burst_mean": 0.2,
+        "spread_mean": 0.6,
+        "duo_mean": 0.4,
+    }
     assert "| drawer-open | uniform | 7 | 5 | 0.20 | 0.60 |" in report.spread_lines([drawer])
 
 
@@ -316,8 +382,10 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     (out / "summary.json").write_text(json.dumps({"step": 4000, "machine": {"cpu": "AMD EPYC", "sac_bf16": False}}))
     header = "step,episode,return,success,queries,labels,reward_accuracy,steps_per_s"
     # the third episode held a 1000-second pause: the median rate over episodes does not see it
-    (out / "train.csv").write_text(f"{header},wall_s\n1000,1,5,nan,0,0,nan,60.0,20.0\n2000,2,6,nan,0,0,nan,55.0,40.0\n"
-                                   "3000,3,7,nan,0,0,nan,2.9,1040.0\n4000,4,7,nan,0,0,nan,3.8,1065.0\n")
+    (out / "train.csv").write_text(
+        f"{header},wall_s\n1000,1,5,nan,0,0,nan,60.0,20.0\n2000,2,6,nan,0,0,nan,55.0,40.0\n"
+        "3000,3,7,nan,0,0,nan,2.9,1040.0\n4000,4,7,nan,0,0,nan,3.8,1065.0\n"
+    )
     run = runner.Run("walker", "walker_walk", "sac", "oracle", 100, 0)
     run.result.parent.mkdir(parents=True)
     runner.record_machine(out, run)
@@ -329,8 +397,17 @@ def test_a_finished_run_keeps_its_machine_beside_its_curve(tmp_path, monkeypatch
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept == {"cpu": "AMD EPYC", "sac_bf16": False, "steps_per_s_since_last_start": 52.0}
     # a run since issue 37 also keeps what its mechanisms cost it
-    (out / "summary.json").write_text(json.dumps({"machine": {"cpu": "AMD EPYC"}, "method": "duo+mrn",
-                                                  "reward_fit_s": 31.5, "mrn_updates": 300, "mrn_s": 80.2}))
+    (out / "summary.json").write_text(
+        json.dumps(
+            {
+                "machine": {"cpu": "AMD EPYC"},
+                "method": "duo+mrn",
+                "reward_fit_s": 31.5,
+                "mrn_updates": 300,
+                "mrn_s": 80.2,
+            }
+        )
+    )
     runner.record_machine(out, run)
     kept = json.loads(run.result.with_suffix(".machine.json").read_text())
     assert kept["method"] == "duo+mrn" and kept["mrn_updates"] == 300 and kept["mrn_s"] == 80.2
@@ -389,8 +466,9 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
             release_slow.set()
         return True
 
-    started = runner.run_all(["variants", "best"], list(runner.SEEDS), 2, None, tmp_path / "runs",
-                                    execute_run=fake_execute)
+    started = runner.run_all(
+        ["variants", "best"], list(runner.SEEDS), 2, None, tmp_path / "runs", execute_run=fake_execute
+    )
     assert started == 25 and all(r.result.exists() for r in runner.plan(["variants", "best"], [0, 1, 2, 3, 4]))
     starts = [(run, busy) for event, run, busy in log if event == "start"]
     assert len(starts) == 25 and len({run for run, _ in starts}) == 25  # each run once
@@ -445,11 +523,14 @@ def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp
     runs = runner.plan(["walker"], list(runner.SEEDS))  # 30 runs, 4 finished
     # 26 walker runs at the median 1200 s, two at a time: 26 * 1200 / 2 s = 4.33 h; cheetah's
     # finished run counts for nothing here since no cheetah run is asked
-    assert runner.time_left(runs, 2) == \
-        "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3))"
+    assert (
+        runner.time_left(runs, 2) == "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3))"
+    )
     runs = runner.plan(["cheetah", "quadruped"], [0])  # cheetah: 5 left at 600 s; quadruped untimed
-    assert runner.time_left(runs, 1) == ("11 runs to go: about 0.8 h at --jobs 1 (cheetah_run 10 min a run "
-                                                "(median of 1)); 6 more on quadruped_walk, not yet timed")
+    assert runner.time_left(runs, 1) == (
+        "11 runs to go: about 0.8 h at --jobs 1 (cheetah_run 10 min a run "
+        "(median of 1)); 6 more on quadruped_walk, not yet timed"
+    )
     for r in runner.plan(["cheetah"], [0]):
         _curve(r.result, steps, [0, 100, 100], [0.5, 0.6, 0.6], [0, 1, 2])
     assert runner.time_left(runner.plan(["cheetah"], [0]), 2) == "nothing left to run"
@@ -480,7 +561,10 @@ def test_the_summary_holds_each_cells_seeds_spent_budget_interval_and_duos_proba
     assert entropy["budget_spent"] is False and entropy["queries_asked_max"] == 60
     assert entropy["duo_p_improvement"] == 1.0 and entropy["final_ci_low"] == entropy["final_ci_high"] == 150
     table = report.markdown(list(summary.values()))
-    assert "| walker | walker_walk | entropy | 5 | 150 [150, 150] | 150 [150, 150] | 60 | 0.700 | 1.00 [1.00, 1.00] |" in table
+    assert (
+        "| walker | walker_walk | entropy | 5 | 150 [150, 150] | 150 [150, 150] | 60 | 0.700 | 1.00 [1.00, 1.00] |"
+        in table
+    )
     written = (tmp_path / "summary.csv").read_text().splitlines()
     assert len(written) == 4 and "sac_float32_runs" in written[0]
 
@@ -515,8 +599,10 @@ def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probabi
     assert got["uniform"]["mean"] == pytest.approx(0.3) and got["uniform"]["duo_p"] == pytest.approx(0.9)
     assert got["qpa"]["mean"] == pytest.approx(0.4) and got["qpa"]["duo_p"] == 0.5  # 0 on walker, 1 on cheetah
     assert got["qpa"]["duo_p_low"] == got["qpa"]["duo_p_high"] == 0.5  # no spread within a task: none to resample
-    assert "| qpa | walker_walk, cheetah_run | 10 | 0.40 [0.40, 0.40] | 0.40 [0.40, 0.40] | 0.50 [0.50, 0.50] |" \
+    assert (
+        "| qpa | walker_walk, cheetah_run | 10 | 0.40 [0.40, 0.40] | 0.40 [0.40, 0.40] | 0.50 [0.50, 0.50] |"
         in report.across_lines(list(got.values()))
+    )
     # DUO's best variant joins once chosen, over the tasks it ran on
     for scheme in runner.VARIANTS:
         finish("variants", "walker_walk", scheme, [70 if scheme == "duo-kq" else 30] * 5)
@@ -524,7 +610,6 @@ def test_across_tasks_pools_scores_as_fractions_of_sac_and_averages_duos_probabi
     variant = rows()["duo-kq (DUO's best variant)"]
     assert variant["tasks"] == "walker_walk,cheetah_run" and variant["mean"] == pytest.approx(0.6)
     assert variant["duo_p"] == 0.25  # duo below it on walker_walk (0), level on cheetah_run (0.5)
-
 
 
 FAKE_TRAINER = """#!{python}
@@ -560,11 +645,23 @@ def test_execute_keeps_a_finished_runs_curve_answers_and_machine_and_nothing_of_
     assert runner.execute(run, tmp_path / "runs")
     assert curves.read_curve(run.result)[-1]["queries"] == 5
     assert json.loads(runner.answers_path(run).read_text()) == {
-        "answers": 5, "skip": 1, "equal": 1, "first": 1, "second": 2}
+        "answers": 5,
+        "skip": 1,
+        "equal": 1,
+        "first": 1,
+        "second": 2,
+    }
     assert json.loads(run.result.with_suffix(".machine.json").read_text()) == {
-        "cpu": "fake", "sac_bf16": False, "wall_s": 100.0, "steps_per_s_median": 50.0}
+        "cpu": "fake",
+        "sac_bf16": False,
+        "wall_s": 100.0,
+        "steps_per_s_median": 50.0,
+    }
     assert sorted(p.name for p in run.result.parent.iterdir()) == [
-        f"{run.name}.answers.json", f"{run.name}.csv", f"{run.name}.machine.json"]
+        f"{run.name}.answers.json",
+        f"{run.name}.csv",
+        f"{run.name}.machine.json",
+    ]
     failed = runner.Run("walker", "walker_walk", "uniform", "oracle", 5, 1)
     assert not runner.execute(failed, tmp_path / "runs")
     assert not failed.result.exists() and len(list(run.result.parent.iterdir())) == 3
@@ -601,7 +698,9 @@ def test_paired_comparison_sets_each_seed_of_duo_beside_the_same_seed_of_a_basel
     uniform = rows[("walker_walk", "uniform")]
     assert uniform["differences"] == "100 10 100 120 160" and uniform["mean_difference"] == 98
     assert uniform["duo_wins"] == 5 and uniform["sign_flip_p"] == pytest.approx(1 / 32, abs=1e-4)
-    assert uniform["first_5000_steps_shared"] is True and rows[("walker_walk", "qpa")]["first_5000_steps_shared"] is False
+    assert (
+        uniform["first_5000_steps_shared"] is True and rows[("walker_walk", "qpa")]["first_5000_steps_shared"] is False
+    )
     assert rows[("walker_walk", "qpa")]["duo_wins"] == 4  # seed 0: 300 against 310
     assert uniform["ci_low"] <= 98 <= uniform["ci_high"]
     # pooled over the two tasks as fractions of SAC: walker's +0.098 a seed on average, cheetah's -0.1
@@ -630,7 +729,8 @@ def test_the_control_part_runs_duo_again_under_names_of_its_own(tmp_path, monkey
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     control = runner.plan(["control"], list(runner.SEEDS))
     assert [(r.env, r.scheme, r.seed) for r in control] == [("walker_walk", "duo", s) for s in (1, 2, 3, 4)] + [
-        ("cheetah_run", "duo", s) for s in range(5)]
+        ("cheetah_run", "duo", s) for s in range(5)
+    ]
     duo = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 1)
     assert control[0].command() == duo.command()  # the same run, again
     assert control[0].name == "duo-oracle-b100-s1-rerun" and control[0].result != duo.result
@@ -658,8 +758,10 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     [row] = compare.control_comparison(curves.groups(runs))
     assert (row["seed"], row["duo"], row["duo_rerun"], row["rerun_shares_duos_start"]) == (1, 301, 180, False)
     assert row["duo-kq_shares_duos_start"] and not row["duo-sign_shares_duos_start"]
-    assert report.control_lines([row]).splitlines()[-1] == \
-        "| walker_walk | 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
+    assert (
+        report.control_lines([row]).splitlines()[-1]
+        == "| walker_walk | 1 | 301 | 180 | 150 (other host) | - | 190 | - |"
+    )
     # a seed with no rerun: its variants are set beside duo's own run, and one whose curve is
     # duo's byte for byte says so
     finish(runner.Run("variants", "walker_walk", "duo-ev90", "oracle", 100, 4), 98.0, 250)
@@ -668,15 +770,20 @@ def test_the_control_table_sets_duos_rerun_beside_the_variants_of_its_seed_and_h
     finish(runner.Run("variants", "walker_walk", "duo-kq", "oracle", 100, 4), 120.0, 200)
     one, four = compare.control_comparison(curves.groups(runs))
     assert (one["seed"], four["seed"]) == (1, 4) and math.isnan(four["duo_rerun"])
-    assert four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
-    assert report.control_lines([four]).splitlines()[-1] == \
-        "| walker_walk | 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
+    assert (
+        four["duo-pretanh_is_duos_curve"] and not four["duo-ev90_is_duos_curve"] and four["duo-ev90_shares_duos_start"]
+    )
+    assert (
+        report.control_lines([four]).splitlines()[-1]
+        == "| walker_walk | 4 | 304 | - | - | 304 (= duo) | 200 (other host) | 250 |"
+    )
     # a rerun of seed 4 on a third host: duo-kq shares its start; the variants that share duo's
     # own start are still set beside duo's own run
     finish(runner.Run("control", "walker_walk", "duo", "oracle", 100, 4, rerun=True), 120.0, 220)
     _, four = compare.control_comparison(curves.groups(runs))
-    assert report.control_lines([four]).splitlines()[-1] == \
-        "| walker_walk | 4 | 304 | 220 | - | 304 (= duo) | 200 | 250 |"
+    assert (
+        report.control_lines([four]).splitlines()[-1] == "| walker_walk | 4 | 304 | 220 | - | 304 (= duo) | 200 | 250 |"
+    )
     # cheetah_run: its best variant beside duo's rerun of the seed, on the variant's host
     for seed in runner.SEEDS:
         finish(runner.Run("cheetah", "cheetah_run", "duo", "oracle", 100, seed), 8.0, 140 + seed)
@@ -730,8 +837,11 @@ def test_method_runs_are_float32_and_compose_by_name():
 def _five(env: str, scheme: str, finals: list[float], part: str = "methods", **kw) -> list:
     runs = []
     for seed, final in enumerate(finals):
-        run = (runner.method_run(env, scheme, seed) if part == "methods"
-               else runner.Run(part, env, scheme, "oracle", 100, seed, **kw))
+        run = (
+            runner.method_run(env, scheme, seed)
+            if part == "methods"
+            else runner.Run(part, env, scheme, "oracle", 100, seed, **kw)
+        )
         _curve(run.result, [0, 5000, 60_000], [0, 0, 100], [0.5, 0.5, 0.6], [1.0, 50.0 + seed, final], sessions=14)
         runs.append(run)
     return runs
@@ -742,9 +852,15 @@ def test_the_methods_part_waits_for_duos_pace_and_adds_mrn_and_qpa_compositions_
     assert runner.plan(["methods"], [0]) == []  # QPA's pace is DUO's: no duo runs, no pace
     _five("walker_walk", "duo", [100] * 5, part="walker")  # 14 sessions to spend 100: 7 a session
     planned = {r.name for r in runner.plan(["methods"], [0])}
-    assert planned == {"duo-oracle-b100-s0-f32", "qpa-oracle-b100-q7-s0-f32", "surf-oracle-b100-s0-f32",
-                       "rune-oracle-b100-s0-f32", "mrn-oracle-b100-s0-f32", "duo+surf-oracle-b100-s0-f32",
-                       "duo+rune-oracle-b100-s0-f32"}
+    assert planned == {
+        "duo-oracle-b100-s0-f32",
+        "qpa-oracle-b100-q7-s0-f32",
+        "surf-oracle-b100-s0-f32",
+        "rune-oracle-b100-s0-f32",
+        "mrn-oracle-b100-s0-f32",
+        "duo+surf-oracle-b100-s0-f32",
+        "duo+rune-oracle-b100-s0-f32",
+    }
     for scheme in ("entropy", "disagreement", "uniform"):
         _five("walker_walk", scheme, [200, 210, 220, 230, 240], part="walker")
     _five("walker_walk", "mrn", [100, 100, 100, 100, 100])
@@ -763,15 +879,21 @@ def test_the_methods_part_waits_for_duos_pace_and_adds_mrn_and_qpa_compositions_
     assert "qpa+rune-oracle-b100-q7-s0-f32" not in names
     assert runner.best_composition() == "duo+surf"
     headline = runner.plan(["headline"], [0])
-    assert {(r.scheme, r.seed) for r in headline} == {(s, seed) for s in ("duo+surf", "duo", "qpa") for seed in range(5, 10)}
+    assert {(r.scheme, r.seed) for r in headline} == {
+        (s, seed) for s in ("duo+surf", "duo", "qpa") for seed in range(5, 10)
+    }
     assert all(r.part == "methods" and r.pinned for r in headline)  # they join the five-seed cells
 
 
 def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     _five("walker_walk", "duo", [100] * 5, part="walker")
-    runs = (_five("walker_walk", "duo", [100, 110, 120, 130, 140]) + _five("walker_walk", "qpa", [150, 160, 170, 180, 190])
-            + _five("walker_walk", "surf", [200, 210, 220, 230, 240]) + _five("walker_walk", "rune", [101, 109, 121, 129, 141]))
+    runs = (
+        _five("walker_walk", "duo", [100, 110, 120, 130, 140])
+        + _five("walker_walk", "qpa", [150, 160, 170, 180, 190])
+        + _five("walker_walk", "surf", [200, 210, 220, 230, 240])
+        + _five("walker_walk", "rune", [101, 109, 121, 129, 141])
+    )
     rows = compare.methods_comparison(curves.groups(runs))
     by = {r["method"]: r for r in rows}
     assert set(by) == {"surf", "rune"}  # the comparators are not rows of their own
@@ -793,7 +915,10 @@ def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_pat
 def test_the_gym_part_sets_duo_and_qpa_beside_sac_on_a_gymnasium_task_in_float32(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     runs = runner.plan(["gym"], [0, 1])
-    assert {(r.env, r.scheme, r.seed) for r in runs} == {("Hopper-v5", s, seed) for s in ("duo", "qpa", "sac")
-                                                          for seed in (0, 1)}
+    assert {(r.env, r.scheme, r.seed) for r in runs} == {
+        ("Hopper-v5", s, seed) for s in ("duo", "qpa", "sac") for seed in (0, 1)
+    }
     duo = next(r for r in runs if r.scheme == "duo")
-    assert duo.pinned and "--no-bf16" in duo.command() and duo.command()[duo.command().index("--env") + 1] == "Hopper-v5"
+    assert (
+        duo.pinned and "--no-bf16" in duo.command() and duo.command()[duo.command().index("--env") + 1] == "Hopper-v5"
+    )

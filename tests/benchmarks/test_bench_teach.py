@@ -16,8 +16,17 @@ import bench_teach  # noqa: E402
 
 def _final(run, success_rate: float, objective_return: float = 100.0, queries: int = 150) -> None:
     run.final.parent.mkdir(parents=True, exist_ok=True)
-    run.final.write_text(json.dumps({"episodes": 10, "success_rate": success_rate, "objective_return": objective_return,
-                                     "step": 60_000, "queries": queries}))
+    run.final.write_text(
+        json.dumps(
+            {
+                "episodes": 10,
+                "success_rate": success_rate,
+                "objective_return": objective_return,
+                "step": 60_000,
+                "queries": queries,
+            }
+        )
+    )
 
 
 def test_the_study_is_taught_on_the_first_objective_whose_ceiling_succeeds(tmp_path, monkeypatch):
@@ -47,8 +56,10 @@ def test_the_table_has_each_scheme_with_its_interval_and_duos_probability(tmp_pa
         _final(bench_teach.TeachRun("teach", "walker-backward", "duo", seed), duo)
         _final(bench_teach.TeachRun("teach", "walker-backward", "entropy", seed), pebble)
     _final(bench_teach.TeachRun("ceiling", "walker-backward", "sac", 0), 1.0, queries=0)
-    rows = bench_teach.summary(bench_teach.plan(["ceiling", "teach"]) + [
-        bench_teach.TeachRun("teach", "walker-backward", s, seed) for s in ("duo", "entropy") for seed in range(5)])
+    rows = bench_teach.summary(
+        bench_teach.plan(["ceiling", "teach"])
+        + [bench_teach.TeachRun("teach", "walker-backward", s, seed) for s in ("duo", "entropy") for seed in range(5)]
+    )
     by = {r["scheme"]: r for r in rows if r["objective"] == "walker-backward"}
     assert by["duo"]["seeds"] == 5 and by["duo"]["success_rate"] == pytest.approx(0.94)
     assert by["duo"]["success_low"] <= 0.94 <= by["duo"]["success_high"]

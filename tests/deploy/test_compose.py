@@ -127,8 +127,12 @@ def raw_compose() -> dict:
 def compose(env: dict[str, str] | None = None) -> dict:
     """The compose file as Compose would see it with only `env` set: defaults otherwise, and a
     placeholder for each variable without a default (those must be documented as required)."""
-    required = {name: f"set-{name.lower()}" for text in walk_strings(raw_compose())
-                for name, op, _ in variable_refs(text) if op not in (":-", "-", ":+", "+")}
+    required = {
+        name: f"set-{name.lower()}"
+        for text in walk_strings(raw_compose())
+        for name, op, _ in variable_refs(text)
+        if op not in (":-", "-", ":+", "+")
+    }
     return interpolate(copy.deepcopy(raw_compose()), required | (env or {}))
 
 
@@ -164,6 +168,7 @@ def rlhf_services(doc: dict) -> dict[str, dict]:
 
 
 # --- The Dockerfile and .dockerignore
+
 
 def dockerfile_instructions() -> list[tuple[str, str]]:
     instructions, buffer = [], ""
@@ -253,6 +258,7 @@ def dockerignored(path: str, patterns: list[str]) -> bool:
 
 # --- The rlhf CLI
 
+
 @functools.cache
 def rlhf_help(*path: str) -> str:
     """`rlhf <path> --help`, run as a process."""
@@ -323,10 +329,13 @@ def check_rlhf_command(argv: list[str], where: str) -> None:
     assert "--help" in known, f"could not read the options of `rlhf {' '.join(path)} --help`"
     used = {word.split("=", 1)[0] for word in rest if word.startswith("--")}
     missing = sorted(used - known)
-    assert not missing, f"{where}: `rlhf {' '.join(path)}` has no option {', '.join(missing)} (its help lists {sorted(known)})"
+    assert not missing, (
+        f"{where}: `rlhf {' '.join(path)}` has no option {', '.join(missing)} (its help lists {sorted(known)})"
+    )
 
 
 # --- docs/deploy.md
+
 
 def documented_variables() -> dict[str, str]:
     """variable -> its `default` cell in docs/deploy.md's tables."""
@@ -367,16 +376,20 @@ def test_compose_file_follows_the_compose_specification_schema():
     for label, doc in (("as written", raw_compose()), ("interpolated with the defaults", compose())):
         errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
         assert not errors, f"docker-compose.yml ({label}) breaks the schema:\n" + "\n".join(
-            f"  {'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors)
+            f"  {'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors
+        )
 
 
-@pytest.mark.parametrize("mutate", [
-    lambda d: d["services"]["api"].update(depend_on=["db"]),                  # misspelt key
-    lambda d: d["services"]["api"]["healthcheck"].update(intervall="5s"),     # misspelt key
-    lambda d: d["services"]["api"]["depends_on"]["db"].update(condition="healthy"),
-    lambda d: d["services"]["teacher"].update(profiles="teacher"),            # not a list
-    lambda d: d.update(servics=d.pop("services")),
-])
+@pytest.mark.parametrize(
+    "mutate",
+    [
+        lambda d: d["services"]["api"].update(depend_on=["db"]),  # misspelt key
+        lambda d: d["services"]["api"]["healthcheck"].update(intervall="5s"),  # misspelt key
+        lambda d: d["services"]["api"]["depends_on"]["db"].update(condition="healthy"),
+        lambda d: d["services"]["teacher"].update(profiles="teacher"),  # not a list
+        lambda d: d.update(servics=d.pop("services")),
+    ],
+)
 def test_the_schema_check_rejects_broken_compose_files(mutate):
     schema = json.loads(SCHEMA_FILE.read_text())
     doc = compose()
@@ -395,8 +408,10 @@ def test_services_volumes_dependencies_and_health_checks():
     assert "pg_isready" in " ".join(db["healthcheck"]["test"])
 
     assert set(rlhf_services(doc)) == {"api", "trainer", "teacher"}
-    contexts = {svc["build"] if isinstance(svc["build"], str) else svc["build"].get("context", ".")
-                for svc in rlhf_services(doc).values()}
+    contexts = {
+        svc["build"] if isinstance(svc["build"], str) else svc["build"].get("context", ".")
+        for svc in rlhf_services(doc).values()
+    }
     assert contexts == {"."}, "api, trainer and teacher build the image from the repository root"
     assert len({svc.get("image") for svc in rlhf_services(doc).values()}) == 1, "one image for the three"
 
@@ -424,7 +439,9 @@ def test_api_gets_every_setting_it_needs_and_only_real_ones(monkeypatch, tmp_pat
     required = {var for var, name in setting_vars.items() if Settings.model_fields[name].is_required()}
     assert not required - set(api_env), f"api lacks required settings {sorted(required - set(api_env))}"
     unknown = {key for key in api_env if key.upper().startswith(prefix.upper())} - set(setting_vars)
-    assert not unknown, f"api sets {sorted(unknown)}, which server/settings.py does not read (a typo is ignored silently)"
+    assert not unknown, (
+        f"api sets {sorted(unknown)}, which server/settings.py does not read (a typo is ignored silently)"
+    )
     assert {"RLHF_DATABASE_URL", "RLHF_MEDIA_DIR"} <= set(api_env)
 
     for key in list(os.environ):
@@ -440,11 +457,16 @@ def test_api_gets_every_setting_it_needs_and_only_real_ones(monkeypatch, tmp_pat
     db_env = environment(doc["services"]["db"])
     assert url.get_backend_name() == "postgresql" and url.host == "db" and (url.port or 5432) == 5432
     assert (url.username, url.password, url.database) == (
-        db_env["POSTGRES_USER"], db_env["POSTGRES_PASSWORD"], db_env.get("POSTGRES_DB", db_env["POSTGRES_USER"]))
+        db_env["POSTGRES_USER"],
+        db_env["POSTGRES_PASSWORD"],
+        db_env.get("POSTGRES_DB", db_env["POSTGRES_USER"]),
+    )
     assert str(settings.media_dir) in named_volume_mounts(api, doc["volumes"]), "the videos must be on a named volume"
     for key, name in setting_vars.items():  # the tunables passed through keep the service's own defaults
         if key in api_env and name not in ("database_url", "media_dir", "secret_key"):
-            assert getattr(settings, name) == getattr(defaults, name), f"{key}'s default differs from server/settings.py"
+            assert getattr(settings, name) == getattr(defaults, name), (
+                f"{key}'s default differs from server/settings.py"
+            )
 
     # RLHF_SECRET_KEY left empty must mean "generated into the media folder", not an empty signing key.
     if not settings.secret_key:
@@ -476,11 +498,15 @@ def test_every_variable_has_a_default_or_is_documented_as_required():
         if op in (":-", "-"):
             assert "required" not in cell, f"{name} has a default in docker-compose.yml but the doc says required"
             if arg:
-                assert f"`{arg.lower()}`" in cell, f"docs/deploy.md gives {name}'s default as {documented[name]!r}, compose as {arg!r}"
+                assert f"`{arg.lower()}`" in cell, (
+                    f"docs/deploy.md gives {name}'s default as {documented[name]!r}, compose as {arg!r}"
+                )
             else:
                 assert "empty" in cell, f"{name}'s default is empty; docs/deploy.md says {documented[name]!r}"
         else:
-            assert "required" in cell, f"{name} has no default in docker-compose.yml: docs/deploy.md must say it is required"
+            assert "required" in cell, (
+                f"{name} has no default in docker-compose.yml: docs/deploy.md must say it is required"
+            )
 
 
 def test_the_checks_above_see_missing_defaults_and_undocumented_variables():
@@ -498,7 +524,9 @@ def test_trainer_and_teacher_get_their_own_tokens_as_rlhf_token(monkeypatch):
         env = environment(services[name])
         assert "RLHF_TOKEN" in env, f"{name} needs RLHF_TOKEN"
         refs = variable_refs(env["RLHF_TOKEN"] or "")
-        assert len(refs) == 1 and env["RLHF_TOKEN"].startswith("${"), f"{name}'s token must come from a variable, not the file"
+        assert len(refs) == 1 and env["RLHF_TOKEN"].startswith("${"), (
+            f"{name}'s token must come from a variable, not the file"
+        )
         sources[name] = refs[0][0]
     assert sources["trainer"] != sources["teacher"], "the trainer and the teacher need tokens of different roles"
 
@@ -517,7 +545,7 @@ def test_dockerfile_base_packages_user_and_environment():
 
     runs = instruction_args("RUN")
     apt = [cmd for run in runs for cmd in shell_commands(run) if cmd[:1] == ["apt-get"] and "install" in cmd]
-    packages = {word for cmd in apt for word in cmd[cmd.index("install") + 1:] if not word.startswith("-")}
+    packages = {word for cmd in apt for word in cmd[cmd.index("install") + 1 :] if not word.startswith("-")}
     assert EGL_PACKAGES <= packages, f"the image lacks {sorted(EGL_PACKAGES - packages)}"
     assert "ffmpeg" not in packages, "imageio-ffmpeg ships its own ffmpeg"
     assert all("--no-install-recommends" in cmd for cmd in apt)
@@ -590,24 +618,48 @@ def test_dockerfile_makes_the_volume_mount_points_writable_by_its_user():
             if cmd[:1] == ["chown"] and "-R" in cmd:
                 owned += [(words[0].split(":")[0], PurePosixPath(w)) for w in words[1:]]
     user = instruction_args("USER")[-1].split(":")[0]
-    users = {user} | {cmd[-1] for run in instruction_args("RUN") for cmd in shell_commands(run)
-                      if cmd[:1] == ["useradd"] and user in cmd}
+    users = {user} | {
+        cmd[-1]
+        for run in instruction_args("RUN")
+        for cmd in shell_commands(run)
+        if cmd[:1] == ["useradd"] and user in cmd
+    }
     for target in targets:
         assert target in made or any(PurePosixPath(m).is_relative_to(target) for m in made), (
-            f"{target} is not made in the image: a named volume mounted there would belong to root")
+            f"{target} is not made in the image: a named volume mounted there would belong to root"
+        )
         assert any(owner in users and PurePosixPath(target).is_relative_to(path) for owner, path in owned), (
-            f"{target} is not chown'd to the image's user ({user})")
+            f"{target} is not chown'd to the image's user ({user})"
+        )
 
 
 def test_dockerignore_keeps_local_state_out_and_the_sources_in():
     patterns = dockerignore_patterns()
-    for path in (".venv/bin/python", "data/rlhf.sqlite3", "runs/walker/train.csv", ".git/HEAD",
-                 "server/__pycache__/app.cpython-311.pyc", "__pycache__/x.pyc", "benchmarks/results/tmp/run.json",
-                 "test-artifacts/log.txt", "tests/conftest.py", "benchmarks/results/queries/summary.csv", "docs/deploy.md",
-                 ".env", "trainer/rlhf_duo.egg-info/PKG-INFO"):
+    for path in (
+        ".venv/bin/python",
+        "data/rlhf.sqlite3",
+        "runs/walker/train.csv",
+        ".git/HEAD",
+        "server/__pycache__/app.cpython-311.pyc",
+        "__pycache__/x.pyc",
+        "benchmarks/results/tmp/run.json",
+        "test-artifacts/log.txt",
+        "tests/conftest.py",
+        "benchmarks/results/queries/summary.csv",
+        "docs/deploy.md",
+        ".env",
+        "trainer/rlhf_duo.egg-info/PKG-INFO",
+    ):
         assert dockerignored(path, patterns), f".dockerignore does not exclude {path}"
-    for path in ("pyproject.toml", "README.md", "server/app.py", "trainer/cli.py", "migrations/alembic.ini",
-                 "migrations/versions", "webui/__init__.py"):
+    for path in (
+        "pyproject.toml",
+        "README.md",
+        "server/app.py",
+        "trainer/cli.py",
+        "migrations/alembic.ini",
+        "migrations/versions",
+        "webui/__init__.py",
+    ):
         assert not dockerignored(path, patterns), f".dockerignore excludes {path}, which the image needs"
     assert dockerignored("a/b/c", ["a"]) and not dockerignored("b/a", ["a"]) and not dockerignored("x", ["*", "!x"])
 
@@ -647,7 +699,9 @@ def test_the_test_override_puts_every_service_on_the_host_network_on_ports_of_it
     services = interpolate(override, ports)["services"]
     for name, svc in services.items():
         assert svc["network_mode"] == "host", f"{name} is not on the host network"
-    assert services["api"]["ports"] == {"!reset": []}, "api's published port must go: it conflicts with the host network"
+    assert services["api"]["ports"] == {"!reset": []}, (
+        "api's published port must go: it conflicts with the host network"
+    )
     assert services["db"]["environment"]["PGPORT"] == "15432"
     assert "@127.0.0.1:15432/" in services["api"]["environment"]["RLHF_DATABASE_URL"]
     used = [text for text in walk_strings(services) if re.search(r"(?<!\d)5432(?!\d)", text)]
@@ -736,8 +790,11 @@ def _health_snippets() -> dict[str, str]:
 @pytest.mark.parametrize("mode, healthy", [("ok", True), ("503", False), ("refused", False)])
 def test_health_checks_pass_only_when_healthz_answers(mode, healthy):
     for where, code in _health_snippets().items():
-        result = subprocess.run([sys.executable, "-c", HEALTH_RUNNER, mode, code], capture_output=True, text=True,
-                                timeout=30)
-        assert (result.returncode == 0) == healthy, f"{where} health check, {mode}: exit {result.returncode}\n{result.stderr}"
+        result = subprocess.run(
+            [sys.executable, "-c", HEALTH_RUNNER, mode, code], capture_output=True, text=True, timeout=30
+        )
+        assert (result.returncode == 0) == healthy, (
+            f"{where} health check, {mode}: exit {result.returncode}\n{result.stderr}"
+        )
         urls = re.findall(r"^URL (\S+)$", result.stderr, flags=re.M)
         assert urls == [HEALTH_URL], f"{where} health check asked {urls}, not {HEALTH_URL}"

@@ -39,18 +39,29 @@ STATE = Path(os.environ.get("RLHF_DEPLOY_STATE", "/var/tmp/rlhf-deploy"))
 PROJECT = "rlhf-deploy-test"
 IMAGE = "rlhf-duo:test"
 DB_IMAGE = "rlhf-postgres:test"
-COMPOSE = ["docker", "compose", "-p", PROJECT, "-f", str(ROOT / "docker-compose.yml"),
-           "-f", str(ROOT / "deploy" / "compose.test.yml")]
+COMPOSE = [
+    "docker",
+    "compose",
+    "-p",
+    PROJECT,
+    "-f",
+    str(ROOT / "docker-compose.yml"),
+    "-f",
+    str(ROOT / "deploy" / "compose.test.yml"),
+]
 RUN_TIMEOUT_S = 900
 
-pytestmark = pytest.mark.skipif(os.environ.get("RLHF_TEST_DEPLOY") != "1",
-                                reason="builds and runs the Docker stack: `make test-deploy`")
+pytestmark = pytest.mark.skipif(
+    os.environ.get("RLHF_TEST_DEPLOY") != "1", reason="builds and runs the Docker stack: `make test-deploy`"
+)
 
 
 def sh(*args: str, env: dict | None = None, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
     result = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     if check and result.returncode != 0:
-        raise AssertionError(f"{' '.join(args)} exited {result.returncode}:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+        raise AssertionError(
+            f"{' '.join(args)} exited {result.returncode}:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+        )
     return result
 
 
@@ -72,8 +83,20 @@ class WheelServer:
 
     def __init__(self, directory: Path):
         directory.mkdir(parents=True, exist_ok=True)
-        sh(sys.executable, "-m", "pip", "download", "-q", "-d", str(directory),
-           "torch==2.13.0", ".[trainer]", "setuptools>=68", "wheel", timeout=900)
+        sh(
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "-q",
+            "-d",
+            str(directory),
+            "torch==2.13.0",
+            ".[trainer]",
+            "setuptools>=68",
+            "wheel",
+            timeout=900,
+        )
         handler = functools.partial(QuietHandler, directory=str(directory))
         self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
         self.url = f"http://127.0.0.1:{self.server.server_address[1]}/"
@@ -100,8 +123,19 @@ def images() -> dict:
     else:
         with WheelServer(STATE / "wheels") as wheels:
             sh(*build, "--build-arg", f"BASE_IMAGE={base}", "--build-arg", f"WHEELS={wheels.url}", ".", timeout=1800)
-        sh("docker", "build", "--network", "host", "-q", "-t", DB_IMAGE, "-f", "deploy/postgres.Dockerfile", "deploy",
-           timeout=900)
+        sh(
+            "docker",
+            "build",
+            "--network",
+            "host",
+            "-q",
+            "-t",
+            DB_IMAGE,
+            "-f",
+            "deploy/postgres.Dockerfile",
+            "deploy",
+            timeout=900,
+        )
         figures["db_image"] = DB_IMAGE
     figures["build_s"] = round(time.monotonic() - started, 1)
     size = int(sh("docker", "image", "inspect", "-f", "{{.Size}}", IMAGE).stdout.strip())
@@ -111,9 +145,14 @@ def images() -> dict:
 
 @pytest.fixture(scope="module")
 def stack(images):
-    env = {**os.environ, "RLHF_IMAGE": IMAGE, "RLHF_DB_IMAGE": images["db_image"],
-           "RLHF_DEPLOY_API_PORT": str(free_port()), "RLHF_DEPLOY_DB_PORT": str(free_port()),
-           "POSTGRES_PASSWORD": "deploy-test-pw"}
+    env = {
+        **os.environ,
+        "RLHF_IMAGE": IMAGE,
+        "RLHF_DB_IMAGE": images["db_image"],
+        "RLHF_DEPLOY_API_PORT": str(free_port()),
+        "RLHF_DEPLOY_DB_PORT": str(free_port()),
+        "POSTGRES_PASSWORD": "deploy-test-pw",
+    }
     env.pop("RLHF_TOKEN", None)
     down = [*COMPOSE, "--profile", "teacher", "down", "-v", "--remove-orphans", "-t", "5"]
     sh(*down, env=env, check=False)  # anything a killed earlier run left
@@ -182,15 +221,18 @@ def test_the_stack_builds_runs_and_keeps_its_data(images, stack):
 
     compose(env, "up", "-d", "db", "api")
     figures["first_up_s"] = round(wait_healthy(base), 1)
-    version = compose(env, "exec", "-T", "db", "psql", "-U", "rlhf", "-d", "rlhf", "-tAc",
-                      "select version_num from alembic_version").strip()
+    version = compose(
+        env, "exec", "-T", "db", "psql", "-U", "rlhf", "-d", "rlhf", "-tAc", "select version_num from alembic_version"
+    ).strip()
     assert version == alembic_head(), f"the database is at {version!r}, not at the migrations' head"
 
     # One token through `run` (the first-start path); the other two through `exec`, since on a
     # storage driver that copies (vfs) every new container costs a copy of the image.
     admin = make_token(env, "admin", "admin", how="run")
-    tokens = {"RLHF_TRAINER_TOKEN": make_token(env, "trainer", "trainer", how="exec"),
-              "RLHF_TEACHER_TOKEN": make_token(env, "teacher", "oracle", how="exec")}
+    tokens = {
+        "RLHF_TRAINER_TOKEN": make_token(env, "trainer", "trainer", how="exec"),
+        "RLHF_TEACHER_TOKEN": make_token(env, "teacher", "oracle", how="exec"),
+    }
     env.update(tokens)
     client = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {admin}"}, timeout=30)
 

@@ -15,8 +15,19 @@ from tests.e2e.test_system import System, wait_for
 from trainer.render import decode_frames
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-HOPPER = ["--preset", "tiny", "--env", "Hopper-v5", "--scheme", "duo", "--steps", "1600", "--no-progress",
-          "--video-size", "96"]
+HOPPER = [
+    "--preset",
+    "tiny",
+    "--env",
+    "Hopper-v5",
+    "--scheme",
+    "duo",
+    "--steps",
+    "1600",
+    "--no-progress",
+    "--video-size",
+    "96",
+]
 
 PLAYS = """() => { const v = document.getElementById('v');
   return v.readyState >= 2 && v.duration > 0 && v.videoWidth === 96 && !v.paused && v.currentTime > 0.2; }"""
@@ -33,8 +44,19 @@ def system(request, tmp_path):
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
 def test_hopper_trains_through_the_service_and_its_videos_play_in_chromium(system, tmp_path):
     system.teacher()
-    trainer = system.spawn(["train", *HOPPER, "--server", system.service.url, "--token", system.trainer_token,
-                            "--out", str(tmp_path / "run")], "trainer.log")
+    trainer = system.spawn(
+        [
+            "train",
+            *HOPPER,
+            "--server",
+            system.service.url,
+            "--token",
+            system.trainer_token,
+            "--out",
+            str(tmp_path / "run"),
+        ],
+        "trainer.log",
+    )
     wait_for(trainer, 420, system)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     run_id = json.loads((tmp_path / "run" / "service-run.json").read_text())["run_id"]
@@ -55,8 +77,10 @@ def test_hopper_trains_through_the_service_and_its_videos_play_in_chromium(syste
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--no-sandbox", "--disable-gpu", "--no-first-run", "--autoplay-policy=no-user-gesture-required"])
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--no-first-run", "--autoplay-policy=no-user-gesture-required"],
+        )
         try:
             page = browser.new_page()
             for url in urls[:2]:

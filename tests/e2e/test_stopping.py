@@ -32,14 +32,30 @@ def wait_for_tree(pid: int, wanted: int, timeout_s: float, why) -> set[int]:
     pytest.fail(f"the process tree never grew to {wanted}: {[command_line(p) for p in descendants(pid)]}\n{why()}")
 
 
-@pytest.mark.parametrize(("signum", "teacher"), [
-    pytest.param(signal.SIGTERM, False, id="SIGTERM"),
-    pytest.param(signal.SIGINT, True, id="SIGINT-with-a-paced-teacher"),
-    pytest.param(signal.SIGKILL, True, id="SIGKILL-with-a-paced-teacher"),
-])
+@pytest.mark.parametrize(
+    ("signum", "teacher"),
+    [
+        pytest.param(signal.SIGTERM, False, id="SIGTERM"),
+        pytest.param(signal.SIGINT, True, id="SIGINT-with-a-paced-teacher"),
+        pytest.param(signal.SIGKILL, True, id="SIGKILL-with-a-paced-teacher"),
+    ],
+)
 def test_a_signal_to_the_demo_alone_ends_everything_it_started(tmp_path, signum, teacher):
-    args = [sys.executable, "-m", "server", "demo", "--preset", "tiny", "--steps", "200000", "--port", str(free_port()),
-            "--data-dir", str(tmp_path), *(["--teacher", "oracle", "--pace", "2"] if teacher else [])]
+    args = [
+        sys.executable,
+        "-m",
+        "server",
+        "demo",
+        "--preset",
+        "tiny",
+        "--steps",
+        "200000",
+        "--port",
+        str(free_port()),
+        "--data-dir",
+        str(tmp_path),
+        *(["--teacher", "oracle", "--pace", "2"] if teacher else []),
+    ]
     demo = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
 
     def logs() -> str:

@@ -91,10 +91,14 @@ def test_true_rewards_only_for_teacher_and_admin(api):
 
 def test_video_metadata_for_all_and_reference_reward_for_teachers(api):
     run = api.create_run()
-    query = {"segments": [segments(0, 5, [1.0] * 5), segments(10, 5, [0.0] * 5)],
-             "video": {"width": 224, "height": 224, "fps": 30, "frames": 5}, "reference_step_reward": 0.42}
-    batch = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [query, query]},
-                            headers=auth(api.trainer)).json()
+    query = {
+        "segments": [segments(0, 5, [1.0] * 5), segments(10, 5, [0.0] * 5)],
+        "video": {"width": 224, "height": 224, "fps": 30, "frames": 5},
+        "reference_step_reward": 0.42,
+    }
+    batch = api.client.post(
+        f"/api/v1/runs/{run['id']}/batches", json={"queries": [query, query]}, headers=auth(api.trainer)
+    ).json()
     for q in batch["queries"]:
         for side in ("left", "right"):
             assert api.upload(q["id"], side, fake_mp4(f"{q['id']}{side}")).status_code == 200
@@ -219,7 +223,10 @@ def test_finishing_a_run_closes_its_open_batches(api):
     assert done.status_code == 200 and done.json()["status"] == "finished"
     (batch,) = api.client.get(f"/api/v1/runs/{run['id']}/batches", headers=auth(api.admin)).json()
     assert batch["status"] == "closed"
-    statuses = {q["id"]: q["status"] for q in api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()["queries"]}
+    statuses = {
+        q["id"]: q["status"]
+        for q in api.client.get(f"/api/v1/batches/{batch['id']}", headers=auth(api.admin)).json()["queries"]
+    }
     assert statuses == {labelled["id"]: "labeled", waiting["id"]: "expired"}
     assert api.next(api.teacher).status_code == 204  # nothing of a finished run is handed out
 
@@ -429,7 +436,9 @@ def test_annotator_tokens_and_revocation(api):
     token = made.json()["token"]
     assert api.client.get("/api/v1/me", headers=auth(token)).json()["name"] == "bob"
     names = [a["name"] for a in api.client.get("/api/v1/annotators", headers=auth(api.admin)).json()]
-    assert "bob" in names and all("token" not in a for a in api.client.get("/api/v1/annotators", headers=auth(api.admin)).json())
+    assert "bob" in names and all(
+        "token" not in a for a in api.client.get("/api/v1/annotators", headers=auth(api.admin)).json()
+    )
     revoked = api.client.post(f"/api/v1/annotators/{made.json()['id']}/revoke", headers=auth(api.admin))
     assert revoked.status_code == 200 and revoked.json()["revoked_at"] is not None
     assert api.client.get("/api/v1/me", headers=auth(token)).status_code == 401

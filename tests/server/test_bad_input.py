@@ -66,8 +66,14 @@ class World:
         """A JSON body sent as text: how NaN, Infinity and broken JSON get through the client."""
         return self.req(method, url, who, content=text.encode(), headers=JSON_TYPE)
 
-    def upload(self, query_id: Any, side: str = "left", data: Any = None, content_type: str | None = "video/mp4",
-               who: str = "trainer") -> dict:
+    def upload(
+        self,
+        query_id: Any,
+        side: str = "left",
+        data: Any = None,
+        content_type: str | None = "video/mp4",
+        who: str = "trainer",
+    ) -> dict:
         headers = {"Content-Type": content_type} if content_type else {}
         data = fake_mp4(f"new-{query_id}-{side}") if data is None else data
         return self.req("PUT", f"/api/v1/queries/{query_id}/videos/{side}", who, content=data, headers=headers)
@@ -80,7 +86,9 @@ class World:
 
     @cached_property
     def revoked_annotator(self) -> dict:
-        made = self.client.post("/api/v1/annotators", json={"name": "gone", "role": "labeler"}, headers=auth(self.api.admin))
+        made = self.client.post(
+            "/api/v1/annotators", json={"name": "gone", "role": "labeler"}, headers=auth(self.api.admin)
+        )
         assert made.status_code == 201, made.text
         revoked = self.client.post(f"/api/v1/annotators/{made.json()['id']}/revoke", headers=auth(self.api.admin))
         assert revoked.status_code == 200, revoked.text
@@ -109,8 +117,9 @@ class World:
 
     @cached_property
     def other_run(self) -> int:
-        made = self.client.post("/api/v1/runs", json={"env": "cheetah_run", "method": "pebble"},
-                                headers=auth(self.other_trainer))
+        made = self.client.post(
+            "/api/v1/runs", json={"env": "cheetah_run", "method": "pebble"}, headers=auth(self.other_trainer)
+        )
         assert made.status_code == 201, made.text
         return made.json()["id"]
 
@@ -232,7 +241,8 @@ def snapshot(api: Api) -> dict:
             "runs": sorted(tuple(row) for row in session.execute(select(Run.id, Run.status, Run.progress_step))),
             "batches": sorted(tuple(row) for row in session.execute(select(Batch.id, Batch.status))),
             "queries": sorted(
-                tuple(row) for row in session.execute(
+                tuple(row)
+                for row in session.execute(
                     select(Query.id, Query.status, Query.n_labels, Query.n_skips, Query.video_first, Query.video_second)
                 )
             ),
@@ -253,7 +263,9 @@ def detail_text(body: dict) -> str:
 def send_rejected(api: Api, request: dict, status: int, fragment: str, before: dict | None = None) -> httpx.Response:
     before = snapshot(api) if before is None else before
     response = api.client.request(**request)
-    assert response.status_code == status, f"{request['method']} {request['url']}: {response.status_code} {response.text}"
+    assert response.status_code == status, (
+        f"{request['method']} {request['url']}: {response.status_code} {response.text}"
+    )
     body = response.json()
     assert "detail" in body and body["detail"], body
     assert fragment.lower() in detail_text(body).lower(), f"{fragment!r} not in {detail_text(body)!r}"
@@ -298,8 +310,13 @@ def every_endpoint(w: World) -> Iterator[dict]:
     yield w.req("GET", f"/api/v1/runs/{w.run}/stats", None)
     yield w.req("PUT", f"/api/v1/runs/{w.run}/progress", None, json={"step": 10, "updates": 9})
     yield w.req("GET", f"/api/v1/runs/{w.run}/pace", None)
-    yield w.req("PUT", f"/api/v1/runs/{w.run}/evaluations/5000/video?queries=10&labels=10", None,
-                content=fake_mp4("policy"), headers={"Content-Type": "video/mp4"})
+    yield w.req(
+        "PUT",
+        f"/api/v1/runs/{w.run}/evaluations/5000/video?queries=10&labels=10",
+        None,
+        content=fake_mp4("policy"),
+        headers={"Content-Type": "video/mp4"},
+    )
     yield w.req("GET", f"/api/v1/runs/{w.run}/evaluations", None)
     yield w.req("GET", "/api/v1/queries/next", None)
     yield w.req("GET", "/api/v1/queries/waiting", None)
@@ -345,8 +362,16 @@ def test_a_wrong_session_cookie_is_401(world):
             api.client.cookies.clear()
 
 
-@pytest.mark.parametrize("value", [b"1.0.9999999999.\xc3\xa9", "\u00b2.0.9999999999.abc".encode(), b"1.0.\xb2\xb2.abc",
-                                   b"9" * 5000 + b".0.9999999999.abc", b"1." + b"9" * 5000 + b".9999999999.abc"])
+@pytest.mark.parametrize(
+    "value",
+    [
+        b"1.0.9999999999.\xc3\xa9",
+        "\u00b2.0.9999999999.abc".encode(),
+        b"1.0.\xb2\xb2.abc",
+        b"9" * 5000 + b".0.9999999999.abc",
+        b"1." + b"9" * 5000 + b".9999999999.abc",
+    ],
+)
 def test_a_session_cookie_beyond_ascii_or_too_long_is_401_not_500(world, value):
     response = world.api.client.get("/api/v1/me", headers={"cookie": b"rlhf_session=" + value})
     assert response.status_code == 401 and "session has expired or is invalid" in response.text
@@ -362,69 +387,182 @@ def test_a_video_signature_beyond_ascii_is_403_not_500(world):
 NEEDS = "may not do this; needs one of"
 
 ROLE_CASES = [
-    case("labeler-creates-run", 403, "role 'labeler' " + NEEDS,
-         lambda w: w.req("POST", "/api/v1/runs", "labeler", json={"env": "walker_walk", "method": "duo"})),
-    case("teacher-creates-run", 403, "role 'teacher' " + NEEDS,
-         lambda w: w.req("POST", "/api/v1/runs", "teacher", json={"env": "walker_walk", "method": "duo"})),
+    case(
+        "labeler-creates-run",
+        403,
+        "role 'labeler' " + NEEDS,
+        lambda w: w.req("POST", "/api/v1/runs", "labeler", json={"env": "walker_walk", "method": "duo"}),
+    ),
+    case(
+        "teacher-creates-run",
+        403,
+        "role 'teacher' " + NEEDS,
+        lambda w: w.req("POST", "/api/v1/runs", "teacher", json={"env": "walker_walk", "method": "duo"}),
+    ),
     case("labeler-lists-runs", 403, "role 'labeler'", lambda w: w.req("GET", "/api/v1/runs", "labeler")),
     case("labeler-reads-run", 403, "role 'labeler'", lambda w: w.req("GET", f"/api/v1/runs/{w.run}", "labeler")),
-    case("labeler-finishes-run", 403, "role 'labeler'",
-         lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", "labeler", json={"status": "finished"})),
-    case("labeler-posts-metrics", 403, "role 'labeler'",
-         lambda w: w.req("POST", f"/api/v1/runs/{w.run}/metrics", "labeler", json={"step": 1, "values": {"x": 1}})),
-    case("labeler-reads-metrics", 403, "role 'labeler'",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/metrics", "labeler")),
-    case("teacher-posts-batch", 403, "role 'teacher'",
-         lambda w: w.req("POST", f"/api/v1/runs/{w.run}/batches", "teacher",
-                         json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]})),
-    case("labeler-lists-batches", 403, "role 'labeler'",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/batches", "labeler")),
-    case("labeler-reads-label-feed", 403, "role 'labeler'",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", "labeler")),
-    case("teacher-reads-label-feed", 403, "role 'teacher'",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", "teacher")),
-    case("labeler-exports", 403, "role 'labeler' " + NEEDS + ": admin",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/export", "labeler")),
-    case("trainer-exports", 403, "role 'trainer' " + NEEDS + ": admin",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/export", "trainer")),
+    case(
+        "labeler-finishes-run",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", "labeler", json={"status": "finished"}),
+    ),
+    case(
+        "labeler-posts-metrics",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("POST", f"/api/v1/runs/{w.run}/metrics", "labeler", json={"step": 1, "values": {"x": 1}}),
+    ),
+    case(
+        "labeler-reads-metrics",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/metrics", "labeler"),
+    ),
+    case(
+        "teacher-posts-batch",
+        403,
+        "role 'teacher'",
+        lambda w: w.req(
+            "POST",
+            f"/api/v1/runs/{w.run}/batches",
+            "teacher",
+            json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]},
+        ),
+    ),
+    case(
+        "labeler-lists-batches",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/batches", "labeler"),
+    ),
+    case(
+        "labeler-reads-label-feed",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", "labeler"),
+    ),
+    case(
+        "teacher-reads-label-feed",
+        403,
+        "role 'teacher'",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", "teacher"),
+    ),
+    case(
+        "labeler-exports",
+        403,
+        "role 'labeler' " + NEEDS + ": admin",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/export", "labeler"),
+    ),
+    case(
+        "trainer-exports",
+        403,
+        "role 'trainer' " + NEEDS + ": admin",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/export", "trainer"),
+    ),
     case("labeler-reads-batch", 403, "role 'labeler'", lambda w: w.req("GET", f"/api/v1/batches/{w.batch}", "labeler")),
-    case("labeler-closes-batch", 403, "role 'labeler'",
-         lambda w: w.req("POST", f"/api/v1/batches/{w.batch}/close", "labeler")),
-    case("trainer-calls-next", 403, "role 'trainer' " + NEEDS, lambda w: w.req("GET", "/api/v1/queries/next", "trainer")),
-    case("trainer-posts-label", 403, "role 'trainer'",
-         lambda w: w.req("POST", f"/api/v1/queries/{w.unassigned}/labels", "trainer", json={"choice": "left"})),
+    case(
+        "labeler-closes-batch",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("POST", f"/api/v1/batches/{w.batch}/close", "labeler"),
+    ),
+    case(
+        "trainer-calls-next", 403, "role 'trainer' " + NEEDS, lambda w: w.req("GET", "/api/v1/queries/next", "trainer")
+    ),
+    case(
+        "trainer-posts-label",
+        403,
+        "role 'trainer'",
+        lambda w: w.req("POST", f"/api/v1/queries/{w.unassigned}/labels", "trainer", json={"choice": "left"}),
+    ),
     case("labeler-uploads-video", 403, "role 'labeler'", lambda w: w.upload(w.pending, who="labeler")),
-    case("trainer-creates-annotator", 403, "role 'trainer' " + NEEDS + ": admin",
-         lambda w: w.req("POST", "/api/v1/annotators", "trainer", json={"name": "mallory", "role": "admin"})),
-    case("labeler-creates-annotator", 403, "role 'labeler'",
-         lambda w: w.req("POST", "/api/v1/annotators", "labeler", json={"name": "mallory", "role": "labeler"})),
+    case(
+        "trainer-creates-annotator",
+        403,
+        "role 'trainer' " + NEEDS + ": admin",
+        lambda w: w.req("POST", "/api/v1/annotators", "trainer", json={"name": "mallory", "role": "admin"}),
+    ),
+    case(
+        "labeler-creates-annotator",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("POST", "/api/v1/annotators", "labeler", json={"name": "mallory", "role": "labeler"}),
+    ),
     case("trainer-lists-annotators", 403, "role 'trainer'", lambda w: w.req("GET", "/api/v1/annotators", "trainer")),
-    case("labeler-revokes", 403, "role 'labeler'",
-         lambda w: w.req("POST", f"/api/v1/annotators/{w.admin_id}/revoke", "labeler")),
+    case(
+        "labeler-revokes",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("POST", f"/api/v1/annotators/{w.admin_id}/revoke", "labeler"),
+    ),
     # a trainer and another trainer's things
-    case("trainer-reads-other-run", 403, "belongs to another trainer",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}")),
-    case("trainer-finishes-other-run", 403, "belongs to another trainer",
-         lambda w: w.req("PATCH", f"/api/v1/runs/{w.other_run}", json={"status": "stopped"})),
-    case("trainer-posts-other-metrics", 403, "belongs to another trainer",
-         lambda w: w.req("POST", f"/api/v1/runs/{w.other_run}/metrics", json={"step": 1, "values": {"x": 1}})),
-    case("trainer-posts-other-batch", 403, "belongs to another trainer",
-         lambda w: w.req("POST", f"/api/v1/runs/{w.other_run}/batches",
-                         json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]})),
-    case("trainer-reads-other-feed", 403, "belongs to another trainer",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}/labels")),
+    case(
+        "trainer-reads-other-run",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}"),
+    ),
+    case(
+        "trainer-finishes-other-run",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("PATCH", f"/api/v1/runs/{w.other_run}", json={"status": "stopped"}),
+    ),
+    case(
+        "trainer-posts-other-metrics",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("POST", f"/api/v1/runs/{w.other_run}/metrics", json={"step": 1, "values": {"x": 1}}),
+    ),
+    case(
+        "trainer-posts-other-batch",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req(
+            "POST",
+            f"/api/v1/runs/{w.other_run}/batches",
+            json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]},
+        ),
+    ),
+    case(
+        "trainer-reads-other-feed",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}/labels"),
+    ),
     case("trainer-uploads-to-other-query", 403, "belongs to another trainer", lambda w: w.upload(w.other_query)),
-    case("other-trainer-reads-batch", 403, "belongs to another trainer",
-         lambda w: w.req("GET", f"/api/v1/batches/{w.batch}", "other_trainer")),
-    case("other-trainer-closes-batch", 403, "belongs to another trainer",
-         lambda w: w.req("POST", f"/api/v1/batches/{w.batch}/close", "other_trainer")),
-    case("labeler-reports-progress", 403, "role 'labeler'",
-         lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", "labeler", json={"step": 1, "updates": 1})),
-    case("trainer-reports-other-progress", 403, "belongs to another trainer",
-         lambda w: w.req("PUT", f"/api/v1/runs/{w.other_run}/progress", json={"step": 1, "updates": 1})),
+    case(
+        "other-trainer-reads-batch",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("GET", f"/api/v1/batches/{w.batch}", "other_trainer"),
+    ),
+    case(
+        "other-trainer-closes-batch",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("POST", f"/api/v1/batches/{w.batch}/close", "other_trainer"),
+    ),
+    case(
+        "labeler-reports-progress",
+        403,
+        "role 'labeler'",
+        lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", "labeler", json={"step": 1, "updates": 1}),
+    ),
+    case(
+        "trainer-reports-other-progress",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("PUT", f"/api/v1/runs/{w.other_run}/progress", json={"step": 1, "updates": 1}),
+    ),
     case("teacher-reads-pace", 403, "role 'teacher'", lambda w: w.req("GET", f"/api/v1/runs/{w.run}/pace", "teacher")),
-    case("trainer-reads-other-pace", 403, "belongs to another trainer",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}/pace")),
+    case(
+        "trainer-reads-other-pace",
+        403,
+        "belongs to another trainer",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.other_run}/pace"),
+    ),
 ]
 
 
@@ -441,74 +579,208 @@ ID_CASES = [
     case("run-id-string", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/abc")),
     case("run-id-float", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/1.5")),
     case("run-id-unknown", 404, f"run {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/runs/{MISSING}")),
-    case("run-id-zero", 422, "path.run_id: Input should be greater than or equal to 1", lambda w: w.req("GET", "/api/v1/runs/0")),
+    case(
+        "run-id-zero",
+        422,
+        "path.run_id: Input should be greater than or equal to 1",
+        lambda w: w.req("GET", "/api/v1/runs/0"),
+    ),
     case("run-id-past-int32", 422, "path.run_id: " + TOO_BIG, lambda w: w.req("GET", f"/api/v1/runs/{INT32_MAX + 1}")),
     case("run-id-past-int64", 422, "path.run_id: " + TOO_BIG, lambda w: w.req("GET", f"/api/v1/runs/{BIG}")),
-    case("patch-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("PATCH", f"/api/v1/runs/{MISSING}", json={"status": "finished"})),
-    case("metrics-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("POST", f"/api/v1/runs/{MISSING}/metrics", json={"step": 1, "values": {"x": 1}})),
-    case("metrics-run-id-string", 422, "path.run_id: " + NOT_INT,
-         lambda w: w.req("POST", "/api/v1/runs/one/metrics", json={"step": 1, "values": {"x": 1}})),
-    case("read-metrics-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/metrics")),
-    case("batch-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("POST", f"/api/v1/runs/{MISSING}/batches",
-                         json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]})),
-    case("batch-huge-run-id", 422, "path.run_id: " + TOO_BIG,
-         lambda w: w.req("POST", f"/api/v1/runs/{BIG}/batches",
-                         json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]})),
-    case("list-batches-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/batches")),
-    case("feed-unknown-run", 404, f"run {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/labels")),
+    case(
+        "patch-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("PATCH", f"/api/v1/runs/{MISSING}", json={"status": "finished"}),
+    ),
+    case(
+        "metrics-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("POST", f"/api/v1/runs/{MISSING}/metrics", json={"step": 1, "values": {"x": 1}}),
+    ),
+    case(
+        "metrics-run-id-string",
+        422,
+        "path.run_id: " + NOT_INT,
+        lambda w: w.req("POST", "/api/v1/runs/one/metrics", json={"step": 1, "values": {"x": 1}}),
+    ),
+    case(
+        "read-metrics-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/metrics"),
+    ),
+    case(
+        "batch-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req(
+            "POST",
+            f"/api/v1/runs/{MISSING}/batches",
+            json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]},
+        ),
+    ),
+    case(
+        "batch-huge-run-id",
+        422,
+        "path.run_id: " + TOO_BIG,
+        lambda w: w.req(
+            "POST",
+            f"/api/v1/runs/{BIG}/batches",
+            json={"queries": [{"segments": [{"start_step": 0, "length": 1}] * 2}]},
+        ),
+    ),
+    case(
+        "list-batches-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/batches"),
+    ),
+    case(
+        "feed-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/labels"),
+    ),
     case("feed-run-id-string", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/x/labels")),
-    case("feed-after-negative", 422, "query.after: Input should be greater than or equal to 0",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": -1})),
-    case("feed-after-string", 422, "query.after: " + NOT_INT,
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": "latest"})),
-    case("feed-after-huge", 422, "query.after: " + TOO_BIG,
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": INT32_MAX + 1})),
-    case("feed-limit-zero", 422, "query.limit: Input should be greater than or equal to 1",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 0})),
-    case("feed-limit-too-big", 422, "query.limit: Input should be less than or equal to 10000",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 10_001})),
-    case("progress-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("PUT", f"/api/v1/runs/{MISSING}/progress", json={"step": 1, "updates": 1})),
-    case("progress-negative-step", 422, "body.step: Input should be greater than or equal to 0",
-         lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", json={"step": -5, "updates": 1})),
-    case("progress-of-a-finished-run", 409, "is finished: it takes no progress reports",
-         lambda w: w.req("PUT", f"/api/v1/runs/{w.finished_run}/progress", json={"step": 1, "updates": 1})),
-    case("pace-unknown-run", 404, f"run {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/pace")),
-    case("pace-window-too-short", 422, "query.window_s: Input should be greater than or equal to 60",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/pace", params={"window_s": 1})),
-    case("export-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/export", "admin")),
-    case("export-run-id-string", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/x/export", "admin")),
+    case(
+        "feed-after-negative",
+        422,
+        "query.after: Input should be greater than or equal to 0",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": -1}),
+    ),
+    case(
+        "feed-after-string",
+        422,
+        "query.after: " + NOT_INT,
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": "latest"}),
+    ),
+    case(
+        "feed-after-huge",
+        422,
+        "query.after: " + TOO_BIG,
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"after": INT32_MAX + 1}),
+    ),
+    case(
+        "feed-limit-zero",
+        422,
+        "query.limit: Input should be greater than or equal to 1",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 0}),
+    ),
+    case(
+        "feed-limit-too-big",
+        422,
+        "query.limit: Input should be less than or equal to 10000",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/labels", params={"limit": 10_001}),
+    ),
+    case(
+        "progress-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("PUT", f"/api/v1/runs/{MISSING}/progress", json={"step": 1, "updates": 1}),
+    ),
+    case(
+        "progress-negative-step",
+        422,
+        "body.step: Input should be greater than or equal to 0",
+        lambda w: w.req("PUT", f"/api/v1/runs/{w.run}/progress", json={"step": -5, "updates": 1}),
+    ),
+    case(
+        "progress-of-a-finished-run",
+        409,
+        "is finished: it takes no progress reports",
+        lambda w: w.req("PUT", f"/api/v1/runs/{w.finished_run}/progress", json={"step": 1, "updates": 1}),
+    ),
+    case(
+        "pace-unknown-run", 404, f"run {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/pace")
+    ),
+    case(
+        "pace-window-too-short",
+        422,
+        "query.window_s: Input should be greater than or equal to 60",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/pace", params={"window_s": 1}),
+    ),
+    case(
+        "export-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("GET", f"/api/v1/runs/{MISSING}/export", "admin"),
+    ),
+    case(
+        "export-run-id-string", 422, "path.run_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/runs/x/export", "admin")
+    ),
     case("batch-id-string", 422, "path.batch_id: " + NOT_INT, lambda w: w.req("GET", "/api/v1/batches/first")),
-    case("batch-id-unknown", 404, f"batch {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/batches/{MISSING}")),
+    case(
+        "batch-id-unknown", 404, f"batch {MISSING} does not exist", lambda w: w.req("GET", f"/api/v1/batches/{MISSING}")
+    ),
     case("batch-id-huge", 422, "path.batch_id: " + TOO_BIG, lambda w: w.req("GET", f"/api/v1/batches/{BIG}")),
-    case("close-unknown-batch", 404, f"batch {MISSING} does not exist",
-         lambda w: w.req("POST", f"/api/v1/batches/{MISSING}/close")),
-    case("next-run-id-string", 422, "query.run_id: " + NOT_INT,
-         lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": "latest"})),
-    case("next-run-id-zero", 422, "query.run_id: Input should be greater than or equal to 1",
-         lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": 0})),
-    case("next-run-id-huge", 422, "query.run_id: " + TOO_BIG,
-         lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": BIG})),
-    case("next-unknown-run", 404, f"run {MISSING} does not exist",
-         lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": MISSING})),
-    case("label-query-id-string", 422, "path.query_id: " + NOT_INT,
-         lambda w: w.req("POST", "/api/v1/queries/abc/labels", "labeler", json={"choice": "left"})),
-    case("label-unknown-query", 404, f"query {MISSING} does not exist",
-         lambda w: w.req("POST", f"/api/v1/queries/{MISSING}/labels", "labeler", json={"choice": "left"})),
-    case("label-huge-query-id", 422, "path.query_id: " + TOO_BIG,
-         lambda w: w.req("POST", f"/api/v1/queries/{BIG}/labels", "labeler", json={"choice": "left"})),
-    case("revoke-id-string", 422, "path.annotator_id: " + NOT_INT,
-         lambda w: w.req("POST", "/api/v1/annotators/bob/revoke", "admin")),
-    case("revoke-unknown-annotator", 404, f"annotator {MISSING} does not exist",
-         lambda w: w.req("POST", f"/api/v1/annotators/{MISSING}/revoke", "admin")),
-    case("revoke-huge-annotator-id", 422, "path.annotator_id: " + TOO_BIG,
-         lambda w: w.req("POST", f"/api/v1/annotators/{BIG}/revoke", "admin")),
+    case(
+        "close-unknown-batch",
+        404,
+        f"batch {MISSING} does not exist",
+        lambda w: w.req("POST", f"/api/v1/batches/{MISSING}/close"),
+    ),
+    case(
+        "next-run-id-string",
+        422,
+        "query.run_id: " + NOT_INT,
+        lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": "latest"}),
+    ),
+    case(
+        "next-run-id-zero",
+        422,
+        "query.run_id: Input should be greater than or equal to 1",
+        lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": 0}),
+    ),
+    case(
+        "next-run-id-huge",
+        422,
+        "query.run_id: " + TOO_BIG,
+        lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": BIG}),
+    ),
+    case(
+        "next-unknown-run",
+        404,
+        f"run {MISSING} does not exist",
+        lambda w: w.req("GET", "/api/v1/queries/next", "labeler", params={"run_id": MISSING}),
+    ),
+    case(
+        "label-query-id-string",
+        422,
+        "path.query_id: " + NOT_INT,
+        lambda w: w.req("POST", "/api/v1/queries/abc/labels", "labeler", json={"choice": "left"}),
+    ),
+    case(
+        "label-unknown-query",
+        404,
+        f"query {MISSING} does not exist",
+        lambda w: w.req("POST", f"/api/v1/queries/{MISSING}/labels", "labeler", json={"choice": "left"}),
+    ),
+    case(
+        "label-huge-query-id",
+        422,
+        "path.query_id: " + TOO_BIG,
+        lambda w: w.req("POST", f"/api/v1/queries/{BIG}/labels", "labeler", json={"choice": "left"}),
+    ),
+    case(
+        "revoke-id-string",
+        422,
+        "path.annotator_id: " + NOT_INT,
+        lambda w: w.req("POST", "/api/v1/annotators/bob/revoke", "admin"),
+    ),
+    case(
+        "revoke-unknown-annotator",
+        404,
+        f"annotator {MISSING} does not exist",
+        lambda w: w.req("POST", f"/api/v1/annotators/{MISSING}/revoke", "admin"),
+    ),
+    case(
+        "revoke-huge-annotator-id",
+        422,
+        "path.annotator_id: " + TOO_BIG,
+        lambda w: w.req("POST", f"/api/v1/annotators/{BIG}/revoke", "admin"),
+    ),
     case("unknown-path", 404, "Not Found", lambda w: w.req("GET", "/api/v1/nothing-here")),
 ]
 
@@ -536,31 +808,78 @@ def post_annotator(body: Any) -> Build:
 
 BODY_CASES = [
     # annotators
-    case("annotator-name-dotdot-path", 422, "body.name: Value error, " + NAME_RULE,
-         post_annotator({"name": "../etc/passwd", "role": "labeler"})),
-    case("annotator-name-slash", 422, "body.name: Value error, " + NAME_RULE, post_annotator({"name": "a/b", "role": "labeler"})),
-    case("annotator-name-backslash", 422, "body.name: Value error", post_annotator({"name": "a\\b", "role": "labeler"})),
-    case("annotator-name-newline", 422, "body.name: Value error", post_annotator({"name": "alice\n", "role": "labeler"})),
+    case(
+        "annotator-name-dotdot-path",
+        422,
+        "body.name: Value error, " + NAME_RULE,
+        post_annotator({"name": "../etc/passwd", "role": "labeler"}),
+    ),
+    case(
+        "annotator-name-slash",
+        422,
+        "body.name: Value error, " + NAME_RULE,
+        post_annotator({"name": "a/b", "role": "labeler"}),
+    ),
+    case(
+        "annotator-name-backslash", 422, "body.name: Value error", post_annotator({"name": "a\\b", "role": "labeler"})
+    ),
+    case(
+        "annotator-name-newline", 422, "body.name: Value error", post_annotator({"name": "alice\n", "role": "labeler"})
+    ),
     case("annotator-name-nul", 422, "body.name: Value error", post_annotator({"name": "al\x00ice", "role": "labeler"})),
-    case("annotator-name-empty", 422, "body.name: String should have at least 1 character",
-         post_annotator({"name": "", "role": "labeler"})),
-    case("annotator-name-too-long", 422, "body.name: String should have at most 64 characters",
-         post_annotator({"name": "a" * 65, "role": "labeler"})),
-    case("annotator-name-not-string", 422, "body.name: Input should be a valid string",
-         post_annotator({"name": 7, "role": "labeler"})),
-    case("annotator-unknown-role", 422, "body.role: Input should be 'admin', 'trainer', 'labeler' or 'teacher'",
-         post_annotator({"name": "bob", "role": "root"})),
+    case(
+        "annotator-name-empty",
+        422,
+        "body.name: String should have at least 1 character",
+        post_annotator({"name": "", "role": "labeler"}),
+    ),
+    case(
+        "annotator-name-too-long",
+        422,
+        "body.name: String should have at most 64 characters",
+        post_annotator({"name": "a" * 65, "role": "labeler"}),
+    ),
+    case(
+        "annotator-name-not-string",
+        422,
+        "body.name: Input should be a valid string",
+        post_annotator({"name": 7, "role": "labeler"}),
+    ),
+    case(
+        "annotator-unknown-role",
+        422,
+        "body.role: Input should be 'admin', 'trainer', 'labeler' or 'teacher'",
+        post_annotator({"name": "bob", "role": "root"}),
+    ),
     case("annotator-missing-role", 422, "body.role: " + REQUIRED, post_annotator({"name": "bob"})),
-    case("annotator-extra-field", 422, "body.token: " + EXTRA,
-         post_annotator({"name": "bob", "role": "labeler", "token": "rlhf_mine"})),
-    case("annotator-body-list", 422, "body: Input should be a valid dictionary",
-         post_annotator([{"name": "bob", "role": "labeler"}])),
-    case("annotator-revoke-self", 409, "cannot revoke their own token",
-         lambda w: w.req("POST", f"/api/v1/annotators/{w.admin_id}/revoke", "admin")),
-    case("annotator-revoke-twice", 409, "already revoked",
-         lambda w: w.req("POST", f"/api/v1/annotators/{w.revoked_annotator['id']}/revoke", "admin")),
+    case(
+        "annotator-extra-field",
+        422,
+        "body.token: " + EXTRA,
+        post_annotator({"name": "bob", "role": "labeler", "token": "rlhf_mine"}),
+    ),
+    case(
+        "annotator-body-list",
+        422,
+        "body: Input should be a valid dictionary",
+        post_annotator([{"name": "bob", "role": "labeler"}]),
+    ),
+    case(
+        "annotator-revoke-self",
+        409,
+        "cannot revoke their own token",
+        lambda w: w.req("POST", f"/api/v1/annotators/{w.admin_id}/revoke", "admin"),
+    ),
+    case(
+        "annotator-revoke-twice",
+        409,
+        "already revoked",
+        lambda w: w.req("POST", f"/api/v1/annotators/{w.revoked_annotator['id']}/revoke", "admin"),
+    ),
     # runs
-    case("run-name-dotdot-path", 422, "body.name: Value error, " + NAME_RULE, post_run({**RUN, "name": "../etc/passwd"})),
+    case(
+        "run-name-dotdot-path", 422, "body.name: Value error, " + NAME_RULE, post_run({**RUN, "name": "../etc/passwd"})
+    ),
     case("run-name-slash", 422, "body.name: Value error, " + NAME_RULE, post_run({**RUN, "name": "a/b"})),
     case("run-name-dotdot", 422, "body.name: Value error", post_run({**RUN, "name": "x..y"})),
     case("run-name-newline", 422, "body.name: Value error", post_run({**RUN, "name": "run\n"})),
@@ -570,28 +889,74 @@ BODY_CASES = [
     case("run-extra-field", 422, "body.owner_id: " + EXTRA, post_run({**RUN, "owner_id": 1})),
     case("run-body-list", 422, "body: Input should be a valid dictionary", post_run([RUN])),
     case("run-body-string", 422, "body: Input should be a valid dictionary", post_run("walker_walk")),
-    case("run-config-list", 422, "body.config: Input should be a valid dictionary", post_run({**RUN, "config": [1, 2]})),
-    case("run-labels-per-query-string", 422, "body.labels_per_query: " + NOT_INT,
-         post_run({**RUN, "labels_per_query": "two"})),
-    case("run-labels-per-query-zero", 422, "body.labels_per_query: Input should be greater than or equal to 1",
-         post_run({**RUN, "labels_per_query": 0})),
-    case("run-max-skips-too-big", 422, "body.max_skips: Input should be less than or equal to 100",
-         post_run({**RUN, "max_skips": 101})),
-    case("run-config-nan", 422, "body.config: Value error, must be JSON without NaN or infinity",
-         lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk", "method": "duo", "config": {"lr": NaN}}')),
-    case("run-config-too-large", 422, "body.config: Value error, too large", post_run({**RUN, "config": {"x": "y" * 70_000}})),
-    case("run-broken-json", 422, "JSON decode error", lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk",')),
+    case(
+        "run-config-list", 422, "body.config: Input should be a valid dictionary", post_run({**RUN, "config": [1, 2]})
+    ),
+    case(
+        "run-labels-per-query-string",
+        422,
+        "body.labels_per_query: " + NOT_INT,
+        post_run({**RUN, "labels_per_query": "two"}),
+    ),
+    case(
+        "run-labels-per-query-zero",
+        422,
+        "body.labels_per_query: Input should be greater than or equal to 1",
+        post_run({**RUN, "labels_per_query": 0}),
+    ),
+    case(
+        "run-max-skips-too-big",
+        422,
+        "body.max_skips: Input should be less than or equal to 100",
+        post_run({**RUN, "max_skips": 101}),
+    ),
+    case(
+        "run-config-nan",
+        422,
+        "body.config: Value error, must be JSON without NaN or infinity",
+        lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk", "method": "duo", "config": {"lr": NaN}}'),
+    ),
+    case(
+        "run-config-too-large",
+        422,
+        "body.config: Value error, too large",
+        post_run({**RUN, "config": {"x": "y" * 70_000}}),
+    ),
+    case(
+        "run-broken-json", 422, "JSON decode error", lambda w: w.raw("POST", "/api/v1/runs", '{"env": "walker_walk",')
+    ),
     # found by test_fuzz: FastAPI answered these two with a bare 400, which the contract has not
-    case("run-body-not-utf8", 422, "body: JSON decode error",
-         lambda w: w.req("POST", "/api/v1/runs", content=b'{"env": "walker_\xff", "method": "duo"}', headers=JSON_TYPE)),
-    case("run-body-nested-too-deeply", 422, "body: JSON decode error", lambda w: w.raw("POST", "/api/v1/runs", "[" * 100_000)),
+    case(
+        "run-body-not-utf8",
+        422,
+        "body: JSON decode error",
+        lambda w: w.req("POST", "/api/v1/runs", content=b'{"env": "walker_\xff", "method": "duo"}', headers=JSON_TYPE),
+    ),
+    case(
+        "run-body-nested-too-deeply",
+        422,
+        "body: JSON decode error",
+        lambda w: w.raw("POST", "/api/v1/runs", "[" * 100_000),
+    ),
     case("run-empty-body", 422, "body: " + REQUIRED, lambda w: w.req("POST", "/api/v1/runs")),
-    case("patch-run-unknown-status", 422, "body.status: Input should be 'running', 'finished', 'failed' or 'stopped'",
-         lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json={"status": "done"})),
-    case("patch-run-extra-field", 422, "body.name: " + EXTRA,
-         lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json={"status": "finished", "name": "renamed"})),
-    case("patch-run-list", 422, "body: Input should be a valid dictionary",
-         lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json=["finished"])),
+    case(
+        "patch-run-unknown-status",
+        422,
+        "body.status: Input should be 'running', 'finished', 'failed' or 'stopped'",
+        lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json={"status": "done"}),
+    ),
+    case(
+        "patch-run-extra-field",
+        422,
+        "body.name: " + EXTRA,
+        lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json={"status": "finished", "name": "renamed"}),
+    ),
+    case(
+        "patch-run-list",
+        422,
+        "body: Input should be a valid dictionary",
+        lambda w: w.req("PATCH", f"/api/v1/runs/{w.run}", json=["finished"]),
+    ),
 ]
 
 
@@ -615,34 +980,87 @@ FINITE = "Input should be a finite number"
 
 METRIC_CASES = [
     case("step-string", 422, "body.step: " + NOT_INT, post_metrics({"step": "ten", "values": {"loss": 1.0}})),
-    case("step-fraction", 422, "body.step: Input should be a valid integer, got a number with a fractional part",
-         post_metrics({"step": 1.5, "values": {"loss": 1.0}})),
-    case("step-negative", 422, "body.step: Input should be greater than or equal to 0",
-         post_metrics({"step": -1, "values": {"loss": 1.0}})),
+    case(
+        "step-fraction",
+        422,
+        "body.step: Input should be a valid integer, got a number with a fractional part",
+        post_metrics({"step": 1.5, "values": {"loss": 1.0}}),
+    ),
+    case(
+        "step-negative",
+        422,
+        "body.step: Input should be greater than or equal to 0",
+        post_metrics({"step": -1, "values": {"loss": 1.0}}),
+    ),
     case("step-too-big", 422, "body.step: " + TOO_BIG, post_metrics({"step": INT32_MAX + 1, "values": {"loss": 1.0}})),
     case("step-missing", 422, "body.step: " + REQUIRED, post_metrics({"values": {"loss": 1.0}})),
-    case("values-list", 422, "body.values: Input should be a valid dictionary",
-         post_metrics({"step": 1, "values": [["loss", 1.0]]})),
-    case("values-empty", 422, "body.values: Dictionary should have at least 1 item",
-         post_metrics({"step": 1, "values": {}})),
-    case("value-string", 422, "body.values.loss: Input should be a valid number",
-         post_metrics({"step": 1, "values": {"loss": "high"}})),
+    case(
+        "values-list",
+        422,
+        "body.values: Input should be a valid dictionary",
+        post_metrics({"step": 1, "values": [["loss", 1.0]]}),
+    ),
+    case(
+        "values-empty",
+        422,
+        "body.values: Dictionary should have at least 1 item",
+        post_metrics({"step": 1, "values": {}}),
+    ),
+    case(
+        "value-string",
+        422,
+        "body.values.loss: Input should be a valid number",
+        post_metrics({"step": 1, "values": {"loss": "high"}}),
+    ),
     case("value-nan", 422, "body.values.loss: " + FINITE, raw_metrics('{"step": 1, "values": {"loss": NaN}}')),
-    case("value-infinity", 422, "body.values.loss: " + FINITE, raw_metrics('{"step": 1, "values": {"loss": Infinity}}')),
+    case(
+        "value-infinity", 422, "body.values.loss: " + FINITE, raw_metrics('{"step": 1, "values": {"loss": Infinity}}')
+    ),
     case("value-minus-infinity", 422, FINITE, raw_metrics('{"step": 1, "values": {"ok": 1, "loss": -Infinity}}')),
     case("value-overflows-to-infinity", 422, FINITE, raw_metrics('{"step": 1, "values": {"loss": 1e999}}')),
-    case("metric-name-empty", 422, "String should have at least 1 character", post_metrics({"step": 1, "values": {"": 1.0}})),
-    case("metric-name-too-long", 422, "String should have at most 64 characters",
-         post_metrics({"step": 1, "values": {"x" * 65: 1.0}})),
-    case("metric-name-nul", 422, "Value error, must not contain control characters", post_metrics({"step": 1, "values": {"lo\x00ss": 1.0}})),
-    case("metrics-extra-field", 422, "body.wall_time: " + EXTRA,
-         post_metrics({"step": 1, "values": {"loss": 1.0}, "wall_time": 3})),
-    case("metrics-body-list", 422, "body: Input should be a valid dictionary", post_metrics([{"step": 1, "values": {"x": 1}}])),
+    case(
+        "metric-name-empty",
+        422,
+        "String should have at least 1 character",
+        post_metrics({"step": 1, "values": {"": 1.0}}),
+    ),
+    case(
+        "metric-name-too-long",
+        422,
+        "String should have at most 64 characters",
+        post_metrics({"step": 1, "values": {"x" * 65: 1.0}}),
+    ),
+    case(
+        "metric-name-nul",
+        422,
+        "Value error, must not contain control characters",
+        post_metrics({"step": 1, "values": {"lo\x00ss": 1.0}}),
+    ),
+    case(
+        "metrics-extra-field",
+        422,
+        "body.wall_time: " + EXTRA,
+        post_metrics({"step": 1, "values": {"loss": 1.0}, "wall_time": 3}),
+    ),
+    case(
+        "metrics-body-list",
+        422,
+        "body: Input should be a valid dictionary",
+        post_metrics([{"step": 1, "values": {"x": 1}}]),
+    ),
     case("metrics-empty-body", 422, "body: " + REQUIRED, lambda w: w.req("POST", f"/api/v1/runs/{w.run}/metrics")),
-    case("metric-name-newline", 422, "must not contain control characters",
-         post_metrics({"step": 1, "values": {"loss\n": 1.0}})),
-    case("read-metrics-name-nul", 422, "query.name.0: Value error, must not contain control characters",
-         lambda w: w.req("GET", f"/api/v1/runs/{w.run}/metrics", params={"name": "lo\x00ss"})),
+    case(
+        "metric-name-newline",
+        422,
+        "must not contain control characters",
+        post_metrics({"step": 1, "values": {"loss\n": 1.0}}),
+    ),
+    case(
+        "read-metrics-name-nul",
+        422,
+        "query.name.0: Value error, must not contain control characters",
+        lambda w: w.req("GET", f"/api/v1/runs/{w.run}/metrics", params={"name": "lo\x00ss"}),
+    ),
 ]
 
 
@@ -669,63 +1087,158 @@ def one_query(*segments: dict, **extra) -> dict:
 GOOD_PAIR = (seg(0), seg(10))
 
 BATCH_CASES = [
-    case("one-segment", 422, "body.queries.0.segments: List should have at least 2 items", post_batch(one_query(seg()))),
-    case("three-segments", 422, "body.queries.0.segments: List should have at most 2 items",
-         post_batch(one_query(seg(0), seg(5), seg(10)))),
+    case(
+        "one-segment", 422, "body.queries.0.segments: List should have at least 2 items", post_batch(one_query(seg()))
+    ),
+    case(
+        "three-segments",
+        422,
+        "body.queries.0.segments: List should have at most 2 items",
+        post_batch(one_query(seg(0), seg(5), seg(10))),
+    ),
     case("zero-queries", 422, "body.queries: List should have at least 1 item", post_batch({"queries": []})),
     case("no-queries-field", 422, "body.queries: " + REQUIRED, post_batch({})),
-    case("true-rewards-too-short", 422, "true_rewards has 2 values for a segment of length 3",
-         post_batch(one_query(seg(0, 3, true_rewards=[1.0, 0.0]), seg(10)))),
-    case("true-rewards-too-long", 422, "true_rewards has 4 values for a segment of length 3",
-         post_batch(one_query(seg(0), seg(10, 3, true_rewards=[0.0] * 4)))),
-    case("true-rewards-nan", 422, "body.queries.0.segments.0.true_rewards.1: " + FINITE,
-         lambda w: w.raw("POST", f"/api/v1/runs/{w.run}/batches",
-                         '{"queries": [{"segments": [{"start_step": 0, "length": 2, "true_rewards": [1.0, NaN]},'
-                         ' {"start_step": 9, "length": 2}]}]}')),
-    case("true-rewards-strings", 422, "true_rewards.0: Input should be a valid number",
-         post_batch(one_query(seg(0, 1, true_rewards=["one"]), seg(10, 1)))),
-    case("selection-nan", 422, "body.queries.0.selection: Value error, must be JSON without NaN or infinity",
-         lambda w: w.raw("POST", f"/api/v1/runs/{w.run}/batches",
-                         '{"queries": [{"segments": [{"start_step": 0, "length": 2}, {"start_step": 9, "length": 2}],'
-                         ' "selection": {"score": Infinity}}]}')),
-    case("selection-list", 422, "body.queries.0.selection: Input should be a valid dictionary",
-         post_batch(one_query(*GOOD_PAIR, selection=[0.5]))),
-    case("length-zero", 422, "segments.0.length: Input should be greater than or equal to 1", post_batch(one_query(seg(0, 0), seg(10)))),
+    case(
+        "true-rewards-too-short",
+        422,
+        "true_rewards has 2 values for a segment of length 3",
+        post_batch(one_query(seg(0, 3, true_rewards=[1.0, 0.0]), seg(10))),
+    ),
+    case(
+        "true-rewards-too-long",
+        422,
+        "true_rewards has 4 values for a segment of length 3",
+        post_batch(one_query(seg(0), seg(10, 3, true_rewards=[0.0] * 4))),
+    ),
+    case(
+        "true-rewards-nan",
+        422,
+        "body.queries.0.segments.0.true_rewards.1: " + FINITE,
+        lambda w: w.raw(
+            "POST",
+            f"/api/v1/runs/{w.run}/batches",
+            '{"queries": [{"segments": [{"start_step": 0, "length": 2, "true_rewards": [1.0, NaN]},'
+            ' {"start_step": 9, "length": 2}]}]}',
+        ),
+    ),
+    case(
+        "true-rewards-strings",
+        422,
+        "true_rewards.0: Input should be a valid number",
+        post_batch(one_query(seg(0, 1, true_rewards=["one"]), seg(10, 1))),
+    ),
+    case(
+        "selection-nan",
+        422,
+        "body.queries.0.selection: Value error, must be JSON without NaN or infinity",
+        lambda w: w.raw(
+            "POST",
+            f"/api/v1/runs/{w.run}/batches",
+            '{"queries": [{"segments": [{"start_step": 0, "length": 2}, {"start_step": 9, "length": 2}],'
+            ' "selection": {"score": Infinity}}]}',
+        ),
+    ),
+    case(
+        "selection-list",
+        422,
+        "body.queries.0.selection: Input should be a valid dictionary",
+        post_batch(one_query(*GOOD_PAIR, selection=[0.5])),
+    ),
+    case(
+        "length-zero",
+        422,
+        "segments.0.length: Input should be greater than or equal to 1",
+        post_batch(one_query(seg(0, 0), seg(10))),
+    ),
     case("length-string", 422, "segments.1.length: " + NOT_INT, post_batch(one_query(seg(0), seg(10, "five")))),
-    case("start-step-negative", 422, "segments.0.start_step: Input should be greater than or equal to 0",
-         post_batch(one_query(seg(-1), seg(10)))),
-    case("start-step-too-big", 422, "segments.0.start_step: " + TOO_BIG,
-         post_batch(one_query(seg(INT32_MAX + 1), seg(10)))),
-    case("episode-too-big", 422, "segments.0.episode: " + TOO_BIG,
-         post_batch(one_query(seg(0, episode=2**40), seg(10)))),
+    case(
+        "start-step-negative",
+        422,
+        "segments.0.start_step: Input should be greater than or equal to 0",
+        post_batch(one_query(seg(-1), seg(10))),
+    ),
+    case(
+        "start-step-too-big",
+        422,
+        "segments.0.start_step: " + TOO_BIG,
+        post_batch(one_query(seg(INT32_MAX + 1), seg(10))),
+    ),
+    case(
+        "episode-too-big", 422, "segments.0.episode: " + TOO_BIG, post_batch(one_query(seg(0, episode=2**40), seg(10)))
+    ),
     case("segment-extra-field", 422, "segments.0.reward: " + EXTRA, post_batch(one_query(seg(0, reward=1.0), seg(10)))),
     case("query-extra-field", 422, "body.queries.0.videos: " + EXTRA, post_batch(one_query(*GOOD_PAIR, videos={}))),
     case("batch-extra-field", 422, "body.index: " + EXTRA, post_batch({**one_query(*GOOD_PAIR), "index": 3})),
-    case("batch-step-negative", 422, "body.step: Input should be greater than or equal to 0",
-         post_batch({**one_query(*GOOD_PAIR), "step": -1, "updates": 0})),
-    case("batch-withdraw-not-a-flag", 422, "body.withdraw_superseded: Input should be a valid boolean",
-         post_batch({**one_query(*GOOD_PAIR), "withdraw_superseded": "all"})),
-    case("segments-object", 422, "body.queries.0.segments: Input should be a valid list",
-         post_batch({"queries": [{"segments": {"0": seg(0), "1": seg(10)}}]})),
-    case("queries-object", 422, "body.queries: Input should be a valid list",
-         post_batch({"queries": {"segments": list(GOOD_PAIR)}})),
-    case("segment-list", 422, "body.queries.0.segments.0: Input should be a valid dictionary",
-         post_batch({"queries": [{"segments": [[0, 3], [10, 3]]}]})),
+    case(
+        "batch-step-negative",
+        422,
+        "body.step: Input should be greater than or equal to 0",
+        post_batch({**one_query(*GOOD_PAIR), "step": -1, "updates": 0}),
+    ),
+    case(
+        "batch-withdraw-not-a-flag",
+        422,
+        "body.withdraw_superseded: Input should be a valid boolean",
+        post_batch({**one_query(*GOOD_PAIR), "withdraw_superseded": "all"}),
+    ),
+    case(
+        "segments-object",
+        422,
+        "body.queries.0.segments: Input should be a valid list",
+        post_batch({"queries": [{"segments": {"0": seg(0), "1": seg(10)}}]}),
+    ),
+    case(
+        "queries-object",
+        422,
+        "body.queries: Input should be a valid list",
+        post_batch({"queries": {"segments": list(GOOD_PAIR)}}),
+    ),
+    case(
+        "segment-list",
+        422,
+        "body.queries.0.segments.0: Input should be a valid dictionary",
+        post_batch({"queries": [{"segments": [[0, 3], [10, 3]]}]}),
+    ),
     case("body-list", 422, "body: Input should be a valid dictionary", post_batch([{"segments": list(GOOD_PAIR)}])),
-    case("too-many-queries", 422, "body.queries: List should have at most 1000 items",
-         post_batch({"queries": [{"segments": list(GOOD_PAIR)}] * 1001})),
+    case(
+        "too-many-queries",
+        422,
+        "body.queries: List should have at most 1000 items",
+        post_batch({"queries": [{"segments": list(GOOD_PAIR)}] * 1001}),
+    ),
     case("empty-body", 422, "body: " + REQUIRED, lambda w: w.req("POST", f"/api/v1/runs/{w.run}/batches")),
-    case("broken-json", 422, "JSON decode error",
-         lambda w: w.raw("POST", f"/api/v1/runs/{w.run}/batches", '{"queries": [')),
-    case("finished-run", 409, "is finished: it takes no new batches", post_batch(one_query(*GOOD_PAIR), run="finished_run")),
-    case("idempotency-key-too-long", 422, "header.idempotency-key: String should have at most 64 characters",
-         post_batch(one_query(*GOOD_PAIR), headers={"Idempotency-Key": "k" * 65})),
-    case("idempotency-key-reused-for-other-batch", 409, "was used for a different batch",
-         lambda w: (
-             w.api.post_batch(w.run, 2, idempotency_key="session-1"),
-             w.req("POST", f"/api/v1/runs/{w.run}/batches", json=one_query(*GOOD_PAIR),
-                   headers={"Idempotency-Key": "session-1"}),
-         )[1]),
+    case(
+        "broken-json",
+        422,
+        "JSON decode error",
+        lambda w: w.raw("POST", f"/api/v1/runs/{w.run}/batches", '{"queries": ['),
+    ),
+    case(
+        "finished-run",
+        409,
+        "is finished: it takes no new batches",
+        post_batch(one_query(*GOOD_PAIR), run="finished_run"),
+    ),
+    case(
+        "idempotency-key-too-long",
+        422,
+        "header.idempotency-key: String should have at most 64 characters",
+        post_batch(one_query(*GOOD_PAIR), headers={"Idempotency-Key": "k" * 65}),
+    ),
+    case(
+        "idempotency-key-reused-for-other-batch",
+        409,
+        "was used for a different batch",
+        lambda w: (
+            w.api.post_batch(w.run, 2, idempotency_key="session-1"),
+            w.req(
+                "POST",
+                f"/api/v1/runs/{w.run}/batches",
+                json=one_query(*GOOD_PAIR),
+                headers={"Idempotency-Key": "session-1"},
+            ),
+        )[1],
+    ),
 ]
 
 
@@ -743,30 +1256,69 @@ def post_label(query: str, body: Any, who: str = "labeler") -> Build:
 
 LABEL_CASES = [
     # bodies, on a query the labeler holds (a good label would be stored)
-    case("unknown-choice", 422, "body.choice: Input should be 'left', 'right', 'equal' or 'skip'",
-         post_label("leased", {"choice": "up"})),
+    case(
+        "unknown-choice",
+        422,
+        "body.choice: Input should be 'left', 'right', 'equal' or 'skip'",
+        post_label("leased", {"choice": "up"}),
+    ),
     case("choice-outcome-word", 422, "body.choice: Input should be", post_label("leased", {"choice": "first"})),
     case("choice-missing", 422, "body.choice: " + REQUIRED, post_label("leased", {"response_ms": 10})),
     case("choice-number", 422, "body.choice: Input should be", post_label("leased", {"choice": 0})),
-    case("response-ms-negative", 422, "body.response_ms: Input should be greater than or equal to 0",
-         post_label("leased", {"choice": "left", "response_ms": -1})),
-    case("response-ms-string", 422, "body.response_ms: " + NOT_INT,
-         post_label("leased", {"choice": "left", "response_ms": "fast"})),
-    case("response-ms-over-a-day", 422, "body.response_ms: Input should be less than or equal to 86400000",
-         post_label("leased", {"choice": "left", "response_ms": 10**10})),
-    case("response-ms-nan", 422, "body.response_ms: Input should be a finite number",
-         lambda w: w.raw("POST", f"/api/v1/queries/{w.leased}/labels", '{"choice": "left", "response_ms": NaN}', "labeler")),
-    case("label-extra-field", 422, "body.outcome: " + EXTRA, post_label("leased", {"choice": "left", "outcome": "first"})),
-    case("label-body-list", 422, "body: Input should be a valid dictionary", post_label("leased", [{"choice": "left"}])),
+    case(
+        "response-ms-negative",
+        422,
+        "body.response_ms: Input should be greater than or equal to 0",
+        post_label("leased", {"choice": "left", "response_ms": -1}),
+    ),
+    case(
+        "response-ms-string",
+        422,
+        "body.response_ms: " + NOT_INT,
+        post_label("leased", {"choice": "left", "response_ms": "fast"}),
+    ),
+    case(
+        "response-ms-over-a-day",
+        422,
+        "body.response_ms: Input should be less than or equal to 86400000",
+        post_label("leased", {"choice": "left", "response_ms": 10**10}),
+    ),
+    case(
+        "response-ms-nan",
+        422,
+        "body.response_ms: Input should be a finite number",
+        lambda w: w.raw(
+            "POST", f"/api/v1/queries/{w.leased}/labels", '{"choice": "left", "response_ms": NaN}', "labeler"
+        ),
+    ),
+    case(
+        "label-extra-field", 422, "body.outcome: " + EXTRA, post_label("leased", {"choice": "left", "outcome": "first"})
+    ),
+    case(
+        "label-body-list", 422, "body: Input should be a valid dictionary", post_label("leased", [{"choice": "left"}])
+    ),
     case("label-body-string", 422, "body: Input should be a valid dictionary", post_label("leased", "left")),
-    case("label-empty-body", 422, "body: " + REQUIRED,
-         lambda w: w.req("POST", f"/api/v1/queries/{w.leased}/labels", "labeler")),
-    case("label-broken-json", 422, "JSON decode error",
-         lambda w: w.raw("POST", f"/api/v1/queries/{w.leased}/labels", '{"choice": ', "labeler")),
+    case(
+        "label-empty-body",
+        422,
+        "body: " + REQUIRED,
+        lambda w: w.req("POST", f"/api/v1/queries/{w.leased}/labels", "labeler"),
+    ),
+    case(
+        "label-broken-json",
+        422,
+        "JSON decode error",
+        lambda w: w.raw("POST", f"/api/v1/queries/{w.leased}/labels", '{"choice": ', "labeler"),
+    ),
     # a query that takes no label from this caller
     case("pending-query", 409, "is pending: it takes no labels", post_label("pending", {"choice": "left"})),
     case("expired-after-close", 409, "is expired: it takes no labels", post_label("expired", {"choice": "left"})),
-    case("labeled-by-someone-else", 409, "is labeled: it takes no labels", post_label("labeled_by_teacher", {"choice": "left"})),
+    case(
+        "labeled-by-someone-else",
+        409,
+        "is labeled: it takes no labels",
+        post_label("labeled_by_teacher", {"choice": "left"}),
+    ),
     case("never-assigned", 409, "is not assigned to you", post_label("unassigned", {"choice": "left"})),
     case("held-by-someone-else", 409, "is not assigned to you", post_label("held_by_teacher", {"choice": "right"})),
     case("repeat-label", 409, "already labeled", post_label("labeled_by_labeler", {"choice": "right"})),
@@ -787,31 +1339,81 @@ UPLOAD_CASES = [
     case("query-id-string", 422, "path.query_id: " + NOT_INT, lambda w: w.upload("abc")),
     case("unknown-query", 404, f"query {MISSING} does not exist", lambda w: w.upload(MISSING)),
     case("huge-query-id", 422, "path.query_id: " + TOO_BIG, lambda w: w.upload(BIG)),
-    case("oversize", 413, f"video of {LIMIT + 1} bytes exceeds the limit of {LIMIT} bytes",
-         lambda w: w.upload(w.pending, data=fake_mp4("big", LIMIT + 1))),
-    case("oversize-webm", 413, f"exceeds the limit of {LIMIT} bytes",
-         lambda w: w.upload(w.pending, data=WEBM_HEAD + b"x" * LIMIT, content_type="video/webm")),
-    case("text-content-type", 415, "Content-Type must be one of video/mp4, video/webm; got 'text/plain'",
-         lambda w: w.upload(w.pending, content_type="text/plain")),
-    case("json-content-type", 415, "got 'application/json'", lambda w: w.upload(w.pending, content_type="application/json")),
+    case(
+        "oversize",
+        413,
+        f"video of {LIMIT + 1} bytes exceeds the limit of {LIMIT} bytes",
+        lambda w: w.upload(w.pending, data=fake_mp4("big", LIMIT + 1)),
+    ),
+    case(
+        "oversize-webm",
+        413,
+        f"exceeds the limit of {LIMIT} bytes",
+        lambda w: w.upload(w.pending, data=WEBM_HEAD + b"x" * LIMIT, content_type="video/webm"),
+    ),
+    case(
+        "text-content-type",
+        415,
+        "Content-Type must be one of video/mp4, video/webm; got 'text/plain'",
+        lambda w: w.upload(w.pending, content_type="text/plain"),
+    ),
+    case(
+        "json-content-type",
+        415,
+        "got 'application/json'",
+        lambda w: w.upload(w.pending, content_type="application/json"),
+    ),
     case("no-content-type", 415, "got 'none'", lambda w: w.upload(w.pending, content_type=None)),
-    case("not-a-video", 415, "the body is not an MP4 or WebM video (declared video/mp4)",
-         lambda w: w.upload(w.pending, data=b"#!/bin/sh\nrm -rf /\n" * 20)),
-    case("png-as-webm", 415, "not an MP4 or WebM video (declared video/webm)",
-         lambda w: w.upload(w.pending, data=b"\x89PNG\r\n\x1a\n" + b"\x00" * 100, content_type="video/webm")),
-    case("mp4-declared-webm", 415, "the body is video/mp4 but Content-Type says video/webm",
-         lambda w: w.upload(w.pending, content_type="video/webm")),
-    case("webm-declared-mp4", 415, "the body is video/webm but Content-Type says video/mp4",
-         lambda w: w.upload(w.pending, data=WEBM_HEAD + b"x" * 100)),
-    case("heic-image-as-mp4", 415, "the body is not an MP4 or WebM video (declared video/mp4)",
-         lambda w: w.upload(w.pending, data=b"\x00\x00\x00\x18ftypheic\x00\x00\x00\x00mif1heic" + b"\x00" * 100)),
-    case("avif-image-as-mp4", 415, "not an MP4 or WebM video",
-         lambda w: w.upload(w.pending, data=b"\x00\x00\x00\x1cftypavif\x00\x00\x00\x00avifmif1" + b"\x00" * 100)),
+    case(
+        "not-a-video",
+        415,
+        "the body is not an MP4 or WebM video (declared video/mp4)",
+        lambda w: w.upload(w.pending, data=b"#!/bin/sh\nrm -rf /\n" * 20),
+    ),
+    case(
+        "png-as-webm",
+        415,
+        "not an MP4 or WebM video (declared video/webm)",
+        lambda w: w.upload(w.pending, data=b"\x89PNG\r\n\x1a\n" + b"\x00" * 100, content_type="video/webm"),
+    ),
+    case(
+        "mp4-declared-webm",
+        415,
+        "the body is video/mp4 but Content-Type says video/webm",
+        lambda w: w.upload(w.pending, content_type="video/webm"),
+    ),
+    case(
+        "webm-declared-mp4",
+        415,
+        "the body is video/webm but Content-Type says video/mp4",
+        lambda w: w.upload(w.pending, data=WEBM_HEAD + b"x" * 100),
+    ),
+    case(
+        "heic-image-as-mp4",
+        415,
+        "the body is not an MP4 or WebM video (declared video/mp4)",
+        lambda w: w.upload(w.pending, data=b"\x00\x00\x00\x18ftypheic\x00\x00\x00\x00mif1heic" + b"\x00" * 100),
+    ),
+    case(
+        "avif-image-as-mp4",
+        415,
+        "not an MP4 or WebM video",
+        lambda w: w.upload(w.pending, data=b"\x00\x00\x00\x1cftypavif\x00\x00\x00\x00avifmif1" + b"\x00" * 100),
+    ),
     case("too-short-to-sniff", 415, "not an MP4 or WebM video", lambda w: w.upload(w.pending, data=b"\x00\x00\x00")),
     case("empty-body", 422, "empty body", lambda w: w.upload(w.pending, data=b"")),
-    case("replace-video-of-ready-query", 409, "its videos can no longer change", lambda w: w.upload(w.unassigned, "right")),
-    case("replace-video-of-expired-query", 409, "is expired: its videos can no longer change",
-         lambda w: w.upload(w.expired, "left")),
+    case(
+        "replace-video-of-ready-query",
+        409,
+        "its videos can no longer change",
+        lambda w: w.upload(w.unassigned, "right"),
+    ),
+    case(
+        "replace-video-of-expired-query",
+        409,
+        "is expired: its videos can no longer change",
+        lambda w: w.upload(w.expired, "left"),
+    ),
 ]
 
 
@@ -829,8 +1431,9 @@ def test_oversize_chunked_upload_without_content_length(world):
             yield data[i : i + 8192]
 
     # "video exceeds ...", not the up-front check's "video of N bytes exceeds ..."
-    response = run_case(world, lambda w: w.upload(w.pending, data=chunks()), 413,
-                        f"video exceeds the limit of {LIMIT} bytes")
+    response = run_case(
+        world, lambda w: w.upload(w.pending, data=chunks()), 413, f"video exceeds the limit of {LIMIT} bytes"
+    )
     assert "content-length" not in response.request.headers
     assert response.request.headers["transfer-encoding"] == "chunked"
 
@@ -854,11 +1457,24 @@ def test_oversize_stream_is_cut_off_at_the_limit(world):
         messages.append(message)
 
     scope = {
-        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "PUT", "scheme": "http",
-        "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-        "headers": [(b"host", b"testserver"), (b"authorization", f"Bearer {api.trainer}".encode()),
-                    (b"content-type", b"video/mp4"), (b"transfer-encoding", b"chunked")],
-        "client": ("127.0.0.1", 50000), "server": ("testserver", 80), "state": {},
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "PUT",
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "query_string": b"",
+        "root_path": "",
+        "headers": [
+            (b"host", b"testserver"),
+            (b"authorization", f"Bearer {api.trainer}".encode()),
+            (b"content-type", b"video/mp4"),
+            (b"transfer-encoding", b"chunked"),
+        ],
+        "client": ("127.0.0.1", 50000),
+        "server": ("testserver", 80),
+        "state": {},
     }
     before = snapshot(api)
     asyncio.run(api.client.app(scope, receive, send))
@@ -873,15 +1489,18 @@ def test_every_endpoint_is_covered(world):
     """`every_endpoint` (the 401 tests) names each /api/v1 route of the app: a new route must join it."""
     requests = list(every_endpoint(world))
     public = {"/api/v1/session"}  # logging in and out need no credentials (tested in test_webui_api)
-    paths = {p: methods for p, methods in world.client.app.openapi()["paths"].items()
-             if p.startswith("/api/v1") and p not in public}
+    paths = {
+        p: methods
+        for p, methods in world.client.app.openapi()["paths"].items()
+        if p.startswith("/api/v1") and p not in public
+    }
     assert len(paths) >= 12, paths
     for path, methods in paths.items():
         pattern = re.compile(re.sub(r"\{[^}]+\}", "[^/]+", path))
         for method in methods:
-            assert any(
-                r["method"] == method.upper() and pattern.fullmatch(r["url"].split("?")[0]) for r in requests
-            ), f"{method.upper()} {path} is missing from every_endpoint()"
+            assert any(r["method"] == method.upper() and pattern.fullmatch(r["url"].split("?")[0]) for r in requests), (
+                f"{method.upper()} {path} is missing from every_endpoint()"
+            )
 
 
 # --- signed media URLs ------------------------------------------------------------------------
@@ -889,23 +1508,51 @@ def test_every_endpoint_is_covered(world):
 FUTURE = int(time.time()) + 3600
 
 MEDIA_CASES = [
-    case("forged-signature", 403, "the video link is invalid or has expired",
-         lambda w: w.req("GET", w.video_url.replace("sig=", "sig=0"), None)),
-    case("signature-of-another-video", 403, "invalid or has expired",
-         lambda w: w.req("GET", w.media_url(w.video_sha, FUTURE, w.client.app.state.media.sign("0" * 64, FUTURE)), None)),
-    case("moved-expiry", 403, "invalid or has expired",
-         lambda w: w.req("GET", w.media_url(w.video_sha, w.video_exp + 1, w.video_sig), None)),
-    case("expired-link", 403, "invalid or has expired",
-         lambda w: w.req("GET", w.media_url(w.video_sha, int(time.time()) - 60), None)),
+    case(
+        "forged-signature",
+        403,
+        "the video link is invalid or has expired",
+        lambda w: w.req("GET", w.video_url.replace("sig=", "sig=0"), None),
+    ),
+    case(
+        "signature-of-another-video",
+        403,
+        "invalid or has expired",
+        lambda w: w.req("GET", w.media_url(w.video_sha, FUTURE, w.client.app.state.media.sign("0" * 64, FUTURE)), None),
+    ),
+    case(
+        "moved-expiry",
+        403,
+        "invalid or has expired",
+        lambda w: w.req("GET", w.media_url(w.video_sha, w.video_exp + 1, w.video_sig), None),
+    ),
+    case(
+        "expired-link",
+        403,
+        "invalid or has expired",
+        lambda w: w.req("GET", w.media_url(w.video_sha, int(time.time()) - 60), None),
+    ),
     case("unknown-hash", 404, "no such video", lambda w: w.req("GET", w.media_url("ab" * 32, FUTURE), None)),
     case("hash-not-hex", 404, "no such video", lambda w: w.req("GET", w.media_url("zz" * 32, FUTURE), None)),
-    case("hash-upper-case", 404, "no such video", lambda w: w.req("GET", w.media_url(w.video_sha.upper(), FUTURE), None)),
+    case(
+        "hash-upper-case", 404, "no such video", lambda w: w.req("GET", w.media_url(w.video_sha.upper(), FUTURE), None)
+    ),
     case("hash-too-short", 404, "no such video", lambda w: w.req("GET", w.media_url("abc", FUTURE), None)),
-    case("exp-not-a-number", 422, "query.exp: " + NOT_INT,
-         lambda w: w.req("GET", f"/media/{w.video_sha}?exp=tomorrow&sig=00", None)),
-    case("sig-missing", 422, "query.sig: " + REQUIRED, lambda w: w.req("GET", f"/media/{w.video_sha}?exp={FUTURE}", None)),
-    case("sig-too-long", 422, "query.sig: String should have at most 64 characters",
-         lambda w: w.req("GET", w.media_url(w.video_sha, FUTURE, "0" * 65), None)),
+    case(
+        "exp-not-a-number",
+        422,
+        "query.exp: " + NOT_INT,
+        lambda w: w.req("GET", f"/media/{w.video_sha}?exp=tomorrow&sig=00", None),
+    ),
+    case(
+        "sig-missing", 422, "query.sig: " + REQUIRED, lambda w: w.req("GET", f"/media/{w.video_sha}?exp={FUTURE}", None)
+    ),
+    case(
+        "sig-too-long",
+        422,
+        "query.sig: String should have at most 64 characters",
+        lambda w: w.req("GET", w.media_url(w.video_sha, FUTURE, "0" * 65), None),
+    ),
 ]
 
 

@@ -14,9 +14,17 @@ POSTMASTER, KEPT, ENDED, BORN = 100, 101, 102, 103
 
 
 def snapshot(wall, postgres_all, postgres_db, reaped, busy):
-    return bench_service.CpuSnapshot(wall=wall, client=0.0, server={}, postgres_db=postgres_db,
-                                     postgres_all=postgres_all, postgres_reaped=reaped, system_busy=busy,
-                                     system_total=busy * 2, everyone={})
+    return bench_service.CpuSnapshot(
+        wall=wall,
+        client=0.0,
+        server={},
+        postgres_db=postgres_db,
+        postgres_all=postgres_all,
+        postgres_reaped=reaped,
+        system_busy=busy,
+        system_total=busy * 2,
+        everyone={},
+    )
 
 
 def test_backends_that_end_during_the_load_count_only_their_cpu_since_it_began():

@@ -17,13 +17,17 @@ LIMIT = 4096
 
 
 def big_batch(num_queries: int) -> dict:
-    return {"queries": [{"segments": [segments(100 * i), segments(100 * i + 50)], "selection": {"note": "x" * 200}}
-                        for i in range(num_queries)]}
+    return {
+        "queries": [
+            {"segments": [segments(100 * i), segments(100 * i + 50)], "selection": {"note": "x" * 200}}
+            for i in range(num_queries)
+        ]
+    }
 
 
 def in_chunks(data: bytes, size: int = 1000):
     for i in range(0, len(data), size):
-        yield data[i:i + size]
+        yield data[i : i + size]
 
 
 @pytest.fixture
@@ -38,8 +42,11 @@ def test_a_declared_body_over_the_limit_is_413_and_stores_nothing(small_api):
     before = small_api.counts()
     body = json.dumps(big_batch(30)).encode()
     assert len(body) > LIMIT
-    response = small_api.client.post(f"/api/v1/runs/{run['id']}/batches", content=body,
-                                     headers={**auth(small_api.trainer), "Content-Type": "application/json"})
+    response = small_api.client.post(
+        f"/api/v1/runs/{run['id']}/batches",
+        content=body,
+        headers={**auth(small_api.trainer), "Content-Type": "application/json"},
+    )
     assert response.status_code == 413
     assert f"{len(body)} bytes exceeds the limit of {LIMIT} bytes" in response.json()["detail"]
     assert small_api.counts() == before
@@ -106,8 +113,13 @@ def test_a_content_length_beside_chunked_framing_does_not_get_a_body_past_the_li
     async def send(message):
         sent.append(message)
 
-    scope = {"type": "http", "method": "POST", "path": "/api/v1/runs", "root_path": "",
-             "headers": [(b"content-length", b"10"), (b"transfer-encoding", b"chunked")]}
+    scope = {
+        "type": "http",
+        "method": "POST",
+        "path": "/api/v1/runs",
+        "root_path": "",
+        "headers": [(b"content-length", b"10"), (b"transfer-encoding", b"chunked")],
+    }
     asyncio.run(BodyLimit(app, LIMIT)(scope, receive, send))
     assert reached == [] and sent[0]["status"] == 413
     assert json.loads(sent[1]["body"])["detail"] == f"request body exceeds the limit of {LIMIT} bytes"

@@ -52,8 +52,14 @@ def test_serve_rejects_an_unusable_database(tmp_path):
 
 
 @pytest.mark.parametrize("command", [["token", "create", "--role", "labeler", "--name", "a"], ["media", "prune"]])
-@pytest.mark.parametrize(("url", "reason"), [("notaurl", "Could not parse"), ("bogus://x", "unsupported database"),
-                                             ("postgresql://nobody@127.0.0.1:1/x", "Connection refused")])
+@pytest.mark.parametrize(
+    ("url", "reason"),
+    [
+        ("notaurl", "Could not parse"),
+        ("bogus://x", "unsupported database"),
+        ("postgresql://nobody@127.0.0.1:1/x", "Connection refused"),
+    ],
+)
 def test_a_bad_database_is_a_one_line_cli_error(command, url, reason):
     result = rlhf(*command, "--database-url", url, env={**os.environ, "COLUMNS": "300"})
     assert result.returncode == 2 and "Traceback" not in result.stderr
@@ -61,7 +67,15 @@ def test_a_bad_database_is_a_one_line_cli_error(command, url, reason):
 
 
 def test_a_bad_setting_in_the_environment_names_it():
-    result = rlhf("token", "create", "--role", "labeler", "--name", "a", env={**os.environ, "RLHF_LEASE_S": "-1", "COLUMNS": "300"})
+    result = rlhf(
+        "token",
+        "create",
+        "--role",
+        "labeler",
+        "--name",
+        "a",
+        env={**os.environ, "RLHF_LEASE_S": "-1", "COLUMNS": "300"},
+    )
     assert result.returncode == 2 and "RLHF_LEASE_S='-1'" in result.stderr and "greater than 0" in result.stderr
 
 
@@ -73,8 +87,13 @@ def test_serve_migrates_an_empty_sqlite_file(tmp_path):
         assert httpx.get(f"{service.url}/healthz").json() == {"status": "ok"}
         assert db_path.exists() and (tmp_path / "media").is_dir()
         journal = subprocess.run(
-            [sys.executable, "-c", f"import sqlite3; print(sqlite3.connect('{db_path}').execute('PRAGMA journal_mode').fetchone()[0])"],
-            capture_output=True, text=True,
+            [
+                sys.executable,
+                "-c",
+                f"import sqlite3; print(sqlite3.connect('{db_path}').execute('PRAGMA journal_mode').fetchone()[0])",
+            ],
+            capture_output=True,
+            text=True,
         )
         assert journal.stdout.strip() == "wal"
         unauthorized = httpx.get(f"{service.url}/api/v1/runs")
@@ -111,7 +130,9 @@ def test_media_prune_deletes_only_videos_no_open_query_needs(database_url, api, 
     done = rlhf("media", "prune", "--older-than-days", "0", env=env)
     assert done.returncode == 0 and "deleted 2 video file(s)" in done.stdout, done.stderr
     left = sorted(p.name for p in settings.media_dir.rglob("*.mp4"))
-    assert left == sorted(f"{u.split('/')[-1].split('?')[0]}.mp4" for u in waiting["videos"].values())  # the open query's
+    assert left == sorted(
+        f"{u.split('/')[-1].split('?')[0]}.mp4" for u in waiting["videos"].values()
+    )  # the open query's
     assert api.client.get(f"/api/v1/runs/{run['id']}/export", headers=auth(api.admin)).text == export_before
     gone = api.client.get(labelled["videos"]["left"])
     assert gone.status_code == 410 and "pruned" in gone.json()["detail"]
@@ -149,8 +170,9 @@ def test_serve_marks_the_cookie_secure_behind_a_trusted_tls_proxy(tmp_path, trus
         token = rlhf("token", "create", "--role", "labeler", "--name", "alice", "--database-url", url)
         token = token.stdout.strip().splitlines()[-1]
         for proto in ("http", "https"):
-            response = httpx.post(f"{service.url}/api/v1/session", json={"token": token},
-                                  headers={"X-Forwarded-Proto": proto})
+            response = httpx.post(
+                f"{service.url}/api/v1/session", json={"token": token}, headers={"X-Forwarded-Proto": proto}
+            )
             assert response.status_code == 200, response.text
             flags = [f.strip().lower() for f in response.headers["set-cookie"].split(";")]
             assert ("secure" in flags) == (secure and proto == "https"), flags

@@ -124,11 +124,17 @@ def test_two_last_labels_at_once_complete_the_batch(api, database):
     leased = [api.next(token).json()["id"] for token in people]
     assert sorted(leased) == sorted(q["id"] for q in batch["queries"])
     with database.session(write=False) as session:
-        principals = [Principal(a.id, a.name, a.role) for a in
-                      session.scalars(select(Annotator).where(Annotator.name.in_(["ann", "bob"])).order_by(Annotator.name))]
+        principals = [
+            Principal(a.id, a.name, a.role)
+            for a in session.scalars(
+                select(Annotator).where(Annotator.name.in_(["ann", "bob"])).order_by(Annotator.name)
+            )
+        ]
     first = database.engine.connect()  # a transaction held open across the second's start
     held = Session(bind=first)
-    repository.submit_label(held, principals[0], leased[0], schemas.LabelIn(choice="left"))  # flushed, holds the run lock
+    repository.submit_label(
+        held, principals[0], leased[0], schemas.LabelIn(choice="left")
+    )  # flushed, holds the run lock
     errors: list[BaseException] = []
 
     def second() -> None:
@@ -143,7 +149,9 @@ def test_two_last_labels_at_once_complete_the_batch(api, database):
     thread.start()
     with database.engine.connect() as probe:  # wait until the second is blocked on a lock
         for _ in range(200):
-            waiting = probe.execute(text("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'")).scalar()
+            waiting = probe.execute(
+                text("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'")
+            ).scalar()
             probe.rollback()  # the activity view is a snapshot per transaction
             if waiting:
                 break

@@ -41,7 +41,11 @@ def test_sqlite_foreign_keys_are_enforced(sqlite_db):
 
     with sqlite_db.session(write=True) as session:
         with pytest.raises(IntegrityError):
-            session.execute(text("INSERT INTO metrics (run_id, step, name, value, created_at) VALUES (999, 0, 'x', 1.0, '2026-01-01')"))
+            session.execute(
+                text(
+                    "INSERT INTO metrics (run_id, step, name, value, created_at) VALUES (999, 0, 'x', 1.0, '2026-01-01')"
+                )
+            )
 
 
 def test_sqlite_write_sessions_take_the_lock_first(sqlite_db):
@@ -102,8 +106,13 @@ def test_postgresql_connections_the_server_ended_are_replaced_at_checkout(databa
             pids.add(connection.execute(text("SELECT pg_backend_pid()")).scalar())
             connection.close()
         with outside.connect() as admin:
-            ended = admin.execute(text("SELECT count(*) FROM (SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                                       "WHERE pid = ANY(:pids)) AS t"), {"pids": list(pids)}).scalar()
+            ended = admin.execute(
+                text(
+                    "SELECT count(*) FROM (SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                    "WHERE pid = ANY(:pids)) AS t"
+                ),
+                {"pids": list(pids)},
+            ).scalar()
         assert ended == len(pids) == 3
         time.sleep(0.2)
         backend_pid = Prepared(text("SELECT pg_backend_pid()").columns())

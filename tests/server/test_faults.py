@@ -95,12 +95,18 @@ def test_database_outage_is_503_changes_nothing_and_recovers(database_url, datab
     try:
         with httpx.Client(base_url=service.url, timeout=30) as http:
             run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo"}, headers=auth(trainer)).json()
-            batch = http.post(f"/api/v1/runs/{run['id']}/batches", headers=auth(trainer),
-                              json={"queries": [{"segments": [segments(0), segments(10)]}]}).json()
+            batch = http.post(
+                f"/api/v1/runs/{run['id']}/batches",
+                headers=auth(trainer),
+                json={"queries": [{"segments": [segments(0), segments(10)]}]},
+            ).json()
             query_id = batch["queries"][0]["id"]
             for side in ("left", "right"):
-                http.put(f"/api/v1/queries/{query_id}/videos/{side}", content=fake_mp4(side),
-                         headers={**auth(trainer), "Content-Type": "video/mp4"})
+                http.put(
+                    f"/api/v1/queries/{query_id}/videos/{side}",
+                    content=fake_mp4(side),
+                    headers={**auth(trainer), "Content-Type": "video/mp4"},
+                )
             assert http.get("/api/v1/queries/next", headers=auth(labeler)).status_code == 200
             cookie = http.post("/api/v1/session", json={"token": labeler}).cookies["rlhf_session"]
             http.cookies.clear()
@@ -116,7 +122,10 @@ def test_database_outage_is_503_changes_nothing_and_recovers(database_url, datab
             assert http.get(f"/api/v1/runs/{run['id']}", headers=auth(trainer)).status_code == 503
             logout = http.delete("/api/v1/session", headers=as_browser)  # the browser still forgets its cookie
             assert logout.status_code == 503 and "logged out in this browser" in logout.json()["detail"]
-            assert 'rlhf_session=""' in logout.headers["set-cookie"] and "max-age=0" in logout.headers["set-cookie"].lower()
+            assert (
+                'rlhf_session=""' in logout.headers["set-cookie"]
+                and "max-age=0" in logout.headers["set-cookie"].lower()
+            )
             http.cookies.clear()
 
             proxy.start()  # it comes back: the service recovers by itself
@@ -144,8 +153,13 @@ def small_disk(tmp_path) -> Path:
     """A 256 KiB tmpfs as the media folder: a real full disk (needs root, as on CI)."""
     mount = tmp_path / "small-disk"
     mount.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
-                                           capture_output=True).returncode != 0:
+    if (
+        os.geteuid() != 0
+        or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True
+        ).returncode
+        != 0
+    ):
         pytest.skip("mounting a tmpfs needs root")
     yield mount
     subprocess.run(["umount", "-l", str(mount)], check=False)
@@ -158,11 +172,17 @@ def test_full_or_read_only_media_disk_is_a_clear_error_and_stores_no_half_query(
     try:
         with httpx.Client(base_url=service.url, timeout=30, headers=auth(trainer)) as http:
             run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo"}).json()
-            batch = http.post(f"/api/v1/runs/{run['id']}/batches",
-                              json={"queries": [{"segments": [segments(0), segments(10)]}]}).json()
+            batch = http.post(
+                f"/api/v1/runs/{run['id']}/batches", json={"queries": [{"segments": [segments(0), segments(10)]}]}
+            ).json()
             query_id = batch["queries"][0]["id"]
             video = {"Content-Type": "video/mp4"}
-            assert http.put(f"/api/v1/queries/{query_id}/videos/left", content=fake_mp4("small"), headers=video).status_code == 200
+            assert (
+                http.put(
+                    f"/api/v1/queries/{query_id}/videos/left", content=fake_mp4("small"), headers=video
+                ).status_code
+                == 200
+            )
             full = http.put(f"/api/v1/queries/{query_id}/videos/right", content=fake_mp4("big", 400_000), headers=video)
             assert full.status_code == 507 and "No space left on device" in full.json()["detail"]
             assert not list(small_disk.rglob(".upload-*"))  # no partial file left behind

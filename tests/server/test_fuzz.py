@@ -139,18 +139,23 @@ pytestmark = pytest.mark.xdist_group("fuzz")
 def build_world(api: Api) -> World:
     client, trainer, admin = api.client, auth(api.trainer), auth(api.admin)
     other_trainer = make_token(api.database, "trainer", "trainer-2")
-    annotator_ids = {token: client.get("/api/v1/me", headers=auth(token)).json()["id"]
-                     for token in (api.admin, api.trainer, api.labeler, api.teacher, other_trainer)}
-    victims = [client.post("/api/v1/annotators", json={"name": f"victim-{role}", "role": role}, headers=admin).json()["id"]
-               for role in ("labeler", "trainer", "teacher")]
+    annotator_ids = {
+        token: client.get("/api/v1/me", headers=auth(token)).json()["id"]
+        for token in (api.admin, api.trainer, api.labeler, api.teacher, other_trainer)
+    }
+    victims = [
+        client.post("/api/v1/annotators", json={"name": f"victim-{role}", "role": role}, headers=admin).json()["id"]
+        for role in ("labeler", "trainer", "teacher")
+    ]
 
     run = api.create_run(config={"lr": 0.001})["id"]
     pair_run = api.create_run(labels_per_query=2, max_skips=1)["id"]
     finished = api.create_run(name="finished")["id"]
     patchable = api.create_run(name="patchable")["id"]
     assert client.patch(f"/api/v1/runs/{finished}", json={"status": "finished"}, headers=trainer).status_code == 200
-    foreign_run = client.post("/api/v1/runs", json={"env": "cheetah_run", "method": "pebble"},
-                              headers=auth(other_trainer)).json()["id"]
+    foreign_run = client.post(
+        "/api/v1/runs", json={"env": "cheetah_run", "method": "pebble"}, headers=auth(other_trainer)
+    ).json()["id"]
     segments = [{"start_step": 0, "length": 3}, {"start_step": 7, "length": 3}]
 
     ready = api.ready_batch(run, 6)
@@ -158,8 +163,9 @@ def build_world(api: Api) -> World:
     pending = api.post_batch(run, 4)
     closable = api.ready_batch(pair_run, 2)
     closed = api.ready_batch(pair_run, 1)
-    foreign = client.post(f"/api/v1/runs/{foreign_run}/batches", json={"queries": [{"segments": segments}]},
-                          headers=auth(other_trainer)).json()
+    foreign = client.post(
+        f"/api/v1/runs/{foreign_run}/batches", json={"queries": [{"segments": segments}]}, headers=auth(other_trainer)
+    ).json()
     # a lease held by each caller (a label from them is taken), a label, an expired query
     held = [api.next(getattr(api, role), run_id=run).json()["id"] for role in ("admin", "labeler", "teacher")]
     labeled = api.next(api.labeler, run_id=pair_run).json()["id"]
@@ -198,8 +204,9 @@ def world(request, tmp_path_factory) -> Iterator[World]:
     tmp = tmp_path_factory.mktemp(f"fuzz-{request.param}")
     url = fresh_database_url(request, request.param, tmp)
     database = Database(make_engine(url, pool_size=4))
-    service = Settings(database_url=url, media_dir=tmp / "media", max_video_bytes=LIMIT, auth_cache_s=0,
-                       sqlite_synchronous="OFF")
+    service = Settings(
+        database_url=url, media_dir=tmp / "media", max_video_bytes=LIMIT, auth_cache_s=0, sqlite_synchronous="OFF"
+    )
     try:
         with TestClient(create_app(service, database=database)) as client:
             CURRENT["world"] = build_world(Api(client, database))
@@ -231,8 +238,9 @@ def _aim(strategy: st.SearchStrategy, path: str, names: list[str]) -> st.SearchS
     def replace(values):
         if not isinstance(values, dict):
             return st.just(values)
-        return st.fixed_dictionaries({**{k: st.just(v) for k, v in values.items()},
-                                      **{name: _existing(path, name) for name in names}})
+        return st.fixed_dictionaries(
+            {**{k: st.just(v) for k, v in values.items()}, **{name: _existing(path, name) for name in names}}
+        )
 
     return st.one_of(strategy, strategy.flatmap(replace))
 
@@ -334,8 +342,9 @@ def test_every_operation_has_its_callers():
 
 
 @schema.parametrize()
-@settings(max_examples=MAX_EXAMPLES, derandomize=True, deadline=None, database=None,
-          suppress_health_check=list(HealthCheck))
+@settings(
+    max_examples=MAX_EXAMPLES, derandomize=True, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+)
 def test_fuzz(case, world):
     _spare_kept_rows(case, world)
     label = f"{case.operation.method.upper()} {case.operation.path}"
@@ -361,4 +370,3 @@ def test_every_operation_succeeded_somewhere(world):
         pytest.skip(f"only {len(fuzzed)} of {len(CALLERS)} operations were fuzzed on this database")
     succeeded = {label for label, status in world.statuses if 200 <= status < 300}
     assert succeeded == set(CALLERS), sorted(set(CALLERS) - succeeded)
-

@@ -41,12 +41,16 @@ def test_well_formed_requests_take_the_hot_path_and_the_rest_the_routes(api, rou
     assert second.status_code == 200 and second.json()["id"] == ids[1]
     assert route_calls["next"] == 1
     # a body with a field the model refuses, then one with a charset: the route's 422, then the hot path
-    refused = api.client.post(f"/api/v1/queries/{ids[1]}/labels", json={"choice": "left", "colour": "red"},
-                              headers=auth(api.teacher))
+    refused = api.client.post(
+        f"/api/v1/queries/{ids[1]}/labels", json={"choice": "left", "colour": "red"}, headers=auth(api.teacher)
+    )
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "colour"]
     assert route_calls["label"] == 1
-    posted = api.client.post(f"/api/v1/queries/{ids[1]}/labels", content=b'{"choice": "right"}',
-                             headers={**auth(api.teacher), "Content-Type": "application/json; charset=utf-8"})
+    posted = api.client.post(
+        f"/api/v1/queries/{ids[1]}/labels",
+        content=b'{"choice": "right"}',
+        headers={**auth(api.teacher), "Content-Type": "application/json; charset=utf-8"},
+    )
     assert posted.status_code == 201 and posted.json()["outcome"] in ("first", "second")
     assert route_calls["label"] == 1
 

@@ -72,13 +72,26 @@ def test_downgrade_to_base_and_back(empty_database_url):
 
 def run_and_batch(conn) -> None:
     """An annotator, its run and an empty batch (ids 1), as raw rows valid from revision 0001 on."""
-    conn.execute(text("INSERT INTO annotators (id, name, role, token_hash, created_at) "
-                      "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP)"))
-    conn.execute(text("INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
-                      "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
-                      "CURRENT_TIMESTAMP)"))
-    conn.execute(text('INSERT INTO batches (id, run_id, "index", status, created_at) '
-                      "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"))
+    conn.execute(
+        text(
+            "INSERT INTO annotators (id, name, role, token_hash, created_at) "
+            "VALUES (1, 't', 'trainer', 'h', CURRENT_TIMESTAMP)"
+        )
+    )
+    conn.execute(
+        text(
+            "INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
+            "owner_id, created_at) VALUES (1, 'r', 'walker_walk', 'duo', 'running', '{}', 1, 3, 1, "
+            "CURRENT_TIMESTAMP)"
+        )
+    )
+    conn.execute(
+        text(
+            'INSERT INTO batches (id, run_id, "index", status, created_at) '
+            "VALUES (1, 1, 0, 'open', CURRENT_TIMESTAMP)"
+        )
+    )
+
 
 def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_database_url):
     url = empty_database_url
@@ -86,12 +99,20 @@ def test_upgrade_to_0005_fills_the_true_return_of_existing_segments(empty_databa
     engine = create_engine(url)
     with engine.begin() as conn:
         run_and_batch(conn)
-        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
-                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
-                          "CURRENT_TIMESTAMP), (2, 1, 1, 'pending', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP)"))
-        conn.execute(text("INSERT INTO segments (id, query_id, position, start_step, length, true_rewards) VALUES "
-                          "(1, 1, 0, 0, 3, '[0.5, 1.5, 2.0]'), (2, 1, 1, 10, 3, '[-1, 0, 0.25]'), "
-                          "(3, 2, 0, 20, 2, 'null'), (4, 2, 1, 30, 2, NULL)"))
+        conn.execute(
+            text(
+                "INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
+                "CURRENT_TIMESTAMP), (2, 1, 1, 'pending', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP)"
+            )
+        )
+        conn.execute(
+            text(
+                "INSERT INTO segments (id, query_id, position, start_step, length, true_rewards) VALUES "
+                "(1, 1, 0, 0, 3, '[0.5, 1.5, 2.0]'), (2, 1, 1, 10, 3, '[-1, 0, 0.25]'), "
+                "(3, 2, 0, 20, 2, 'null'), (4, 2, 1, 30, 2, NULL)"
+            )
+        )
     engine.dispose()
     migrate.upgrade(url)
     engine = create_engine(url)
@@ -109,9 +130,13 @@ def test_0006_keeps_existing_rows_and_its_downgrade_turns_withdrawn_queries_expi
     engine = create_engine(url)
     with engine.begin() as conn:
         run_and_batch(conn)
-        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
-                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'ready', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP), "
-                          "(2, 1, 1, 'labeled', '{}', 1, 3, 1, 0, CURRENT_TIMESTAMP)"))
+        conn.execute(
+            text(
+                "INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'ready', '{}', 1, 3, 0, 0, CURRENT_TIMESTAMP), "
+                "(2, 1, 1, 'labeled', '{}', 1, 3, 1, 0, CURRENT_TIMESTAMP)"
+            )
+        )
     engine.dispose()
     migrate.upgrade(url)
     engine = create_engine(url)
@@ -140,19 +165,29 @@ def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
     engine = create_engine(url)
     with engine.begin() as conn:
         run_and_batch(conn)
-        conn.execute(text("INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
-                          "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
-                          "CURRENT_TIMESTAMP)"))
-        conn.execute(text("INSERT INTO segments (id, query_id, position, start_step, length) VALUES "
-                          "(1, 1, 0, 0, 3), (2, 1, 1, 10, 3)"))
+        conn.execute(
+            text(
+                "INSERT INTO queries (id, batch_id, run_id, status, selection, labels_wanted, max_skips, "
+                "n_labels, n_skips, created_at) VALUES (1, 1, 1, 'pending', '{}', 1, 3, 0, 0, "
+                "CURRENT_TIMESTAMP)"
+            )
+        )
+        conn.execute(
+            text(
+                "INSERT INTO segments (id, query_id, position, start_step, length) VALUES "
+                "(1, 1, 0, 0, 3), (2, 1, 1, 10, 3)"
+            )
+        )
     engine.dispose()
     command.downgrade(migrate.alembic_config(url), "0001")
     migrate.upgrade(url)
     migrate.check(url)
     engine = create_engine(url)
     with engine.connect() as conn:
-        counts = {t: conn.execute(text(f"SELECT count(*) FROM {t}")).scalar()
-                  for t in ("annotators", "runs", "batches", "queries", "segments")}
+        counts = {
+            t: conn.execute(text(f"SELECT count(*) FROM {t}")).scalar()
+            for t in ("annotators", "runs", "batches", "queries", "segments")
+        }
     engine.dispose()
     assert counts == {"annotators": 1, "runs": 1, "batches": 1, "queries": 1, "segments": 2}
 
@@ -177,8 +212,16 @@ def test_processes_migrating_one_fresh_database_at_once_all_succeed(empty_databa
     from tests.conftest import ROOT
 
     go = tmp_path / "go"
-    procs = [subprocess.Popen([sys.executable, "-c", RACE, empty_database_url, str(go)], cwd=ROOT,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(6)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", RACE, empty_database_url, str(go)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for _ in range(6)
+    ]
     time.sleep(4)  # the imports
     go.touch()
     outputs = [p.communicate(timeout=120)[0] for p in procs]

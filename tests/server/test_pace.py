@@ -11,8 +11,10 @@ from tests.server.conftest import auth, fake_mp4, make_token, segments
 
 
 def post_batch(api, run_id: int, num_queries: int, *, key: str | None = None, **fields) -> dict:
-    queries = [{"segments": [segments(100 * i, 5, [1.0] * 5), segments(100 * i + 50, 5, [0.0] * 5)]}
-               for i in range(num_queries)]
+    queries = [
+        {"segments": [segments(100 * i, 5, [1.0] * 5), segments(100 * i + 50, 5, [0.0] * 5)]}
+        for i in range(num_queries)
+    ]
     headers = auth(api.trainer) | ({"Idempotency-Key": key} if key else {})
     response = api.client.post(f"/api/v1/runs/{run_id}/batches", json={"queries": queries, **fields}, headers=headers)
     assert response.status_code in (200, 201), response.text
@@ -26,8 +28,9 @@ def make_ready(api, batch: dict) -> None:
 
 
 def progress(api, run_id: int, step: int, updates: int, token: str | None = None):
-    return api.client.put(f"/api/v1/runs/{run_id}/progress", json={"step": step, "updates": updates},
-                          headers=auth(token or api.trainer))
+    return api.client.put(
+        f"/api/v1/runs/{run_id}/progress", json={"step": step, "updates": updates}, headers=auth(token or api.trainer)
+    )
 
 
 def feed(api, run_id: int) -> list[dict]:
@@ -64,12 +67,15 @@ def test_each_label_records_how_old_its_query_was(api):
     assert label["age_steps"] is None and label["age_updates"] is None and label["age_s"] >= 0
 
 
-@pytest.mark.parametrize(("body", "status", "fragment"), [
-    ({"step": -1, "updates": 0}, 422, "greater than or equal to 0"),
-    ({"step": 10}, 422, "Field required"),
-    ({"step": 10, "updates": 2**31}, 422, "less than or equal to"),
-    ({"step": 10, "updates": 1, "extra": 1}, 422, "Extra inputs are not permitted"),
-])
+@pytest.mark.parametrize(
+    ("body", "status", "fragment"),
+    [
+        ({"step": -1, "updates": 0}, 422, "greater than or equal to 0"),
+        ({"step": 10}, 422, "Field required"),
+        ({"step": 10, "updates": 2**31}, 422, "less than or equal to"),
+        ({"step": 10, "updates": 1, "extra": 1}, 422, "Extra inputs are not permitted"),
+    ],
+)
 def test_a_bad_progress_report_is_refused_and_changes_nothing(api, body, status, fragment):
     run = api.create_run()
     assert progress(api, run["id"], 50, 40).status_code == 200
@@ -103,8 +109,10 @@ def test_a_new_batch_withdraws_the_queries_nobody_was_handed(api):
     assert second["withdrew"] == untouched and len(untouched) == 2  # a ready one and the pending one
     again = post_batch(api, run["id"], 2, key="session-1", step=400, updates=400, withdraw_superseded=True)
     assert again["id"] == second["id"] and again["withdrew"] == untouched  # a retried post: the same, nothing more
-    statuses = {q["id"]: q["status"] for q in
-                api.client.get(f"/api/v1/batches/{first['id']}", headers=auth(api.trainer)).json()["queries"]}
+    statuses = {
+        q["id"]: q["status"]
+        for q in api.client.get(f"/api/v1/batches/{first['id']}", headers=auth(api.trainer)).json()["queries"]
+    }
     assert [statuses[q] for q in untouched] == ["withdrawn", "withdrawn"] and statuses[labelled] == "labeled"
     refused = api.label(make_token(api.database, "labeler", "bob"), untouched[0], "left")
     assert refused.status_code == 409 and "withdrawn" in refused.json()["detail"]
@@ -113,7 +121,9 @@ def test_a_new_batch_withdraws_the_queries_nobody_was_handed(api):
     assert api.label(api.labeler, leased, "right").status_code == 201
     batches = api.client.get(f"/api/v1/runs/{run['id']}/batches", headers=auth(api.trainer)).json()
     assert [(b["status"], b["n_labeled"], b["n_withdrawn"], b["withdrew"]) for b in batches] == [
-        ("complete", 2, 2, []), ("open", 0, 0, untouched)]
+        ("complete", 2, 2, []),
+        ("open", 0, 0, untouched),
+    ]
     got = api.client.get(f"/api/v1/runs/{run['id']}", headers=auth(api.trainer)).json()
     assert (got["n_queries"], got["n_withdrawn"], got["n_labeled"]) == (6, 2, 2)
     exported = {line["id"]: line["status"] for line in export(api, run["id"]) if line["type"] == "query"}
@@ -145,7 +155,11 @@ def test_the_runs_pace(api):
     assert pace["age_updates"]["median"] == 350.0 and pace["age_s"]["labels"] == 2
     assert [a["step"] for a in pace["ages"]] == [1200, 1500] and pace["progress_step"] == 2000
     assert [(p["asked"], p["labels"]) for p in pace["timeline"]] == [(3, 0), (3, 1), (3, 2), (4, 2)]
-    assert pace["recent_ask_per_min"] == pytest.approx(4 / 10) and pace["recent_answer_per_min"] == pytest.approx(2 / 10)
+    assert pace["recent_ask_per_min"] == pytest.approx(4 / 10) and pace["recent_answer_per_min"] == pytest.approx(
+        2 / 10
+    )
     assert pace["ask_per_min"] > 0 and pace["answer_per_min"] > 0
-    assert api.client.get(f"/api/v1/runs/{run['id']}/pace", params={"window_s": 5},
-                          headers=auth(api.admin)).status_code == 422
+    assert (
+        api.client.get(f"/api/v1/runs/{run['id']}/pace", params={"window_s": 5}, headers=auth(api.admin)).status_code
+        == 422
+    )

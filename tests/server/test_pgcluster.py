@@ -90,10 +90,27 @@ def test_a_sigkilled_test_run_leaves_no_cluster_and_no_service(tmp_path):
     (tmp_path / "test_child.py").write_text(CHILD_RUN)
     report = tmp_path / "report.json"
     env = {k: v for k, v in os.environ.items() if k != "RLHF_TEST_POSTGRES_URL"} | {
-        "RLHF_TEST_CHILD_REPORT": str(report)}
-    child = subprocess.Popen([sys.executable, "-m", "pytest", str(tmp_path / "test_child.py"), "-q",
-                              "-p", "no:cacheprovider", "-p", "tests.conftest", "--rootdir", str(conftest.ROOT)],
-                             cwd=conftest.ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        "RLHF_TEST_CHILD_REPORT": str(report)
+    }
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            str(tmp_path / "test_child.py"),
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "tests.conftest",
+            "--rootdir",
+            str(conftest.ROOT),
+        ],
+        cwd=conftest.ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     deadline = time.monotonic() + 120
     while not report.exists() and child.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -141,9 +158,29 @@ def test_xdist_workers_see_the_clusters_address(tmp_path):
     (tmp_path / "test_worker.py").write_text(
         "from tests import conftest\n\n"
         "def test_one():\n    assert conftest.POSTGRES_URL\n\n"
-        "def test_two():\n    assert conftest.POSTGRES_URL\n")
+        "def test_two():\n    assert conftest.POSTGRES_URL\n"
+    )
     env = {k: v for k, v in os.environ.items() if k != "RLHF_TEST_POSTGRES_URL"}
-    run = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path / "test_worker.py"), "-q", "-n", "2",
-                          "-p", "no:cacheprovider", "-p", "tests.conftest", "--rootdir", str(conftest.ROOT)],
-                         cwd=conftest.ROOT, env=env, capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            str(tmp_path / "test_worker.py"),
+            "-q",
+            "-n",
+            "2",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "tests.conftest",
+            "--rootdir",
+            str(conftest.ROOT),
+        ],
+        cwd=conftest.ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stdout[-3000:]

@@ -39,16 +39,32 @@ from tests.server.conftest import auth, fake_mp4, make_token
 
 pytestmark = pytest.mark.slow
 
-OPS = ("next", "label", "skip", "undo", "batch_create", "batch_close", "run_status", "query_video", "eval_video",
-       "metrics", "progress", "token_revoke")
+OPS = (
+    "next",
+    "label",
+    "skip",
+    "undo",
+    "batch_create",
+    "batch_close",
+    "run_status",
+    "query_video",
+    "eval_video",
+    "metrics",
+    "progress",
+    "token_revoke",
+)
 PAIRS = list(itertools.combinations_with_replacement(OPS, 2))
 REPS = 3
 FINAL = set(repo.FINAL_STATUSES)
 
 
 def pair_query(i: int) -> schemas.QueryIn:
-    return schemas.QueryIn(segments=[schemas.SegmentIn(start_step=100 * i, length=5, true_rewards=[1.0] * 5),
-                                     schemas.SegmentIn(start_step=100 * i + 50, length=5, true_rewards=[0.0] * 5)])
+    return schemas.QueryIn(
+        segments=[
+            schemas.SegmentIn(start_step=100 * i, length=5, true_rewards=[1.0] * 5),
+            schemas.SegmentIn(start_step=100 * i + 50, length=5, true_rewards=[0.0] * 5),
+        ]
+    )
 
 
 @dataclass
@@ -101,24 +117,36 @@ def make_worlds(database, people: People, first_rep: int, n: int) -> list[World]
         owner = Principal(people.trainer_id, "trainer", "trainer")
         labellers = [repo.create_annotator(session, f"labeller-{first_rep + i}", "labeler") for i in range(n)]
         for i, (labeller, token) in enumerate(labellers):
-            run = repo.create_run(session, owner, schemas.RunCreate(env="walker_walk", method="duo", labels_per_query=2,
-                                                                    max_skips=2), 3)
-            batch, _ = repo.create_batch(session, run, schemas.BatchCreate(queries=[pair_query(j) for j in range(3)]),
-                                         None)
+            run = repo.create_run(
+                session, owner, schemas.RunCreate(env="walker_walk", method="duo", labels_per_query=2, max_skips=2), 3
+            )
+            batch, _ = repo.create_batch(
+                session, run, schemas.BatchCreate(queries=[pair_query(j) for j in range(3)]), None
+            )
             second, _ = repo.create_batch(session, run, schemas.BatchCreate(queries=[pair_query(9)]), None)
             for query in batch.queries:
                 for side in ("left", "right"):
                     data = fake_mp4(f"{query.id}-{side}")
                     repo.attach_video(session, query, side, hashlib.sha256(data).hexdigest(), "video/mp4", len(data))
             session.flush()
-            worlds.append(World(first_rep + i, run.id, batch.id, [q.id for q in batch.queries], second.queries[0].id,
-                                (labeller.id, token)))
+            worlds.append(
+                World(
+                    first_rep + i,
+                    run.id,
+                    batch.id,
+                    [q.id for q in batch.queries],
+                    second.queries[0].id,
+                    (labeller.id, token),
+                )
+            )
         session.commit()
     with database.connection(write=True) as connection:
         for world in worlds:
-            for who, expected in ((principal(world.labeller, "labeler"), world.queries[0]),
-                                  (principal(people.skipper, "labeler"), world.queries[0]),
-                                  (principal(people.undoer, "labeler"), world.queries[1])):
+            for who, expected in (
+                (principal(world.labeller, "labeler"), world.queries[0]),
+                (principal(people.skipper, "labeler"), world.queries[0]),
+                (principal(people.undoer, "labeler"), world.queries[1]),
+            ):
                 lease = repo.next_query(connection, who, world.run_id, 600)
                 assert lease is not None and lease.query_id == expected
         connection.commit()
@@ -136,13 +164,25 @@ def play(op: str, side: int, world: World, people: People, http: httpx.Client, l
             log.append(Request(op, side, 0, started, time.perf_counter(), detail=repr(exc)))
             return None
         ended = time.perf_counter()
-        body = response.json() if response.content and response.headers.get("content-type", "").startswith(
-            "application/json") else None
+        body = (
+            response.json()
+            if response.content and response.headers.get("content-type", "").startswith("application/json")
+            else None
+        )
         detail = body.get("detail", "") if isinstance(body, dict) and response.status_code >= 400 else ""
         if response.status_code >= 400 and not detail:
             detail = f"(no message) {response.text[:200]}"
-        log.append(Request(op, side, response.status_code, started, ended, body if response.status_code < 300 else None,
-                           str(detail)))
+        log.append(
+            Request(
+                op,
+                side,
+                response.status_code,
+                started,
+                ended,
+                body if response.status_code < 300 else None,
+                str(detail),
+            )
+        )
         return body
 
     run, video = f"/api/v1/runs/{world.run_id}", {"Content-Type": "video/mp4"}
@@ -153,22 +193,45 @@ def play(op: str, side: int, world: World, people: People, http: httpx.Client, l
     elif op == "skip":
         call("POST", f"/api/v1/queries/{world.queries[0]}/labels", people.skipper[1], json={"choice": "skip"})
     elif op == "undo":  # the labelling page: the answer held back (excluded), then taken back (the pair again)
-        call("GET", "/api/v1/queries/next", people.undoer[1], params={"run_id": world.run_id, "exclude": world.queries[1]})
+        call(
+            "GET",
+            "/api/v1/queries/next",
+            people.undoer[1],
+            params={"run_id": world.run_id, "exclude": world.queries[1]},
+        )
         call("GET", "/api/v1/queries/next", people.undoer[1], params={"run_id": world.run_id})
     elif op == "batch_create":
-        call("POST", f"{run}/batches", people.trainer, json={"queries": [{"segments": [
-            {"start_step": 0, "length": 5}, {"start_step": 50, "length": 5}]}], "withdraw_superseded": True},
-            headers={"Idempotency-Key": f"rep-{world.rep}"})
+        call(
+            "POST",
+            f"{run}/batches",
+            people.trainer,
+            json={
+                "queries": [{"segments": [{"start_step": 0, "length": 5}, {"start_step": 50, "length": 5}]}],
+                "withdraw_superseded": True,
+            },
+            headers={"Idempotency-Key": f"rep-{world.rep}"},
+        )
     elif op == "batch_close":
         call("POST", f"/api/v1/batches/{world.batch_id}/close", people.trainer)
     elif op == "run_status":
         call("PATCH", run, people.trainer, json={"status": "finished"})
     elif op == "query_video":
-        call("PUT", f"/api/v1/queries/{world.pending}/videos/left", people.trainer, content=fake_mp4(f"q-{world.rep}"),
-             headers=video)
+        call(
+            "PUT",
+            f"/api/v1/queries/{world.pending}/videos/left",
+            people.trainer,
+            content=fake_mp4(f"q-{world.rep}"),
+            headers=video,
+        )
     elif op == "eval_video":
-        call("PUT", f"{run}/evaluations/1000/video", people.trainer, params={"queries": 3, "labels": 1},
-             content=fake_mp4(f"eval-{world.rep}-{side}"), headers=video)
+        call(
+            "PUT",
+            f"{run}/evaluations/1000/video",
+            people.trainer,
+            params={"queries": 3, "labels": 1},
+            content=fake_mp4(f"eval-{world.rep}-{side}"),
+            headers=video,
+        )
     elif op == "metrics":
         call("POST", f"{run}/metrics", people.trainer, json={"step": 10, "values": {"loss": float(side)}})
     elif op == "progress":
@@ -188,8 +251,11 @@ def overlapped(requests: list[Request]) -> bool:
 def check(database, worlds: list[World], requests: list[Request], pair: tuple[str, str]) -> list[str]:
     """The rules, over the pair's runs; what breaks them."""
     broken = [f"{r.op}[{r.side}]: {r.status} {r.detail}" for r in requests if r.status >= 500 or r.status == 0]
-    broken += [f"{r.op}[{r.side}]: {r.status} without a message" for r in requests
-               if 400 <= r.status < 500 and r.detail.startswith("(no message)")]
+    broken += [
+        f"{r.op}[{r.side}]: {r.status} without a message"
+        for r in requests
+        if 400 <= r.status < 500 and r.detail.startswith("(no message)")
+    ]
     runs = [w.run_id for w in worlds]
     with database.session(write=False) as session:
         queries = session.scalars(select(Query).where(Query.run_id.in_(runs))).all()
@@ -197,18 +263,27 @@ def check(database, worlds: list[World], requests: list[Request], pair: tuple[st
         counted = Counter((label.query_id, label.choice == "skip") for label in labels)
         for query in queries:
             if (query.n_labels, query.n_skips) != (counted[query.id, False], counted[query.id, True]):
-                broken.append(f"query {query.id} counts {query.n_labels}+{query.n_skips} skips, rows "
-                              f"{counted[query.id, False]}+{counted[query.id, True]}")
+                broken.append(
+                    f"query {query.id} counts {query.n_labels}+{query.n_skips} skips, rows "
+                    f"{counted[query.id, False]}+{counted[query.id, True]}"
+                )
             full = query.n_labels >= query.labels_wanted or query.n_skips >= query.max_skips
             if (query.status == "labeled") != full:
                 broken.append(f"query {query.id} is {query.status} with {query.n_labels} labels, {query.n_skips} skips")
         if len({(label.query_id, label.annotator_id) for label in labels}) != len(labels):
             broken.append("an annotator's label counted twice")
-        leases = {a.id: a for a in session.scalars(select(Assignment).where(
-            Assignment.id.in_([label.assignment_id for label in labels] or [0])))}
+        leases = {
+            a.id: a
+            for a in session.scalars(
+                select(Assignment).where(Assignment.id.in_([label.assignment_id for label in labels] or [0]))
+            )
+        }
         for label in labels:
             lease = leases[label.assignment_id]
-            if (lease.query_id, lease.annotator_id) != (label.query_id, label.annotator_id) or lease.finished_at is None:
+            if (lease.query_id, lease.annotator_id) != (
+                label.query_id,
+                label.annotator_id,
+            ) or lease.finished_at is None:
                 broken.append(f"label {label.id} answers no finished lease of its own")
         by_batch = defaultdict(list)
         for query in queries:
@@ -251,24 +326,37 @@ def lost_writes(session, worlds: list[World], requests: list[Request]) -> list[s
             if session.get(Query, body["id"]).video_first is None:
                 lost.append(f"query {body['id']}'s video acknowledged, not stored")
         elif r.op == "eval_video":
-            if session.scalars(select(Evaluation).where(Evaluation.run_id == body["run_id"],
-                                                        Evaluation.step == body["step"])).first() is None:
+            if (
+                session.scalars(
+                    select(Evaluation).where(Evaluation.run_id == body["run_id"], Evaluation.step == body["step"])
+                ).first()
+                is None
+            ):
                 lost.append(f"run {body['run_id']}'s evaluation acknowledged, not stored")
         elif r.op == "next":
-            if session.scalars(select(Assignment).where(Assignment.query_id == body["id"],
-                                                        Assignment.id == body["assignment_id"])).first() is None:
+            if (
+                session.scalars(
+                    select(Assignment).where(Assignment.query_id == body["id"], Assignment.id == body["assignment_id"])
+                ).first()
+                is None
+            ):
                 lost.append(f"lease {body['assignment_id']} acknowledged, not stored")
         elif r.op == "token_revoke":
             if session.get(Annotator, body["id"]).revoked_at is None:
                 lost.append(f"annotator {body['id']} revoked, not stored")
         elif r.op == "progress":
-            steps = {x.body["step"] for x in requests if x.op == "progress" and x.body and x.body["run_id"] == body["run_id"]}
+            steps = {
+                x.body["step"] for x in requests if x.op == "progress" and x.body and x.body["run_id"] == body["run_id"]
+            }
             if session.get(Run, body["run_id"]).progress_step not in steps:
                 lost.append(f"run {body['run_id']}'s progress acknowledged, not stored")
     acknowledged = sum(1 for r in requests if r.op == "metrics" and r.status == 201)
     if any(r.op == "metrics" for r in requests):
-        stored = session.scalar(select(func.count()).select_from(Metric).where(
-            Metric.run_id.in_([w.run_id for w in worlds]), Metric.name == "loss"))
+        stored = session.scalar(
+            select(func.count())
+            .select_from(Metric)
+            .where(Metric.run_id.in_([w.run_id for w in worlds]), Metric.name == "loss")
+        )
         if stored != acknowledged:
             lost.append(f"{acknowledged} metric posts acknowledged, {stored} stored")
     return lost
@@ -279,13 +367,22 @@ def test_every_pair_of_mutating_requests_at_once(service_process, database, data
     service_process.workers = 2 if database_url.startswith("postgresql") else 1
     service = service_process.start()
     trainer = token_of(database, "trainer", "trainer")
-    people = People(make_token(database, "admin", "root"), trainer[1], trainer[0], token_of(database, "labeler", "skipper"),
-                    token_of(database, "labeler", "undoer"), token_of(database, "labeler", "nexter"))
+    people = People(
+        make_token(database, "admin", "root"),
+        trainer[1],
+        trainer[0],
+        token_of(database, "labeler", "skipper"),
+        token_of(database, "labeler", "undoer"),
+        token_of(database, "labeler", "nexter"),
+    )
     broken: list[str] = []
     raced: dict[tuple[str, str], int] = {}
     statuses: Counter = Counter()
     started = time.monotonic()
-    with httpx.Client(base_url=service.url, timeout=30) as left, httpx.Client(base_url=service.url, timeout=30) as right:
+    with (
+        httpx.Client(base_url=service.url, timeout=30) as left,
+        httpx.Client(base_url=service.url, timeout=30) as right,
+    ):
         for number, pair in enumerate(PAIRS):
             worlds = make_worlds(database, people, number * REPS, REPS)
             requests: list[Request] = []
@@ -310,12 +407,15 @@ def test_every_pair_of_mutating_requests_at_once(service_process, database, data
     took = time.monotonic() - started
     with capsys.disabled():
         total = sum(raced.values())
-        print(f"\nrace matrix on {database_url.split(':')[0].split('+')[0]}: {len(PAIRS)} pairs x {REPS}, {total} of "
-              f"{len(PAIRS) * REPS} repetitions overlapped in time, in {took:.1f} s")
-        print("  fewest overlaps: " + ", ".join(f"{a} x {b} {n}/{REPS}" for (a, b), n in
-                                               sorted(raced.items(), key=lambda kv: kv[1])[:5]))
+        print(
+            f"\nrace matrix on {database_url.split(':')[0].split('+')[0]}: {len(PAIRS)} pairs x {REPS}, {total} of "
+            f"{len(PAIRS) * REPS} repetitions overlapped in time, in {took:.1f} s"
+        )
+        print(
+            "  fewest overlaps: "
+            + ", ".join(f"{a} x {b} {n}/{REPS}" for (a, b), n in sorted(raced.items(), key=lambda kv: kv[1])[:5])
+        )
         print("  answers: " + ", ".join(f"{k}: {v}" for k, v in sorted(statuses.items())))
     assert not broken, "\n".join(broken[:40])
     assert all(n >= 1 for n in raced.values()), {pair: n for pair, n in raced.items() if n == 0}
     assert total >= 0.8 * len(PAIRS) * REPS
-

@@ -46,7 +46,9 @@ def wait_for_a_lock_wait(database, what: str, also_done=lambda: False) -> None:
     """Until some backend waits for a lock (or `also_done()`): the race is under way."""
     with database.engine.connect() as probe:
         for _ in range(400):
-            waiting = probe.execute(text("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'")).scalar()
+            waiting = probe.execute(
+                text("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'")
+            ).scalar()
             probe.rollback()  # the activity view is a snapshot per transaction
             if waiting or also_done():
                 return
@@ -91,8 +93,9 @@ def test_a_label_posted_twice_at_once_is_a_409_not_a_500(api, http, database):
     alice = principal(database, api.labeler)
     held = Session(bind=database.engine.connect())
     first = repository.submit_label(held, alice, query["id"], schemas.LabelIn(choice="left"))  # not committed
-    thread, answers = in_thread(lambda: http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"},
-                                                  headers=auth(api.labeler)))
+    thread, answers = in_thread(
+        lambda: http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"}, headers=auth(api.labeler))
+    )
     wait_for_a_lock_wait(database, "the second post", lambda: not thread.is_alive())
     held.commit()
     held.close()
@@ -129,8 +132,12 @@ def test_two_puts_of_one_evaluation_video_at_once_both_succeed(api, http, databa
                 passed.append(False)
 
     def put(render: int):
-        return http.put(f"/api/v1/runs/{run['id']}/evaluations/1000/video", params={"queries": 3, "labels": 3},
-                        content=fake_mp4(f"policy-{render}"), headers={**auth(api.trainer), "Content-Type": "video/mp4"})
+        return http.put(
+            f"/api/v1/runs/{run['id']}/evaluations/1000/video",
+            params={"queries": 3, "labels": 3},
+            content=fake_mp4(f"policy-{render}"),
+            headers={**auth(api.trainer), "Content-Type": "video/mp4"},
+        )
 
     event.listen(database.engine, "before_cursor_execute", meet)
     try:
@@ -162,8 +169,12 @@ def test_an_evaluation_upload_racing_the_runs_end_is_refused(api, http, database
         return save(self, data, content_type)
 
     monkeypatch.setattr(MediaStore, "save", save_then_finish)
-    late = http.put(f"/api/v1/runs/{run['id']}/evaluations/0/video", params={"queries": 0, "labels": 0},
-                    content=fake_mp4("late"), headers={**auth(api.trainer), "Content-Type": "video/mp4"})
+    late = http.put(
+        f"/api/v1/runs/{run['id']}/evaluations/0/video",
+        params={"queries": 0, "labels": 0},
+        content=fake_mp4("late"),
+        headers={**auth(api.trainer), "Content-Type": "video/mp4"},
+    )
     assert finished and late.status_code == 409, late.text
     assert "finished" in late.json()["detail"]
     with database.session(write=False) as session:
@@ -182,11 +193,13 @@ def test_a_label_while_the_run_is_marked_finished_is_no_deadlock(api, http, data
     leased = api.next(api.labeler).json()["id"]
     pause = Pause(leases._label_read_statement())
     monkeypatch.setattr(leases, "_label_read_statement", lambda: pause)
-    labelling, label = in_thread(lambda: http.post(f"/api/v1/queries/{leased}/labels", json={"choice": "left"},
-                                                   headers=auth(api.labeler)))
+    labelling, label = in_thread(
+        lambda: http.post(f"/api/v1/queries/{leased}/labels", json={"choice": "left"}, headers=auth(api.labeler))
+    )
     assert pause.reached.wait(30)
-    finishing, patch = in_thread(lambda: http.patch(f"/api/v1/runs/{run['id']}", json={"status": "finished"},
-                                                    headers=auth(api.trainer)))
+    finishing, patch = in_thread(
+        lambda: http.patch(f"/api/v1/runs/{run['id']}", json={"status": "finished"}, headers=auth(api.trainer))
+    )
     wait_for_a_lock_wait(database, "marking the run finished", lambda: not finishing.is_alive())
     pause.release.set()
     labelling.join(30)
@@ -203,8 +216,9 @@ def test_a_label_while_the_run_is_marked_finished_is_no_deadlock(api, http, data
 
 
 def no_reward_run_with_a_pair(api) -> dict:
-    run = api.client.post("/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "task_reward": False},
-                          headers=auth(api.trainer)).json()
+    run = api.client.post(
+        "/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "task_reward": False}, headers=auth(api.trainer)
+    ).json()
     plain = {"segments": [{"start_step": 0, "length": 5}, {"start_step": 50, "length": 5}]}
     batch = api.client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [plain]}, headers=auth(api.trainer))
     (query,) = batch.json()["queries"]
@@ -229,22 +243,32 @@ def test_a_scripted_teacher_with_an_admin_token_is_refused_before_it_leases(app,
 
 
 def test_a_run_with_no_task_reward_takes_no_metrics_of_the_task_reward(api):
-    run = api.client.post("/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "task_reward": False},
-                          headers=auth(api.trainer)).json()
+    run = api.client.post(
+        "/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "task_reward": False}, headers=auth(api.trainer)
+    ).json()
     for name in ("eval_return", "onpolicy_accuracy", "eval_success", "onpolicy_rank_corr"):
-        refused = api.client.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": 10, "values": {name: 1.0}},
-                                  headers=auth(api.trainer))
+        refused = api.client.post(
+            f"/api/v1/runs/{run['id']}/metrics", json={"step": 10, "values": {name: 1.0}}, headers=auth(api.trainer)
+        )
         assert refused.status_code == 422, refused.text
         assert name in refused.json()["detail"] and "no task reward" in refused.json()["detail"]
-    stored = api.client.post(f"/api/v1/runs/{run['id']}/metrics",
-                             json={"step": 10, "values": {"learned_return": 3.0, "reward_accuracy": 0.8}},
-                             headers=auth(api.trainer))
+    stored = api.client.post(
+        f"/api/v1/runs/{run['id']}/metrics",
+        json={"step": 10, "values": {"learned_return": 3.0, "reward_accuracy": 0.8}},
+        headers=auth(api.trainer),
+    )
     assert stored.status_code == 201
     names = {m["name"] for m in api.client.get(f"/api/v1/runs/{run['id']}/metrics", headers=auth(api.trainer)).json()}
     assert names == {"learned_return", "reward_accuracy"}
     rewarded = api.create_run()
-    assert api.client.post(f"/api/v1/runs/{rewarded['id']}/metrics", json={"step": 10, "values": {"eval_return": 1.0}},
-                           headers=auth(api.trainer)).status_code == 201
+    assert (
+        api.client.post(
+            f"/api/v1/runs/{rewarded['id']}/metrics",
+            json={"step": 10, "values": {"eval_return": 1.0}},
+            headers=auth(api.trainer),
+        ).status_code
+        == 201
+    )
 
 
 # --- the last line of defence --------------------------------------------------------------------
@@ -293,17 +317,28 @@ def test_one_annotator_posting_each_label_8_times_at_once_over_two_workers(servi
     service = service_process.start()
     trainer, person = make_token(database, "trainer", "trainer"), make_token(database, "labeler", "person")
     with httpx.Client(base_url=service.url, timeout=30) as client:
-        run = client.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "labels_per_query": 2},
-                          headers=auth(trainer)).json()
-        queries = [{"segments": [{"start_step": i, "length": 5}, {"start_step": i + 50, "length": 5}]} for i in range(12)]
-        batch = client.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": queries}, headers=auth(trainer)).json()
+        run = client.post(
+            "/api/v1/runs", json={"env": "walker_walk", "method": "duo", "labels_per_query": 2}, headers=auth(trainer)
+        ).json()
+        queries = [
+            {"segments": [{"start_step": i, "length": 5}, {"start_step": i + 50, "length": 5}]} for i in range(12)
+        ]
+        batch = client.post(
+            f"/api/v1/runs/{run['id']}/batches", json={"queries": queries}, headers=auth(trainer)
+        ).json()
         for query in batch["queries"]:
             for side in ("left", "right"):
-                client.put(f"/api/v1/queries/{query['id']}/videos/{side}", content=fake_mp4("v"),
-                           headers={**auth(trainer), "Content-Type": "video/mp4"}).raise_for_status()
+                client.put(
+                    f"/api/v1/queries/{query['id']}/videos/{side}",
+                    content=fake_mp4("v"),
+                    headers={**auth(trainer), "Content-Type": "video/mp4"},
+                ).raise_for_status()
         leased = []
-        while (got := client.get("/api/v1/queries/next", params={"run_id": run["id"], "exclude": leased[-20:]},
-                                 headers=auth(person))).status_code == 200 and len(leased) < 12:
+        while (
+            got := client.get(
+                "/api/v1/queries/next", params={"run_id": run["id"], "exclude": leased[-20:]}, headers=auth(person)
+            )
+        ).status_code == 200 and len(leased) < 12:
             leased.append(got.json()["id"])
     assert len(leased) == 12
     answers: dict[int, list[int]] = {query_id: [] for query_id in leased}
@@ -312,7 +347,9 @@ def test_one_annotator_posting_each_label_8_times_at_once_over_two_workers(servi
     def post(query_id: int) -> None:
         with httpx.Client(base_url=service.url, timeout=30, headers=auth(person)) as client:
             start.wait()
-            answers[query_id].append(client.post(f"/api/v1/queries/{query_id}/labels", json={"choice": "left"}).status_code)
+            answers[query_id].append(
+                client.post(f"/api/v1/queries/{query_id}/labels", json={"choice": "left"}).status_code
+            )
 
     for query_id in leased:
         threads = [threading.Thread(target=post, args=(query_id,)) for _ in range(8)]

@@ -16,8 +16,16 @@ from trainer.service import ServiceClient, ServiceError, ServiceLabelSource
 
 def pending(key: int, start: int, length: int = 5) -> PendingQuery:
     inputs = np.zeros((length, 3), np.float32)
-    return PendingQuery(key, start, start + 100, inputs, inputs, np.full(length, 1.0), np.full(length, 0.0),
-                        selection={"scheme": "duo", "interval_length": np.float32(0.25), "k": np.int64(3)})
+    return PendingQuery(
+        key,
+        start,
+        start + 100,
+        inputs,
+        inputs,
+        np.full(length, 1.0),
+        np.full(length, 0.0),
+        selection={"scheme": "duo", "interval_length": np.float32(0.25), "k": np.int64(3)},
+    )
 
 
 @pytest.fixture
@@ -103,8 +111,12 @@ def test_a_resumed_source_reads_on_from_its_cursor_and_reposts_nothing(link, app
     answer(api, api.labeler, 0)
     assert source.collect() == [(1, 0.0)]
     # a trainer that crashed here resumes from the checkpoint: same batch, same labels, once
-    resumed = ServiceLabelSource(ServiceClient("http://testserver", api.trainer, http=TestClient(app)), run["id"],
-                                 max_skips=run["max_skips"], wait=False)
+    resumed = ServiceLabelSource(
+        ServiceClient("http://testserver", api.trainer, http=TestClient(app)),
+        run["id"],
+        max_skips=run["max_skips"],
+        wait=False,
+    )
     resumed.load_state_dict(checkpoint)
     answer(api, api.labeler, 1100)
     assert sorted(resumed.collect()) == [(1, 0.0), (2, 1.0)]
@@ -157,8 +169,9 @@ def three_per_query(app, api):
     client = ServiceClient("http://testserver", api.trainer, http=http)
     run = client.create_run("walker_walk", "duo", None, {}, labels_per_query=3)
     assert run["labels_per_query"] == 3
-    source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"],
-                                labels_per_query=run["labels_per_query"], wait=False)
+    source = ServiceLabelSource(
+        client, run["id"], max_skips=run["max_skips"], labels_per_query=run["labels_per_query"], wait=False
+    )
     yield api, source, run, app
     http.close()
 
@@ -172,8 +185,13 @@ def test_several_answers_to_a_query_are_averaged_once_it_is_final(three_per_quer
     assert source.collect() == []  # the service still wants two more answers
     checkpoint = source.state_dict()
     answer(api, people[1], 0)  # first
-    resumed = ServiceLabelSource(ServiceClient("http://testserver", api.trainer, http=TestClient(app)), run["id"],
-                                 max_skips=run["max_skips"], labels_per_query=3, wait=False)
+    resumed = ServiceLabelSource(
+        ServiceClient("http://testserver", api.trainer, http=TestClient(app)),
+        run["id"],
+        max_skips=run["max_skips"],
+        labels_per_query=3,
+        wait=False,
+    )
     resumed.load_state_dict(checkpoint)  # the first answer comes from the checkpoint, the rest from the feed
     assert resumed.collect() == []
     answer(api, people[2], 100)  # second
@@ -201,8 +219,16 @@ def test_a_query_final_by_skips_keeps_the_answers_it_got(three_per_query, databa
 def test_a_batch_closed_in_the_service_is_answered_with_what_it_got(app, api, database):
     client = ServiceClient("http://testserver", api.trainer, http=TestClient(app))
     run = client.create_run("walker_walk", "duo", None, {}, labels_per_query=3)
-    source = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], labels_per_query=3,
-                                wait=True, timeout_s=30, poll_s=0.05, status_every_s=0)
+    source = ServiceLabelSource(
+        client,
+        run["id"],
+        max_skips=run["max_skips"],
+        labels_per_query=3,
+        wait=True,
+        timeout_s=30,
+        poll_s=0.05,
+        status_every_s=0,
+    )
     ids = source.submit([pending(1, 0), pending(2, 1000), pending(3, 2000)], SessionContext(0.0, 5))
     upload_all(api, ids)
     people = [make_token(database, "labeler", f"c{i}") for i in range(3)]
@@ -219,8 +245,9 @@ def test_a_batch_closed_in_the_service_is_answered_with_what_it_got(app, api, da
     assert closed.status_code == 200, closed.text
     answers = dict(source.collect(wait=True))  # returns at once: nothing is left to wait for
     assert answers[1] == 1.0 and answers[2] == 0.0 and math.isnan(answers[3]) and not source.state.keys
-    resumed = ServiceLabelSource(client, run["id"], max_skips=run["max_skips"], labels_per_query=3, wait=False,
-                                 status_every_s=0)
+    resumed = ServiceLabelSource(
+        client, run["id"], max_skips=run["max_skips"], labels_per_query=3, wait=False, status_every_s=0
+    )
     resumed.load_state_dict(checkpoint)  # a trainer resumed from before the close sees the same
     again = dict(resumed.collect())
     assert again.keys() == answers.keys() and again[1] == 1.0 and again[2] == 0.0 and math.isnan(again[3])

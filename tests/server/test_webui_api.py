@@ -34,9 +34,11 @@ def test_a_tampered_session_cookie_is_refused(api):
     api.client.post("/api/v1/session", json={"token": api.labeler})
     annotator_id, epoch, expires, signature = api.client.cookies.get("rlhf_session").split(".")
     api.client.cookies.clear()
-    for forged in (f"{int(annotator_id) - 2}.{epoch}.{expires}.{signature}",  # someone else's id
-                   f"{annotator_id}.{int(epoch) + 1}.{expires}.{signature}",  # an epoch it was not made at
-                   f"{annotator_id}.{expires}.{signature}"):  # the format before epochs
+    for forged in (
+        f"{int(annotator_id) - 2}.{epoch}.{expires}.{signature}",  # someone else's id
+        f"{annotator_id}.{int(epoch) + 1}.{expires}.{signature}",  # an epoch it was not made at
+        f"{annotator_id}.{expires}.{signature}",
+    ):  # the format before epochs
         api.client.cookies.set("rlhf_session", forged)
         response = api.client.get("/api/v1/me")
         assert response.status_code == 401 and "log in again" in response.json()["detail"]
@@ -84,8 +86,10 @@ def test_waiting_counts_what_the_caller_could_be_given(api):
     api.ready_batch(run["id"], 3)
     other = api.create_run(name="other")
     api.ready_batch(other["id"], 1)
-    waiting = lambda token, **params: api.client.get("/api/v1/queries/waiting", params=params,  # noqa: E731
-                                                     headers=auth(token)).json()
+
+    def waiting(token, **params):
+        return api.client.get("/api/v1/queries/waiting", params=params, headers=auth(token)).json()
+
     assert waiting(api.labeler)["ready"] == 4 and waiting(api.labeler, run_id=run["id"])["ready"] == 3
     assert [(r["run_id"], r["ready"]) for r in waiting(api.labeler)["runs"]] == [(run["id"], 3), (other["id"], 1)]
     first = api.next(api.labeler, run_id=run["id"]).json()

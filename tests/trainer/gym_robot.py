@@ -41,8 +41,13 @@ class SliderEnv(MujocoEnv):
     def __init__(self, **kwargs) -> None:
         path = Path(tempfile.gettempdir()) / "rlhf-test-slider.xml"
         path.write_text(XML)
-        super().__init__(str(path), frame_skip=5, observation_space=Box(-np.inf, np.inf, (4,), np.float64),
-                         default_camera_config={"distance": 4.0, "elevation": -90.0}, **kwargs)
+        super().__init__(
+            str(path),
+            frame_skip=5,
+            observation_space=Box(-np.inf, np.inf, (4,), np.float64),
+            default_camera_config={"distance": 4.0, "elevation": -90.0},
+            **kwargs,
+        )
 
     def step(self, action):
         before = self.data.qpos[0]

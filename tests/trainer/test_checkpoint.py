@@ -34,8 +34,15 @@ def test_publish_replaces_the_checkpoint_and_leaves_nothing_beside_it(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]
 
 
-@pytest.mark.parametrize("cut", ["before the first rename", "between the renames", "before the old one is deleted",
-                                 "while the new one was written"])
+@pytest.mark.parametrize(
+    "cut",
+    [
+        "before the first rename",
+        "between the renames",
+        "before the old one is deleted",
+        "while the new one was written",
+    ],
+)
 def test_a_save_cut_off_anywhere_leaves_a_complete_checkpoint(tmp_path, cut):
     """Each state a kill can leave the folders in; the newest complete checkpoint is the one read."""
     final, tmp, old = checkpoint.folders(tmp_path)

@@ -51,7 +51,10 @@ def test_partial_knowledge_lies_between_and_rank_correlation_ignores_scale():
 
 
 def test_draws_are_its_own_and_seeded():
-    a, b = measure(lambda x: x[:, 0] + np.sin(7 * x[:, 1]), seed=3), measure(lambda x: x[:, 0] + np.sin(7 * x[:, 1]), seed=3)
+    a, b = (
+        measure(lambda x: x[:, 0] + np.sin(7 * x[:, 1]), seed=3),
+        measure(lambda x: x[:, 0] + np.sin(7 * x[:, 1]), seed=3),
+    )
     assert a == b
     c = measure(lambda x: x[:, 0] + np.sin(7 * x[:, 1]), seed=4)
     assert c["onpolicy_accuracy"] != a["onpolicy_accuracy"]  # other pairs
@@ -84,11 +87,19 @@ def test_the_heldout_pool_shares_no_transition_with_any_labelled_or_candidate_se
 
     trainer.heldout_pool = keep
     trainer.run(progress=False)
-    assert len(pools) == len(trainer.eval_rows) >= 3 and all(len(p) == config.eval_episodes + config.heldout_episodes for p in pools)
+    assert len(pools) == len(trainer.eval_rows) >= 3 and all(
+        len(p) == config.eval_episodes + config.heldout_episodes for p in pools
+    )
     stored = trainer.buffer.size
-    buffer_rows = {row.tobytes() for row in np.concatenate([trainer.buffer.obs[:stored], trainer.buffer.actions[:stored]], 1)}
-    labelled_rows = {row.tobytes() for row in np.concatenate([trainer.labels.first, trainer.labels.second]).reshape(
-        -1, trainer.labels.first.shape[-1])}
+    buffer_rows = {
+        row.tobytes() for row in np.concatenate([trainer.buffer.obs[:stored], trainer.buffer.actions[:stored]], 1)
+    }
+    labelled_rows = {
+        row.tobytes()
+        for row in np.concatenate([trainer.labels.first, trainer.labels.second]).reshape(
+            -1, trainer.labels.first.shape[-1]
+        )
+    }
     assert labelled_rows and labelled_rows <= buffer_rows  # the labels are stretches of the buffer
     pool_rows = {row.tobytes() for pool in pools for inputs, _ in pool for row in inputs}
     assert len(pool_rows) > 1000 and not pool_rows & buffer_rows

@@ -41,11 +41,13 @@ def test_trajectories_are_sampled_in_proportion_to_priority():
 
 
 def test_consensus_filter_keeps_exactly_the_mixed_pairs():
-    p = np.array([
-        [0.9, 0.2, 0.6, 0.4, 0.55],
-        [0.8, 0.1, 0.4, 0.45, 0.6],
-        [0.7, 0.3, 0.5, 0.3, 0.9],
-    ])  # pair 0: all > 1/2, pair 1: all < 1/2; pair 2 has a member at exactly 1/2
+    p = np.array(
+        [
+            [0.9, 0.2, 0.6, 0.4, 0.55],
+            [0.8, 0.1, 0.4, 0.45, 0.6],
+            [0.7, 0.3, 0.5, 0.3, 0.9],
+        ]
+    )  # pair 0: all > 1/2, pair 1: all < 1/2; pair 2 has a member at exactly 1/2
     assert uncertainty.consensual(p).tolist() == [True, True, False, True, True]
     assert np.allclose(uncertainty.interval_length(p), [0.2, 0.2, 0.2, 0.15, 0.35])
     assert uncertainty.most_uncertain(p, 5).tolist() == [2]
@@ -139,7 +141,10 @@ def test_duo_asks_at_most_the_batch_with_a_full_record(world, scheme):
     if scheme == "duo-no-d":
         assert len(chosen.first) == 8 and record["k"] is None
     else:
-        assert record["k"] == len(chosen.first) and sum(r["cluster_size"] for r in chosen.records) == record["kept_by_uncertainty"]
+        assert (
+            record["k"] == len(chosen.first)
+            and sum(r["cluster_size"] for r in chosen.records) == record["kept_by_uncertainty"]
+        )
         assert sorted(r["cluster"] for r in chosen.records) == list(range(record["k"]))  # k-means labels, one each
     if scheme == "duo-no-o":
         assert all(r["onpolicy_first"] == 0.0 for r in chosen.records)
@@ -152,7 +157,8 @@ def test_duo_falls_back_when_every_pair_is_consensual(world, monkeypatch, caplog
     assert len(chosen.first) >= 1
     assert "every candidate was consensual" in chosen.records[0]["notes"][0]
     assert [r.getMessage() for r in caplog.records if r.name == "rlhf.trainer.queries"] == [
-        "DUO: every candidate was consensual: longest intervals among all (40 candidates)"]
+        "DUO: every candidate was consensual: longest intervals among all (40 candidates)"
+    ]
 
 
 def test_loop_runs_duo(tmp_path):
@@ -169,8 +175,10 @@ def test_bf16_log_density_keeps_the_order_of_trajectories():
     obs = rng.normal(size=(40 * 200, 24)).astype(np.float32)
     # trajectories whose actions are more or less likely under the policy
     mean_actions = agent.act(obs[0], deterministic=True)
-    actions = np.tanh(np.arctanh(np.clip(mean_actions, -0.99, 0.99)) +
-                      np.repeat(np.linspace(0.1, 2.0, 40), 200)[:, None] * rng.normal(size=(40 * 200, 6)))
+    actions = np.tanh(
+        np.arctanh(np.clip(mean_actions, -0.99, 0.99))
+        + np.repeat(np.linspace(0.1, 2.0, 40), 200)[:, None] * rng.normal(size=(40 * 200, 6))
+    )
     actions = actions.astype(np.float32)
     exact = agent.policy_log_prob(obs, actions).reshape(40, 200).mean(1)
     fast = agent.policy_log_prob(obs, actions, bf16=True).reshape(40, 200).mean(1)
@@ -227,8 +235,16 @@ def test_pre_tanh_log_density_is_exact_where_tanh_saturates():
     assert from_pre_tanh[0] == pytest.approx(from_actions[0], abs=1e-3)  # the same where tanh is invertible
     mean, log_std = (t.double() for t in agent.actor.distribution_params(torch.as_tensor(obs[1:])))
     u = torch.as_tensor(pre_tanh[1:], dtype=torch.float64)
-    exact = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-             - torch.log1p(-torch.tanh(u) ** 2 + 1e-300)).sum().item()
+    exact = (
+        (
+            -0.5 * ((u - mean) / log_std.exp()) ** 2
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+            - torch.log1p(-(torch.tanh(u) ** 2) + 1e-300)
+        )
+        .sum()
+        .item()
+    )
     assert exact < -30 and from_pre_tanh[1] == pytest.approx(exact, rel=1e-3)
     assert abs(from_actions[1] - exact) > 5  # atanh of the clamped action lands far from it
 
@@ -304,7 +320,7 @@ def test_duo_pretanh_scores_trajectories_from_the_stored_pre_tanh_samples(world)
     starts, lengths = buffer.stored_episodes()
     before = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob, pre_tanh=True)
     saturated = buffer.pre_tanh.copy()
-    buffer.pre_tanh[starts[3]:starts[3] + lengths[3]] = 9.0  # far out along tanh
+    buffer.pre_tanh[starts[3] : starts[3] + lengths[3]] = 9.0  # far out along tanh
     try:
         after = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob, pre_tanh=True)
         plain = trajectory_log_likelihoods(buffer, starts, lengths, agent.policy_log_prob)

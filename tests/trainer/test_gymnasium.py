@@ -91,8 +91,14 @@ def test_pairs_render_from_saved_states_at_the_video_size():
 
 
 def test_a_robot_of_ones_own_trains_by_module_and_id(tmp_path):
-    config = replace(preset("tiny", SLIDER, "duo"), steps=900, random_steps=200, pretrain_steps=200,
-                     session_every_steps=200, budget=20)
+    config = replace(
+        preset("tiny", SLIDER, "duo"),
+        steps=900,
+        random_steps=200,
+        pretrain_steps=200,
+        session_every_steps=200,
+        budget=20,
+    )
     trainer = Trainer(config, tmp_path)
     trainer.run(progress=False)
     assert trainer.counters.queries > 0 and trainer.counters.labels == trainer.counters.queries
@@ -102,8 +108,11 @@ def test_a_robot_of_ones_own_trains_by_module_and_id(tmp_path):
     ends = set((starts + lengths).tolist())
     length = config.reward.segment_length
     for segment in trainer.labels.first:
-        rows = [t for t in range(trainer.buffer.total - length + 1)
-                if np.array_equal(trainer.buffer.segment_inputs(np.array([t]), length)[0], segment)]
+        rows = [
+            t
+            for t in range(trainer.buffer.total - length + 1)
+            if np.array_equal(trainer.buffer.segment_inputs(np.array([t]), length)[0], segment)
+        ]
         assert rows and not any(rows[0] < end < rows[0] + length for end in ends)
     with SegmentRenderer(SLIDER, VideoSpec(32, 32)) as renderer:
         assert renderer.frames(trainer.buffer.sim_states[:3]).shape == (3, 32, 32, 3)
@@ -115,11 +124,32 @@ class _NotMuJoCo:
 
 def test_what_cannot_work_is_a_clear_cli_error_naming_the_problem(tmp_path):
     def train(env, *extra):
-        return subprocess.run([sys.executable, "-m", "server", "train", "--preset", "tiny", "--env", env, *extra,
-                               "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT, timeout=120)
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "server",
+                "train",
+                "--preset",
+                "tiny",
+                "--env",
+                env,
+                *extra,
+                "--out",
+                str(tmp_path / "run"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+        )
 
     unknown = train("Hoper-v5")
-    assert unknown.returncode == 2 and "unknown Gymnasium id 'Hoper-v5'" in unknown.stderr and "Hopper-v5" in unknown.stderr
+    assert (
+        unknown.returncode == 2
+        and "unknown Gymnasium id 'Hoper-v5'" in unknown.stderr
+        and "Hopper-v5" in unknown.stderr
+    )
     discrete = train("CartPole-v1")
     assert discrete.returncode == 2 and "Discrete action space" in discrete.stderr
     missing = train("no_such_package:Robot-v0")

@@ -44,8 +44,9 @@ def test_smoke_past_pretraining_and_two_feedback_sessions(tmp_path):
     assert [int(r["step"]) for r in evals] == [0, 1000, 2000]
     assert int(evals[-1]["queries"]) == 30
     # the reward's accuracy where the policy goes, measured at every evaluation on unasked pairs
-    assert all(0.0 <= float(r["onpolicy_accuracy"]) <= 1.0 and -1.0 <= float(r["onpolicy_rank_corr"]) <= 1.0
-               for r in evals)
+    assert all(
+        0.0 <= float(r["onpolicy_accuracy"]) <= 1.0 and -1.0 <= float(r["onpolicy_rank_corr"]) <= 1.0 for r in evals
+    )
     assert counters.queries == 30  # not counted as queries
 
 
@@ -75,7 +76,10 @@ def test_metaworld_task_reports_success(tmp_path):
 def test_unknown_task_is_a_clear_cli_error(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "server", "train", "--env", "walker_fly", "--out", str(tmp_path / "r")],
-        capture_output=True, text=True, cwd=ROOT, timeout=120,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
     )
     assert result.returncode != 0 and "walker_fly" in result.stderr
     assert "--env" in result.stderr and "walker_walk" in result.stderr  # names the option and real tasks
@@ -84,8 +88,14 @@ def test_unknown_task_is_a_clear_cli_error(tmp_path):
 
 def test_resume_without_a_checkpoint_and_a_demo_with_a_bad_task_fail_before_starting(tmp_path):
     def rlhf(*args):
-        return subprocess.run([sys.executable, "-m", "server", *args], capture_output=True, text=True, cwd=ROOT,
-                              timeout=120, env={**os.environ, "COLUMNS": "200"})
+        return subprocess.run(
+            [sys.executable, "-m", "server", *args],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+            env={**os.environ, "COLUMNS": "200"},
+        )
 
     resumed = rlhf("train", "--resume", "--out", str(tmp_path / "empty"))
     assert resumed.returncode == 2 and "nothing to resume" in resumed.stderr and "Traceback" not in resumed.stderr
@@ -98,11 +108,25 @@ def test_resume_without_a_checkpoint_and_a_demo_with_a_bad_task_fail_before_star
 
 @pytest.mark.slow
 def test_killed_run_resumes_to_the_same_end(tmp_path):
-    args = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "entropy", "--steps", "3000",
-            "--checkpoint-every-steps", "1000", "--no-progress", "--seed", "4"]
+    args = [
+        "--preset",
+        "tiny",
+        "--env",
+        "walker_walk",
+        "--scheme",
+        "entropy",
+        "--steps",
+        "3000",
+        "--checkpoint-every-steps",
+        "1000",
+        "--no-progress",
+        "--seed",
+        "4",
+    ]
     reference = train(
         replace(preset("tiny", "walker_walk"), scheme="entropy", steps=3000, checkpoint_every_steps=1000, seed=4),
-        tmp_path / "whole", progress=False,
+        tmp_path / "whole",
+        progress=False,
     )
     interrupted = tmp_path / "interrupted"
     proc = subprocess.Popen([sys.executable, "-m", "server", "train", *args, "--out", str(interrupted)], cwd=ROOT)
@@ -115,8 +139,13 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
     proc.kill()  # SIGKILL, mid-run
     proc.wait(10)
     assert not (interrupted / "summary.json").exists(), "the run finished before it was killed"
-    resumed = subprocess.run([sys.executable, "-m", "server", "train", *args, "--out", str(interrupted), "--resume"],
-                             cwd=ROOT, capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run(
+        [sys.executable, "-m", "server", "train", *args, "--out", str(interrupted), "--resume"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     summary = json.loads((interrupted / "summary.json").read_text())
     for name in ("step", "episode", "queries", "labels", "sessions", "next_query_key"):
@@ -132,8 +161,15 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
 
 def test_first_session_waits_for_a_finished_episode(tmp_path):
     """Pre-training outlasts its nominal end until an episode exists to cut segments from."""
-    config = replace(preset("tiny", "walker_walk"), random_steps=100, pretrain_steps=100, steps=1100, budget=10,
-                     eval_every_steps=5000, session_every_steps=5000)
+    config = replace(
+        preset("tiny", "walker_walk"),
+        random_steps=100,
+        pretrain_steps=100,
+        steps=1100,
+        budget=10,
+        eval_every_steps=5000,
+        session_every_steps=5000,
+    )
     trainer = Trainer(config, tmp_path)
     counters = trainer.run(progress=False)
     assert counters.sessions == 1 and counters.queries == 10
@@ -157,8 +193,15 @@ class Unanswered:
 
 
 def test_a_first_session_without_answers_hides_the_true_reward_from_sac(tmp_path):
-    config = replace(preset("tiny", "walker_walk"), random_steps=100, pretrain_steps=100, steps=1100, budget=10,
-                     eval_every_steps=5000, session_every_steps=5000)
+    config = replace(
+        preset("tiny", "walker_walk"),
+        random_steps=100,
+        pretrain_steps=100,
+        steps=1100,
+        budget=10,
+        eval_every_steps=5000,
+        session_every_steps=5000,
+    )
     source = Unanswered()
     trainer = Trainer(config, tmp_path, label_source=source)
     counters = trainer.run(progress=False)
@@ -234,9 +277,29 @@ def test_resuming_a_finished_run_adds_no_evaluation(tmp_path):
 
 def test_sac_precision_options_reach_the_run_and_a_resume_with_others_names_them(tmp_path):
     def rlhf(*args):
-        return subprocess.run([sys.executable, "-m", "server", "train", "--preset", "tiny", "--steps", "600",
-                               "--no-progress", "--scheme", "sac", "--out", str(tmp_path / "run"), *args],
-                              capture_output=True, text=True, cwd=ROOT, timeout=300, env={**os.environ, "COLUMNS": "200"})
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "server",
+                "train",
+                "--preset",
+                "tiny",
+                "--steps",
+                "600",
+                "--no-progress",
+                "--scheme",
+                "sac",
+                "--out",
+                str(tmp_path / "run"),
+                *args,
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=300,
+            env={**os.environ, "COLUMNS": "200"},
+        )
 
     first = rlhf("--bf16", "--fused-adam")
     assert first.returncode == 0, first.stderr

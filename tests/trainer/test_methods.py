@@ -57,7 +57,9 @@ def test_a_surf_fit_takes_its_rule_s_steps_and_learns_from_labels_and_confident_
     ensemble = RewardEnsemble(dim, RewardConfig(hidden_dim=32, segment_length=10, batch_size=16), torch.device("cpu"))
 
     def pairs(n):
-        return rng.normal(size=(n, padded, dim)).astype(np.float32), rng.normal(size=(n, padded, dim)).astype(np.float32)
+        return rng.normal(size=(n, padded, dim)).astype(np.float32), rng.normal(size=(n, padded, dim)).astype(
+            np.float32
+        )
 
     first, second = pairs(40)
     true = lambda x: x[:, 2:-2, 0].sum(-1)  # noqa: E731  (the judged part's feature 0)
@@ -70,8 +72,22 @@ def test_a_surf_fit_takes_its_rule_s_steps_and_learns_from_labels_and_confident_
         seen.append(index.shape)
         return u_first[index], u_second[index]
 
-    result = surf.fit_surf(ensemble, first, second, targets, unlabelled, 200, segment_length=10, window=2,
-                           threshold=0.9, mu=2, lambda_u=1.0, crop_range=2, update_multiplier=30, rng=rng)
+    result = surf.fit_surf(
+        ensemble,
+        first,
+        second,
+        targets,
+        unlabelled,
+        200,
+        segment_length=10,
+        window=2,
+        threshold=0.9,
+        mu=2,
+        lambda_u=1.0,
+        crop_range=2,
+        update_multiplier=30,
+        rng=rng,
+    )
     assert result.num_pairs == 39 and result.epochs == math.ceil(30 * 39 / 16)  # ceil(multiplier x labels / batch)
     assert seen and all(shape == (3, 32) or shape[1] < 32 for shape in seen)  # mu x the labelled batch, per member
     test_first, test_second = pairs(300)
@@ -94,8 +110,11 @@ def test_a_surf_run_pads_its_queries_and_adds_unlabelled_pairs_per_query_asked(t
         assert start + length + 2 * window <= starts[episode] + lengths[episode]
     # the teacher judged the central part: the inputs kept are its steps with the window on each side
     first_inputs = trainer.labels.first[0]
-    matches = [t for t in range(trainer.buffer.total - len(first_inputs) + 1)
-               if np.array_equal(trainer.buffer.segment_inputs(np.array([t]), len(first_inputs))[0], first_inputs)]
+    matches = [
+        t
+        for t in range(trainer.buffer.total - len(first_inputs) + 1)
+        if np.array_equal(trainer.buffer.segment_inputs(np.array([t]), len(first_inputs))[0], first_inputs)
+    ]
     assert matches, "a labelled segment is a stretch of the buffer"
 
 
@@ -126,9 +145,14 @@ def test_the_buffer_s_bonus_is_the_weight_times_the_members_std():
 
 def _batch(rng, obs_dim=3, action_dim=2, size=32, bonus=None):
     as_t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
-    return Batch(as_t(rng.normal(size=(size, obs_dim))), as_t(rng.uniform(-1, 1, (size, action_dim))),
-                 as_t(rng.normal(size=(size, 1))), as_t(rng.normal(size=(size, obs_dim))), torch.ones(size, 1),
-                 None if bonus is None else as_t(bonus))
+    return Batch(
+        as_t(rng.normal(size=(size, obs_dim))),
+        as_t(rng.uniform(-1, 1, (size, action_dim))),
+        as_t(rng.normal(size=(size, 1))),
+        as_t(rng.normal(size=(size, obs_dim))),
+        torch.ones(size, 1),
+        None if bonus is None else as_t(bonus),
+    )
 
 
 def _agents(critic_lr=1e-3):
@@ -192,8 +216,13 @@ def test_mrns_hypergradient_through_the_unrolled_step_matches_finite_differences
     critic = _tiny_critic()
     reward_net = EnsembleMLP(1, 5, 1, 6, 1, output_activation=torch.nn.Tanh()).double()
     as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
-    batch = Batch(as_t(rng.normal(size=(16, 3))), as_t(rng.uniform(-1, 1, (16, 2))), None,
-                  as_t(rng.normal(size=(16, 3))), torch.ones(16, 1, dtype=torch.float64))
+    batch = Batch(
+        as_t(rng.normal(size=(16, 3))),
+        as_t(rng.uniform(-1, 1, (16, 2))),
+        None,
+        as_t(rng.normal(size=(16, 3))),
+        torch.ones(16, 1, dtype=torch.float64),
+    )
     target_v = as_t(rng.normal(size=(16, 1)))
     first, second = as_t(rng.normal(size=(6, 5))), as_t(rng.normal(size=(6, 5)))
     targets = as_t([1.0, 0.0, 1.0, 0.5, 0.0, 1.0])
@@ -224,8 +253,13 @@ def test_the_unrolled_step_is_one_sgd_step_of_the_critics_loss():
     critic = _tiny_critic()
     rng = np.random.default_rng(1)
     as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
-    batch = Batch(as_t(rng.normal(size=(8, 3))), as_t(rng.normal(size=(8, 2))), None, as_t(rng.normal(size=(8, 3))),
-                  torch.ones(8, 1, dtype=torch.float64))
+    batch = Batch(
+        as_t(rng.normal(size=(8, 3))),
+        as_t(rng.normal(size=(8, 2))),
+        None,
+        as_t(rng.normal(size=(8, 3))),
+        torch.ones(8, 1, dtype=torch.float64),
+    )
     rewards, target_v = as_t(rng.normal(size=(8, 1))), as_t(rng.normal(size=(8, 1)))
     params = mrn.unrolled_critic(critic, rewards, batch, target_v, 0.9, lr=0.1)
     q = critic(torch.cat([batch.obs, batch.actions], -1))
@@ -249,8 +283,11 @@ def test_the_bilevel_update_moves_the_reward_and_leaves_the_agent_alone():
 
 
 def test_an_mrn_run_takes_its_bilevel_steps_only_while_the_budget_lasts(tmp_path):
-    config = replace(preset("tiny", "walker_walk", "mrn"), steps=2000, mrn=replace(preset("tiny", "walker_walk").mrn,
-                                                                                      enabled=True, every_steps=50))
+    config = replace(
+        preset("tiny", "walker_walk", "mrn"),
+        steps=2000,
+        mrn=replace(preset("tiny", "walker_walk").mrn, enabled=True, every_steps=50),
+    )
     trainer = Trainer(config, tmp_path)
     steps_with_budget = []
     original = trainer._mrn_step
@@ -285,5 +322,6 @@ def test_methods_compose_with_any_scheme_and_name_themselves():
     assert with_methods(preset("cpu", "walker_walk", "qpa"), rune=True).validate().reward.ensemble_size == 3
     assert preset("cpu", "walker_walk", "qpa").reward.ensemble_size == 1
     with pytest.raises(ValueError, match="2 members"):  # a config built by hand gets a clear error
-        replace(preset("cpu", "walker_walk", "qpa"), rune=replace(preset("cpu", "walker_walk").rune,
-                                                                  enabled=True)).validate()
+        replace(
+            preset("cpu", "walker_walk", "qpa"), rune=replace(preset("cpu", "walker_walk").rune, enabled=True)
+        ).validate()

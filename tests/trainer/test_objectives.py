@@ -69,10 +69,16 @@ def test_quadruped_raise_leg_wants_it_standing_level_with_the_right_hind_toe_up(
 
 def test_the_teachers_labels_follow_the_objective_with_their_noise():
     env, objective = make_env("walker_walk", 0), objectives.OBJECTIVES["walker-backward"]
-    back = objectives.rewards_at(env, objective, np.stack([_state(env, qpos={"rootz": 0.0}, qvel={"rootx": -v})
-                                                           for v in np.linspace(0.6, 1.4, 10)]))
-    fore = objectives.rewards_at(env, objective, np.stack([_state(env, qpos={"rootz": 0.0}, qvel={"rootx": v})
-                                                           for v in np.linspace(0.6, 1.4, 10)]))
+    back = objectives.rewards_at(
+        env,
+        objective,
+        np.stack([_state(env, qpos={"rootz": 0.0}, qvel={"rootx": -v}) for v in np.linspace(0.6, 1.4, 10)]),
+    )
+    fore = objectives.rewards_at(
+        env,
+        objective,
+        np.stack([_state(env, qpos={"rootz": 0.0}, qvel={"rootx": v}) for v in np.linspace(0.6, 1.4, 10)]),
+    )
     first, second = np.stack([fore] * 500), np.stack([back] * 500)
     limits = teachers.Thresholds()
     oracle = teachers.label_pairs(first, second, teachers.TEACHERS["oracle"], limits, np.random.default_rng(0))

@@ -19,7 +19,9 @@ def episodes_buffer(num_episodes: int = 30, length: int = 40) -> ReplayBuffer:
     rng = np.random.default_rng(0)
     buffer = ReplayBuffer(num_episodes * length + 25, 3, 1, 1)
     for t in range(num_episodes * length + 25):  # 25 steps of an open episode at the end
-        buffer.add(rng.normal(size=3), rng.uniform(-1, 1, 1), float(t), float(t), rng.normal(size=3), False, np.zeros(1))
+        buffer.add(
+            rng.normal(size=3), rng.uniform(-1, 1, 1), float(t), float(t), rng.normal(size=3), False, np.zeros(1)
+        )
         if (t + 1) % length == 0 and t < num_episodes * length:
             buffer.end_episode()
     return buffer
@@ -39,7 +41,9 @@ def test_queries_come_from_the_last_ten_episodes_only():
 
 def test_hybrid_batch_is_half_recent_and_half_uniform():
     buffer = episodes_buffer()
-    batch = buffer.sample_hybrid(256, np.random.default_rng(2), torch.device("cpu"), recent_episodes=10, recent_fraction=0.5)
+    batch = buffer.sample_hybrid(
+        256, np.random.default_rng(2), torch.device("cpu"), recent_episodes=10, recent_fraction=0.5
+    )
     t = batch.rewards[:, 0].numpy()  # the reward of step t is t here
     uniform, recent = t[:128], t[128:]
     since = (30 - 10) * 40
@@ -65,8 +69,9 @@ def test_crop_masks_share_one_length_per_pair_with_starts_of_their_own():
 
 
 def test_crops_mask_per_step_rewards_and_repeat_each_label():
-    ensemble = RewardEnsemble(2, RewardConfig(hidden_dim=8, ensemble_size=1, crop_repeats=20, segment_length=50),
-                              torch.device("cpu"))
+    ensemble = RewardEnsemble(
+        2, RewardConfig(hidden_dim=8, ensemble_size=1, crop_repeats=20, segment_length=50), torch.device("cpu")
+    )
     steps = torch.ones(1, 7, 50)  # a reward of 1 per step: a cropped return is the crop's length
     first, second = ensemble._cropped_returns(steps, 2 * steps, np.random.default_rng(4))
     assert first.shape == second.shape == (1, 140)
@@ -85,8 +90,11 @@ def test_an_ensemble_of_one_learns_through_crops():
     first, second = rng.normal(size=(2, 200, 50, 4)).astype(np.float32)
     targets = ((second @ weights).sum(1) > (first @ weights).sum(1)).astype(np.float64)
     torch.manual_seed(0)
-    ensemble = RewardEnsemble(4, RewardConfig(hidden_dim=32, ensemble_size=1, crop_repeats=20, max_epochs=30,
-                                              accuracy_stop=0.98), torch.device("cpu"))
+    ensemble = RewardEnsemble(
+        4,
+        RewardConfig(hidden_dim=32, ensemble_size=1, crop_repeats=20, max_epochs=30, accuracy_stop=0.98),
+        torch.device("cpu"),
+    )
     result = ensemble.fit(first, second, targets, rng)
     assert result.accuracy > 0.85  # on the cropped pairs
     test_first, test_second = rng.normal(size=(2, 200, 50, 4)).astype(np.float32)
@@ -96,7 +104,12 @@ def test_an_ensemble_of_one_learns_through_crops():
 
 def test_the_scheme_brings_qpas_settings():
     dmc = preset("cpu", "walker_walk", "qpa")
-    assert (dmc.scheme, dmc.reward.ensemble_size, dmc.reward.crop_repeats, dmc.reward.accuracy_stop) == ("qpa", 1, 20, 0.98)
+    assert (dmc.scheme, dmc.reward.ensemble_size, dmc.reward.crop_repeats, dmc.reward.accuracy_stop) == (
+        "qpa",
+        1,
+        20,
+        0.98,
+    )
     assert (dmc.recent_episodes, dmc.hybrid_replay_fraction, dmc.hybrid_replay_episodes) == (10, 0.5, 10)
     drawer = preset("cpu", "drawer-open", "qpa").reward
     assert drawer.crop_repeats == 0 and drawer.accuracy_stop == 0.97  # QPA crops on DMC only; its Meta-World stop

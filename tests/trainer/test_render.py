@@ -118,10 +118,14 @@ def test_simplified_meshes_draw_nearly_the_same_picture():
     for i in range(model.nmesh):  # every face still indexes its own mesh's vertices, with matching normals
         faces = model.mesh_face[model.mesh_faceadr[i] : model.mesh_faceadr[i] + model.mesh_facenum[i]]
         assert faces.min() >= 0 and faces.max() < model.mesh_vertnum[i]
-        assert np.array_equal(model.mesh_facenormal[model.mesh_faceadr[i] : model.mesh_faceadr[i] + model.mesh_facenum[i]], faces)
+        assert np.array_equal(
+            model.mesh_facenormal[model.mesh_faceadr[i] : model.mesh_faceadr[i] + model.mesh_facenum[i]], faces
+        )
     difference = np.abs(quick.astype(int) - exact).mean(-1)
     assert difference.mean() < 4 and (difference > 30).mean() < 0.05
-    assert abs(body_pixels(quick[0], "metaworld") - body_pixels(exact[0], "metaworld")) < 0.05 * body_pixels(exact[0], "metaworld")
+    assert abs(body_pixels(quick[0], "metaworld") - body_pixels(exact[0], "metaworld")) < 0.05 * body_pixels(
+        exact[0], "metaworld"
+    )
 
 
 def test_a_mesh_without_per_vertex_normals_is_left_alone():

@@ -63,8 +63,14 @@ def test_readme_snippet_runs(run_dir):
     readme = (ROOT / "README.md").read_text()
     match = re.search(r"<!-- load-the-result snippet.*?-->\n```python\n(.*?)```", readme, re.S)
     assert match, "the README's load-the-result snippet is missing"
-    result = subprocess.run([sys.executable, "-c", match.group(1)], cwd=out.parent.parent, capture_output=True,
-                            text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    result = subprocess.run(
+        [sys.executable, "-c", match.group(1)],
+        cwd=out.parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert result.returncode == 0, result.stderr
     run = load_run(out)
     obs = run.make_env(seed=0).reset()
@@ -79,16 +85,38 @@ def test_render_policy_writes_the_episodes(run_dir, tmp_path):
 
     out, _ = run_dir
     video = tmp_path / "policy.mp4"
-    result = subprocess.run([sys.executable, "-m", "server", "render-policy", str(out), str(video),
-                             "--episodes", "2", "--max-steps", "30", "--size", "64"],
-                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "render-policy",
+            str(out),
+            str(video),
+            "--episodes",
+            "2",
+            "--max-steps",
+            "30",
+            "--size",
+            "64",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     assert result.stdout.count("30 steps, return") == 2 and f"wrote {video}" in result.stdout
     reader = imageio_ffmpeg.read_frames(str(video))
     meta = next(reader)
     assert meta["size"] == (64, 64)
     assert sum(1 for _ in reader) == 2 * 31  # each episode: its first state and one frame per step
-    missing = subprocess.run([sys.executable, "-m", "server", "render-policy", str(tmp_path / "nothing"),
-                              str(tmp_path / "x.mp4")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    missing = subprocess.run(
+        [sys.executable, "-m", "server", "render-policy", str(tmp_path / "nothing"), str(tmp_path / "x.mp4")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert missing.returncode == 2 and "run folder with a checkpoint" in missing.stderr
     assert not (tmp_path / "x.mp4").exists()

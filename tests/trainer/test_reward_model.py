@@ -16,7 +16,9 @@ from trainer.reward_model import RewardConfig, RewardEnsemble, bradley_terry_los
 def test_loss_values_by_hand():
     returns_first, returns_second = torch.tensor([0.0, 2.0]), torch.tensor([0.0, 0.0])
     # equal returns: P = 1/2, loss log 2 for any target
-    assert bradley_terry_loss(returns_first[:1], returns_second[:1], torch.tensor([1.0])).item() == pytest.approx(math.log(2))
+    assert bradley_terry_loss(returns_first[:1], returns_second[:1], torch.tensor([1.0])).item() == pytest.approx(
+        math.log(2)
+    )
     # first better by 2, labelled first (target 0): -log(1 - sigmoid(-2)) = log(1 + e^-2)
     loss = bradley_terry_loss(returns_first[1:], returns_second[1:], torch.tensor([0.0]))
     assert loss.item() == pytest.approx(math.log(1 + math.exp(-2)))
@@ -97,7 +99,11 @@ def test_soft_targets_count_toward_accuracy_by_their_majority_side():
     def first_epoch_accuracy(targets):  # one batch, one epoch: hits come from the initial networks
         torch.manual_seed(0)
         config = RewardConfig(hidden_dim=32, max_epochs=1, batch_size=128, segment_length=5)
-        return RewardEnsemble(4, config, torch.device("cpu")).fit(first, second, targets, np.random.default_rng(0)).accuracy
+        return (
+            RewardEnsemble(4, config, torch.device("cpu"))
+            .fit(first, second, targets, np.random.default_rng(0))
+            .accuracy
+        )
 
     accuracy = first_epoch_accuracy(hard)
     assert 0.0 < accuracy < 1.0  # untrained: some right, some wrong

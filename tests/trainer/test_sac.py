@@ -36,7 +36,9 @@ def test_soft_update():
 def test_update_changes_networks_and_reports_metrics():
     torch.manual_seed(2)
     agent = SAC(4, 2, SACConfig(hidden_dim=32, batch_size=16), torch.device("cpu"))
-    batch = Batch(torch.randn(16, 4), torch.rand(16, 2) * 2 - 1, torch.randn(16, 1), torch.randn(16, 4), torch.ones(16, 1))
+    batch = Batch(
+        torch.randn(16, 4), torch.rand(16, 2) * 2 - 1, torch.randn(16, 1), torch.randn(16, 4), torch.ones(16, 1)
+    )
     actor_before = [p.detach().clone() for p in agent.actor.parameters()]
     target_before = [p.detach().clone() for p in agent.critic_target.parameters()]
     metrics = agent.update(batch)
@@ -57,8 +59,13 @@ def test_twin_critics_are_independent():
 
 
 def _batch(n: int, obs_dim: int = 4, action_dim: int = 2) -> Batch:
-    return Batch(torch.randn(n, obs_dim), torch.rand(n, action_dim) * 2 - 1, torch.randn(n, 1), torch.randn(n, obs_dim),
-                 torch.ones(n, 1))
+    return Batch(
+        torch.randn(n, obs_dim),
+        torch.rand(n, action_dim) * 2 - 1,
+        torch.randn(n, 1),
+        torch.randn(n, obs_dim),
+        torch.ones(n, 1),
+    )
 
 
 def test_update_metrics_are_detached_tensors_read_only_when_logged():
@@ -76,10 +83,14 @@ def test_bf16_path_keeps_float32_weights_and_follows_the_float32_path():
     torch.manual_seed(4)
     batches = [_batch(64, 24, 6) for _ in range(5)]
     torch.manual_seed(5)
-    start = torch.cat([p.detach().flatten() for p in SAC(24, 6, SACConfig(hidden_dim=64), torch.device("cpu")).critic.parameters()])
+    start = torch.cat(
+        [p.detach().flatten() for p in SAC(24, 6, SACConfig(hidden_dim=64), torch.device("cpu")).critic.parameters()]
+    )
     agents = {}
-    for name, config in (("fp32", SACConfig(hidden_dim=64, batch_size=64)),
-                         ("fast", SACConfig(hidden_dim=64, batch_size=64, bf16=True, fused_adam=True))):
+    for name, config in (
+        ("fp32", SACConfig(hidden_dim=64, batch_size=64)),
+        ("fast", SACConfig(hidden_dim=64, batch_size=64, bf16=True, fused_adam=True)),
+    ):
         torch.manual_seed(5)
         agent = SAC(24, 6, config, torch.device("cpu"))
         for batch in batches:
@@ -89,11 +100,17 @@ def test_bf16_path_keeps_float32_weights_and_follows_the_float32_path():
     fast, fp32 = agents["fast"][0], agents["fp32"][0]
     assert fast.bf16 and not fp32.bf16
     assert all(p.dtype == torch.float32 for p in [*fast.actor.parameters(), *fast.critic.parameters(), fast.log_alpha])
-    assert all(v.dtype == torch.float32 for state in fast.critic_optimizer.state.values() for v in state.values()
-               if isinstance(v, torch.Tensor) and v.dim() > 0)
+    assert all(
+        v.dtype == torch.float32
+        for state in fast.critic_optimizer.state.values()
+        for v in state.values()
+        if isinstance(v, torch.Tensor) and v.dim() > 0
+    )
     assert all(torch.isfinite(v) for v in agents["fast"][1].values())
-    moved = {name: torch.cat([p.detach().flatten() for p in agent.critic.parameters()]) - start
-             for name, (agent, _) in agents.items()}
+    moved = {
+        name: torch.cat([p.detach().flatten() for p in agent.critic.parameters()]) - start
+        for name, (agent, _) in agents.items()
+    }
     assert moved["fp32"].abs().max() > 1e-3  # the critics did learn something
     # Adam's steps are near sign(gradient): rounding flips a few small gradients, not the direction
     assert torch.nn.functional.cosine_similarity(moved["fast"], moved["fp32"], dim=0) > 0.9

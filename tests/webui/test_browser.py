@@ -34,8 +34,10 @@ def clips() -> list[bytes]:
     """Real videos of walker_walk segments, two per query."""
     states = random_rollout_states("walker_walk", LENGTH * 2 * QUERIES)
     with SegmentRenderer("walker_walk", VideoSpec(SIZE, SIZE)) as renderer:
-        return [encode_mp4(renderer.frames(np.array(states[i : i + LENGTH])), renderer.fps)
-                for i in range(0, len(states), LENGTH)]
+        return [
+            encode_mp4(renderer.frames(np.array(states[i : i + LENGTH])), renderer.fps)
+            for i in range(0, len(states), LENGTH)
+        ]
 
 
 class World:
@@ -46,23 +48,43 @@ class World:
         self.trainer = token(url, "trainer", "trainer")
         self.labeler = token(url, "labeler", "alice")
         http = self.http(self.trainer)
-        self.run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "browser-run",
-                                                   "config": {"budget": 40}}).json()
+        self.run = http.post(
+            "/api/v1/runs",
+            json={"env": "walker_walk", "method": "duo", "name": "browser-run", "config": {"budget": 40}},
+        ).json()
         queries = []
         for i in range(QUERIES):  # the first segment always has the larger true return
-            queries.append({"segments": [{"start_step": 1000 * i, "length": LENGTH, "true_rewards": [1.0] * LENGTH},
-                                         {"start_step": 1000 * i + 500, "length": LENGTH, "true_rewards": [0.0] * LENGTH}],
-                            "selection": {"scheme": "duo", "interval_length": 0.1 * i, "cluster": i % 3, "k": 3},
-                            "video": {"width": SIZE, "height": SIZE, "fps": 30, "frames": LENGTH}})
+            queries.append(
+                {
+                    "segments": [
+                        {"start_step": 1000 * i, "length": LENGTH, "true_rewards": [1.0] * LENGTH},
+                        {"start_step": 1000 * i + 500, "length": LENGTH, "true_rewards": [0.0] * LENGTH},
+                    ],
+                    "selection": {"scheme": "duo", "interval_length": 0.1 * i, "cluster": i % 3, "k": 3},
+                    "video": {"width": SIZE, "height": SIZE, "fps": 30, "frames": LENGTH},
+                }
+            )
         self.batch = http.post(f"/api/v1/runs/{self.run['id']}/batches", json={"queries": queries}).json()
         for q, (first, second) in zip(self.batch["queries"], zip(clips[::2], clips[1::2])):
             for side, data in (("left", first), ("right", second)):
-                assert http.put(f"/api/v1/queries/{q['id']}/videos/{side}", content=data,
-                                headers={"Content-Type": "video/mp4"}).status_code == 200
+                assert (
+                    http.put(
+                        f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}
+                    ).status_code
+                    == 200
+                )
         for step, value in ((0, 20.0), (5000, 80.0), (10000, 150.0)):
-            http.post(f"/api/v1/runs/{self.run['id']}/metrics",
-                      json={"step": step, "values": {"eval_return": value, "reward_accuracy": 0.5 + step / 40000,
-                                                     **({"onpolicy_accuracy": 0.6} if step else {})}})
+            http.post(
+                f"/api/v1/runs/{self.run['id']}/metrics",
+                json={
+                    "step": step,
+                    "values": {
+                        "eval_return": value,
+                        "reward_accuracy": 0.5 + step / 40000,
+                        **({"onpolicy_accuracy": 0.6} if step else {}),
+                    },
+                },
+            )
         self.first_start = {q["id"]: q["segments"][0]["start_step"] for q in self.batch["queries"]}
 
     def http(self, bearer: str) -> httpx.Client:
@@ -91,9 +113,18 @@ def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-            "--disable-sync", "--no-first-run", "--autoplay-policy=no-user-gesture-required"])
+        b = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=[
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                "--autoplay-policy=no-user-gesture-required",
+            ],
+        )
         yield b
         b.close()
 
@@ -207,10 +238,13 @@ def test_an_answer_survives_the_service_going_down(world, page):
     page.wait_for_function(BOTH_PLAY, timeout=15000)
     world.service.kill()
     page.keyboard.press("ArrowLeft")
-    page.wait_for_selector("#banner:has-text(\"Can't reach the labeling service\")", timeout=10000)
+    page.wait_for_selector('#banner:has-text("Can\'t reach the labeling service")', timeout=10000)
     # the answer waits in the outbox (localStorage: it would survive a reload) until the service is back
-    page.wait_for_function(f"() => JSON.parse(localStorage.getItem('{key}') || '[]')"
-                           f".some(a => a.query_id === {query_id} && a.choice === 'left')", timeout=10000)
+    page.wait_for_function(
+        f"() => JSON.parse(localStorage.getItem('{key}') || '[]')"
+        f".some(a => a.query_id === {query_id} && a.choice === 'left')",
+        timeout=10000,
+    )
     page.wait_for_selector("#status:has-text('1 answer(s) not yet sent')", timeout=10000)
     world.service.start()
     label = world.label_of(query_id, timeout_s=30)
@@ -224,7 +258,9 @@ def test_an_unsent_answer_is_only_ever_sent_as_the_person_who_gave_it(world, pag
         query = http.get("/api/v1/queries/next").json()
     alice_key = outbox_of(world, world.labeler)
     page.goto(f"{world.service.url}/")
-    page.evaluate(f"localStorage.setItem('{alice_key}', JSON.stringify([{{query_id: {query['id']}, choice: 'left', response_ms: 900}}]))")
+    page.evaluate(
+        f"localStorage.setItem('{alice_key}', JSON.stringify([{{query_id: {query['id']}, choice: 'left', response_ms: 900}}]))"
+    )
     log_in(page, f"{world.service.url}/", bob)  # bob logs in on the same browser
     page.wait_for_selector("body[data-ready=true]")
     assert world.label_of(query["id"], timeout_s=2) is None  # not sent as bob
@@ -259,7 +295,9 @@ def test_phone_width_keeps_every_control_on_screen(world, browser):
     boxes = [page.locator(s).bounding_box() for s in ("#answer-left", "#answer-equal", "#answer-right")]
     assert boxes[0]["x"] < boxes[1]["x"] < boxes[2]["x"] and len({round(b["y"]) for b in boxes}) == 1  # one row
     page.focus("#answer-left")  # Tab follows what is seen: left, equal, right, then skip on the next row
-    order = ["answer-left"] + [page.keyboard.press("Tab") or page.evaluate("document.activeElement.id") for _ in range(3)]
+    order = ["answer-left"] + [
+        page.keyboard.press("Tab") or page.evaluate("document.activeElement.id") for _ in range(3)
+    ]
     assert order == ["answer-left", "answer-equal", "answer-right", "answer-skip"]
     skip = page.locator("#answer-skip").bounding_box()
     assert skip["y"] > boxes[0]["y"] and skip["x"] < boxes[1]["x"]
@@ -293,7 +331,9 @@ def test_dashboard(world, page):
     page.wait_for_selector(".query video")
     assert page.locator(".query").count() == QUERIES
     assert "interval length" in page.inner_text(".queries") and "cluster" in page.inner_text(".queries")
-    page.wait_for_function("() => [...document.querySelectorAll('.query video')].slice(0, 2).every(v => v.readyState >= 2)")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('.query video')].slice(0, 2).every(v => v.readyState >= 2)"
+    )
     page.screenshot(path=str(ARTIFACTS / "dashboard-batch.png"), full_page=True)
     page.goto(f"{world.service.url}/admin#tokens")
     page.fill("#new-name", "carol")
@@ -312,14 +352,30 @@ def test_the_dashboard_shows_a_trainers_strings_as_text(world, page):
     """Run configs and selection records are the trainer's JSON: none of it may run in the page."""
     attack = "<img src=x onerror=window.hacked=1>"
     with world.http(world.trainer) as http:
-        run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "odd-run",
-                                              "config": {"budget": attack, "queries_per_session": attack}}).json()
+        run = http.post(
+            "/api/v1/runs",
+            json={
+                "env": "walker_walk",
+                "method": "duo",
+                "name": "odd-run",
+                "config": {"budget": attack, "queries_per_session": attack},
+            },
+        ).json()
         segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
-        batch = http.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": [
-            {"segments": segments, "selection": {"member_probabilities": attack, "scheme": attack}},
-            {"segments": segments, "selection": {"member_probabilities": [attack, 0.5]}}]}).json()
+        batch = http.post(
+            f"/api/v1/runs/{run['id']}/batches",
+            json={
+                "queries": [
+                    {"segments": segments, "selection": {"member_probabilities": attack, "scheme": attack}},
+                    {"segments": segments, "selection": {"member_probabilities": [attack, 0.5]}},
+                ]
+            },
+        ).json()
         for name in ("constructor", "__proto__", "toString"):  # metric names are the trainer's too
-            assert http.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": 0, "values": {name: 1.0}}).status_code == 201
+            assert (
+                http.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": 0, "values": {name: 1.0}}).status_code
+                == 201
+            )
     log_in(page, f"{world.service.url}/admin", world.admin)
     page.wait_for_selector("text=odd-run")
     page.goto(f"{world.service.url}/admin#run/{run['id']}")
@@ -344,10 +400,14 @@ def test_with_nothing_waiting_the_page_says_so_and_picks_up_new_pairs(world, pag
         segments = [{"start_step": 90_000, "length": LENGTH}, {"start_step": 90_500, "length": LENGTH}]
         batch = http.post(f"/api/v1/runs/{world.run['id']}/batches", json={"queries": [{"segments": segments}]}).json()
         for side, data in (("left", clips[0]), ("right", clips[1])):
-            http.put(f"/api/v1/queries/{batch['queries'][0]['id']}/videos/{side}", content=data,
-                     headers={"Content-Type": "video/mp4"})
-    page.wait_for_function(f"() => document.getElementById('pair').dataset.queryId === '{batch['queries'][0]['id']}'",
-                           timeout=10000)
+            http.put(
+                f"/api/v1/queries/{batch['queries'][0]['id']}/videos/{side}",
+                content=data,
+                headers={"Content-Type": "video/mp4"},
+            )
+    page.wait_for_function(
+        f"() => document.getElementById('pair').dataset.queryId === '{batch['queries'][0]['id']}'", timeout=10000
+    )
     page.wait_for_function(BOTH_PLAY, timeout=15000)
     assert page.locator("#empty").is_hidden()
 
@@ -369,7 +429,9 @@ def test_a_labeler_can_pick_a_run_or_take_whatever_is_next(world, page, clips):
         batch = http.post(f"/api/v1/runs/{other['id']}/batches", json={"queries": [{"segments": segments}]}).json()
         other_query = batch["queries"][0]["id"]
         for side, data in (("left", clips[2]), ("right", clips[3])):
-            http.put(f"/api/v1/queries/{other_query}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+            http.put(
+                f"/api/v1/queries/{other_query}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}
+            )
     log_in(page, f"{world.service.url}/", world.labeler)
     page.wait_for_selector("body[data-ready=true]")
     first, _ = shown(page)
@@ -388,9 +450,19 @@ def test_dashboard_says_why_a_pruned_video_is_missing(world, page):
     with world.http(world.labeler) as http:  # every query final, so prune may take all videos
         while (query := http.get("/api/v1/queries/next")).status_code == 200:
             http.post(f"/api/v1/queries/{query.json()['id']}/labels", json={"choice": "left"})
-    env = {**os.environ, "RLHF_DATABASE_URL": world.service.database_url, "RLHF_MEDIA_DIR": str(world.service.media_dir)}
-    pruned = subprocess.run([sys.executable, "-m", "server", "media", "prune", "--older-than-days", "0"],
-                            capture_output=True, text=True, cwd=ROOT, timeout=60, env=env)
+    env = {
+        **os.environ,
+        "RLHF_DATABASE_URL": world.service.database_url,
+        "RLHF_MEDIA_DIR": str(world.service.media_dir),
+    }
+    pruned = subprocess.run(
+        [sys.executable, "-m", "server", "media", "prune", "--older-than-days", "0"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+        env=env,
+    )
     assert pruned.returncode == 0 and f"deleted {2 * QUERIES} video file(s)" in pruned.stdout, pruned.stderr
     log_in(page, f"{world.service.url}/admin#batch/{world.batch['id']}", world.admin)
     page.wait_for_function(f"() => document.querySelectorAll('.video-unavailable').length === {2 * QUERIES}")
@@ -440,8 +512,10 @@ def test_an_answer_the_service_refuses_for_good_is_dropped_and_the_next_goes(wor
     log_in(page, f"{world.service.url}/?undo_ms=100", world.labeler)
     page.wait_for_selector("body[data-ready=true]")
     refused, _ = shown(page)
-    page.route(f"**/api/v1/queries/{refused}/labels", lambda route: route.fulfill(
-        status=403, content_type="application/json", body='{"detail": "a proxy says no"}'))
+    page.route(
+        f"**/api/v1/queries/{refused}/labels",
+        lambda route: route.fulfill(status=403, content_type="application/json", body='{"detail": "a proxy says no"}'),
+    )
     page.keyboard.press("ArrowLeft")
     page.wait_for_selector("#notice:has-text('was not stored: a proxy says no')", timeout=10000)
     page.wait_for_function(f"() => JSON.parse(localStorage.getItem('{key}') || '[]').length === 0")
@@ -536,8 +610,12 @@ def test_a_log_in_as_someone_else_in_another_tab_restarts_this_one(world, page):
 def test_a_logged_in_page_that_finds_the_service_down_goes_on_when_it_is_back(world, page):
     log_in(page, f"{world.service.url}/", world.labeler)
     page.wait_for_selector("body[data-ready=true]")
-    page.route("**/api/v1/me", lambda route: route.fulfill(status=503, content_type="application/json",
-                                                           body='{"detail": "the database is unavailable"}'))
+    page.route(
+        "**/api/v1/me",
+        lambda route: route.fulfill(
+            status=503, content_type="application/json", body='{"detail": "the database is unavailable"}'
+        ),
+    )
     page.goto(f"{world.service.url}/")  # a reload while the database is down
     page.wait_for_selector("#login-error:has-text('retrying')")
     page.unroute("**/api/v1/me")
@@ -550,8 +628,9 @@ def two_query_batch(http, name: str) -> tuple[dict, dict, int, int]:
     """A new run with one batch of two queries (no videos yet): run, batch and the query ids."""
     run = http.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": name}).json()
     segments = [{"start_step": 0, "length": LENGTH}, {"start_step": 500, "length": LENGTH}]
-    batch = http.post(f"/api/v1/runs/{run['id']}/batches",
-                      json={"queries": [{"segments": segments}, {"segments": segments}]}).json()
+    batch = http.post(
+        f"/api/v1/runs/{run['id']}/batches", json={"queries": [{"segments": segments}, {"segments": segments}]}
+    ).json()
     first, second = (q["id"] for q in batch["queries"])
     return run, batch, first, second
 
@@ -565,11 +644,13 @@ def test_the_batch_view_shows_new_videos_and_states_without_a_reload(world, page
         page.evaluate("document.querySelector('#view h2').dataset.kept = '1'")  # the frame is not rebuilt
         for side, data in (("left", clips[0]), ("right", clips[1])):
             http.put(f"/api/v1/queries/{first}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
-    page.wait_for_function(f"() => document.querySelectorAll(\".query[data-query='{first}'] video\").length === 2",
-                           timeout=12000)
+    page.wait_for_function(
+        f"() => document.querySelectorAll(\".query[data-query='{first}'] video\").length === 2", timeout=12000
+    )
     assert page.inner_text(f".query[data-query='{first}'] .query-status") == "ready"
-    page.wait_for_function(f"() => [...document.querySelectorAll(\".query[data-query='{first}'] video\")]"
-                           ".every(v => v.readyState >= 2)")
+    page.wait_for_function(
+        f"() => [...document.querySelectorAll(\".query[data-query='{first}'] video\")].every(v => v.readyState >= 2)"
+    )
     page.evaluate(f"document.querySelector(\".query[data-query='{first}'] video\").dataset.kept = '1'")
     with world.http(world.labeler) as http:
         assert http.get("/api/v1/queries/next", params={"run_id": run["id"]}).json()["id"] == first
@@ -647,21 +728,41 @@ def test_an_admin_closes_a_batch_that_waits_on_pairs_nobody_will_answer(world, p
 
 def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the_answers_are(world, page, clips):
     with world.http(world.trainer) as trainer, world.http(world.labeler) as labeler:
-        run = trainer.post("/api/v1/runs", json={"env": "walker_walk", "method": "duo", "name": "paced-run", "config": {
-            "budget": 40, "wait": False, "max_unanswered": 4}}).json()
-        pairs = [{"segments": [{"start_step": 1000 * i, "length": LENGTH}, {"start_step": 1000 * i + 500, "length": LENGTH}]}
-                 for i in range(4)]
-        batch = trainer.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": pairs, "step": 1000, "updates": 900}).json()
+        run = trainer.post(
+            "/api/v1/runs",
+            json={
+                "env": "walker_walk",
+                "method": "duo",
+                "name": "paced-run",
+                "config": {"budget": 40, "wait": False, "max_unanswered": 4},
+            },
+        ).json()
+        pairs = [
+            {"segments": [{"start_step": 1000 * i, "length": LENGTH}, {"start_step": 1000 * i + 500, "length": LENGTH}]}
+            for i in range(4)
+        ]
+        batch = trainer.post(
+            f"/api/v1/runs/{run['id']}/batches", json={"queries": pairs, "step": 1000, "updates": 900}
+        ).json()
         for q, (first, second) in zip(batch["queries"], zip(clips[::2], clips[1::2])):
             for side, data in (("left", first), ("right", second)):
-                trainer.put(f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"})
+                trainer.put(
+                    f"/api/v1/queries/{q['id']}/videos/{side}", content=data, headers={"Content-Type": "video/mp4"}
+                )
         for step in (1300, 1600):  # two answers, 300 and 600 env steps after the pairs were selected
-            assert trainer.put(f"/api/v1/runs/{run['id']}/progress", json={"step": step, "updates": step - 100}).status_code == 200
+            assert (
+                trainer.put(
+                    f"/api/v1/runs/{run['id']}/progress", json={"step": step, "updates": step - 100}
+                ).status_code
+                == 200
+            )
             query = labeler.get("/api/v1/queries/next", params={"run_id": run["id"]}).json()
             assert labeler.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"}).status_code == 201
         # a newer session withdraws the two pairs nobody was handed: the budget gets them back
-        later = trainer.post(f"/api/v1/runs/{run['id']}/batches", json={"queries": pairs[:2], "step": 2000, "updates": 1900,
-                                                                        "withdraw_superseded": True}).json()
+        later = trainer.post(
+            f"/api/v1/runs/{run['id']}/batches",
+            json={"queries": pairs[:2], "step": 2000, "updates": 1900, "withdraw_superseded": True},
+        ).json()
         assert len(later["withdrew"]) == 2
     log_in(page, f"{world.service.url}/admin", world.admin)
     page.wait_for_selector("text=paced-run")
@@ -669,8 +770,9 @@ def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the
     assert "4 / 40" in row  # asked: six posted, two withdrawn
     page.goto(f"{world.service.url}/admin#run/{run['id']}")
     page.wait_for_selector("#pace-summary:has-text('asked')")
-    assert page.inner_text("#pace-summary") == ("4 asked, 2 answered, 2 unanswered now (at most 4 unanswered at once); "
-                                                "2 withdrawn unseen (budget given back)")
+    assert page.inner_text("#pace-summary") == (
+        "4 asked, 2 answered, 2 unanswered now (at most 4 unanswered at once); 2 withdrawn unseen (budget given back)"
+    )
     rates = page.locator("table[aria-label='Pace'] tbody tr")
     assert rates.nth(0).inner_text().split("\t")[:2] == ["queries asked", "0.4 / min"]  # 4 in the last 10 minutes
     assert rates.nth(1).inner_text().split("\t")[:2] == ["answers", "0.2 / min"]
@@ -678,7 +780,10 @@ def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the
     assert ages.nth(0).inner_text().split("\t") == ["environment steps", "450", "450", "570"]  # median, mean, p90
     assert ages.nth(1).inner_text().split("\t") == ["policy updates", "450", "450", "570"]
     assert ages.nth(2).inner_text().startswith("seconds")
-    assert page.evaluate("Chart.getChart('chart-age').data.datasets[0].data") == [{"x": 1300, "y": 300}, {"x": 1600, "y": 600}]
+    assert page.evaluate("Chart.getChart('chart-age').data.datasets[0].data") == [
+        {"x": 1300, "y": 300},
+        {"x": 1600, "y": 600},
+    ]
     timeline = page.evaluate("Chart.getChart('chart-pace').data.datasets.map(d => [d.label, d.data.map(p => p.y)])")
     assert timeline == [["queries asked", [4, 4, 4, 4]], ["labels given", [0, 1, 2, 2]]]
     assert "(2 withdrawn)" in page.inner_text("#batch-rows")
@@ -692,8 +797,12 @@ def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page,
     appears on the next refresh without stopping the one being compared."""
     with world.http(world.trainer) as http:
         for step, queries in ((0, 0), (5000, 8)):
-            response = http.put(f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video", content=clips[step // 5000],
-                                params={"queries": queries, "labels": queries}, headers={"Content-Type": "video/mp4"})
+            response = http.put(
+                f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video",
+                content=clips[step // 5000],
+                params={"queries": queries, "labels": queries},
+                headers={"Content-Type": "video/mp4"},
+            )
             assert response.status_code == 200, response.text
     log_in(page, f"{world.service.url}/admin#run/{world.run['id']}", world.admin)
     page.wait_for_selector("#policy-timeline li[data-step]")
@@ -710,10 +819,16 @@ def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page,
     assert page.get_attribute("#policy-right", "data-step") == "0"
     assert "step 0 · 0 queries asked" in page.inner_text("#policy-right-caption")
     with world.http(world.trainer) as http:  # a third evaluation arrives while the page is open
-        http.put(f"/api/v1/runs/{world.run['id']}/evaluations/10000/video", content=clips[2],
-                 params={"queries": 16, "labels": 16}, headers={"Content-Type": "video/mp4"})
+        http.put(
+            f"/api/v1/runs/{world.run['id']}/evaluations/10000/video",
+            content=clips[2],
+            params={"queries": 16, "labels": 16},
+            headers={"Content-Type": "video/mp4"},
+        )
     page.wait_for_function("() => document.querySelectorAll('#policy-timeline li').length === 3", timeout=20_000)
-    page.wait_for_function("() => document.getElementById('policy-left').dataset.step === '10000'")  # follows the latest
+    page.wait_for_function(
+        "() => document.getElementById('policy-left').dataset.step === '10000'"
+    )  # follows the latest
     assert page.get_attribute("#policy-right", "data-step") == "0"  # the comparison stays
     page.wait_for_function(playing, arg="policy-left", timeout=15_000)
     page.screenshot(path=str(ARTIFACTS / "dashboard-policy-videos.png"), full_page=True)
@@ -722,8 +837,12 @@ def test_the_dashboard_plays_the_policy_videos_and_two_side_by_side(world, page,
 def test_the_labelling_page_shows_the_latest_policy_video_on_request(world, page, clips):
     with world.http(world.trainer) as http:
         for step in (0, 5000):
-            http.put(f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video", content=clips[step // 5000],
-                     params={"queries": step // 1000, "labels": step // 1000}, headers={"Content-Type": "video/mp4"})
+            http.put(
+                f"/api/v1/runs/{world.run['id']}/evaluations/{step}/video",
+                content=clips[step // 5000],
+                params={"queries": step // 1000, "labels": step // 1000},
+                headers={"Content-Type": "video/mp4"},
+            )
     asked: list[str] = []
     page.on("request", lambda r: asked.append(r.url) if "/evaluations" in r.url else None)
     log_in(page, world.service.url, world.labeler)
@@ -731,8 +850,11 @@ def test_the_labelling_page_shows_the_latest_policy_video_on_request(world, page
     page.wait_for_function(BOTH_PLAY)
     assert asked == []  # nothing is fetched for it until the person asks
     page.click("#policy summary")
-    page.wait_for_function("""() => { const v = document.getElementById('policy-video');
-      return !v.hidden && v.readyState >= 2 && !v.paused && v.currentTime > 0.1; }""", timeout=15_000)
+    page.wait_for_function(
+        """() => { const v = document.getElementById('policy-video');
+      return !v.hidden && v.readyState >= 2 && !v.paused && v.currentTime > 0.1; }""",
+        timeout=15_000,
+    )
     assert page.get_attribute("#policy-video", "data-step") == "5000"
     assert "at step 5,000, after 5 queries" in page.inner_text("#policy-caption")
     assert len(asked) == 1
@@ -744,14 +866,20 @@ def test_the_labelling_page_shows_the_latest_policy_video_on_request(world, page
 
 def test_the_dashboard_of_a_run_with_no_task_reward_shows_no_true_return(world, page):
     with world.http(world.trainer) as http:
-        run = http.post("/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "name": "wave",
-                                              "task_reward": False}).json()
+        run = http.post(
+            "/api/v1/runs", json={"env": "quadruped_walk", "method": "duo", "name": "wave", "task_reward": False}
+        ).json()
         for step, value in ((0, -40.0), (5000, 12.5)):
-            http.post(f"/api/v1/runs/{run['id']}/metrics", json={"step": step, "values": {"learned_return": value,
-                                                                                           "reward_accuracy": 0.9}})
+            http.post(
+                f"/api/v1/runs/{run['id']}/metrics",
+                json={"step": step, "values": {"learned_return": value, "reward_accuracy": 0.9}},
+            )
     log_in(page, f"{world.service.url}/admin#run/{run['id']}", world.admin)
     page.wait_for_function("() => Chart.getChart('chart-return')?.data.datasets[0].data.length === 2")
-    assert page.evaluate("Chart.getChart('chart-return').options.plugins.title.text") == "learned reward's return (its own scale)"
+    assert (
+        page.evaluate("Chart.getChart('chart-return').options.plugins.title.text")
+        == "learned reward's return (its own scale)"
+    )
     assert page.evaluate("Chart.getChart('chart-return').data.datasets[0].data.map(p => p.y)") == [-40.0, 12.5]
     assert "taught with no task reward: judge it by the policy's videos" in page.inner_text("#run-summary")
     assert "true return" not in page.inner_text("#view")

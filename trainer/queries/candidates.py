@@ -19,7 +19,10 @@ class Pairs(NamedTuple):
 
 
 def segment_starts(
-    episode_starts: np.ndarray, episode_lengths: np.ndarray, episodes: np.ndarray, segment_length: int,
+    episode_starts: np.ndarray,
+    episode_lengths: np.ndarray,
+    episodes: np.ndarray,
+    segment_length: int,
     rng: np.random.Generator,
 ) -> np.ndarray:
     """A uniformly random start inside each chosen episode so the segment fits in it."""
@@ -30,8 +33,12 @@ def segment_starts(
 
 
 def uniform_pairs(
-    episode_starts: np.ndarray, episode_lengths: np.ndarray, num_pairs: int, segment_length: int,
-    rng: np.random.Generator, episode_weights: np.ndarray | None = None,
+    episode_starts: np.ndarray,
+    episode_lengths: np.ndarray,
+    num_pairs: int,
+    segment_length: int,
+    rng: np.random.Generator,
+    episode_weights: np.ndarray | None = None,
 ) -> Pairs:
     """Each segment from an episode drawn independently (uniformly, or by `episode_weights`)."""
     if len(episode_starts) == 0:

@@ -54,8 +54,16 @@ DUO_ABLATIONS = ("duo-no-o", "duo-no-u", "duo-no-d")
 # the paper's other baselines by name: each its mechanism (trainer/surf.py, rune.py, mrn.py) with
 # the selection its own code's run commands use, ensemble disagreement (TrainConfig.selection_scheme)
 METHOD_SCHEMES = ("surf", "rune", "mrn")
-SCHEMES: tuple[str, ...] = ("uniform", "disagreement", "entropy", "qpa", "duo", *DUO_VARIANTS, *DUO_ABLATIONS,
-                            *METHOD_SCHEMES)
+SCHEMES: tuple[str, ...] = (
+    "uniform",
+    "disagreement",
+    "entropy",
+    "qpa",
+    "duo",
+    *DUO_VARIANTS,
+    *DUO_ABLATIONS,
+    *METHOD_SCHEMES,
+)
 log = logging.getLogger("rlhf.trainer.queries")
 # (obs [N, d], actions [N, a], pre_tanh=False) -> log pi(a|s) [N]; with pre_tanh=True the second
 # argument holds the pre-tanh samples u of a = tanh(u)
@@ -124,18 +132,31 @@ def select(
         if scheme not in SCHEMES:
             raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
         return select_duo(
-            buffer, ensemble, num_queries, segment_length, rng,
-            onpolicy=scheme != "duo-no-o", uncertain=scheme != "duo-no-u", diverse=scheme != "duo-no-d",
-            pool_multiplier=pool_multiplier, uncertain_multiplier=uncertain_multiplier, log_prob=log_prob,
-            orient=scheme == "duo-sign", pre_tanh=scheme == "duo-pretanh",
-            k_range="kept" if scheme == "duo-kq" else "batch", elbow_rule="ev90" if scheme == "duo-ev90" else "chord",
+            buffer,
+            ensemble,
+            num_queries,
+            segment_length,
+            rng,
+            onpolicy=scheme != "duo-no-o",
+            uncertain=scheme != "duo-no-u",
+            diverse=scheme != "duo-no-d",
+            pool_multiplier=pool_multiplier,
+            uncertain_multiplier=uncertain_multiplier,
+            log_prob=log_prob,
+            orient=scheme == "duo-sign",
+            pre_tanh=scheme == "duo-pretanh",
+            k_range="kept" if scheme == "duo-kq" else "batch",
+            elbow_rule="ev90" if scheme == "duo-ev90" else "chord",
             name=scheme,
         )
     starts, lengths = buffer.stored_episodes(last=recent_episodes, min_length=segment_length)
     if scheme in ("uniform", "qpa"):
         pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng)
-        return Selection(pairs.first, pairs.second, [{"scheme": scheme, "window_episodes": int(len(starts))}
-                                                     for _ in range(num_queries)])
+        return Selection(
+            pairs.first,
+            pairs.second,
+            [{"scheme": scheme, "window_episodes": int(len(starts))} for _ in range(num_queries)],
+        )
     if scheme not in ("disagreement", "entropy"):
         raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
     pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng)
@@ -163,13 +184,18 @@ def preference_probabilities(step_first: np.ndarray, step_second: np.ndarray) ->
     return 1.0 / (1.0 + np.exp(-(step_second.sum(-1, dtype=np.float64) - step_first.sum(-1, dtype=np.float64))))
 
 
-def member_probabilities(buffer: ReplayBuffer, ensemble: RewardEnsemble, pairs: Pairs, segment_length: int) -> np.ndarray:
-    return preference_probabilities(step_rewards(buffer, ensemble, pairs.first, segment_length),
-                                    step_rewards(buffer, ensemble, pairs.second, segment_length))
+def member_probabilities(
+    buffer: ReplayBuffer, ensemble: RewardEnsemble, pairs: Pairs, segment_length: int
+) -> np.ndarray:
+    return preference_probabilities(
+        step_rewards(buffer, ensemble, pairs.first, segment_length),
+        step_rewards(buffer, ensemble, pairs.second, segment_length),
+    )
 
 
-def trajectory_log_likelihoods(buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb,
-                               pre_tanh: bool = False) -> np.ndarray:
+def trajectory_log_likelihoods(
+    buffer: ReplayBuffer, starts: np.ndarray, lengths: np.ndarray, log_prob: LogProb, pre_tanh: bool = False
+) -> np.ndarray:
     """O(tau) = sum_t log pi(a_t | s_t) of each stored trajectory under the current policy (eq. 4);
     `pre_tanh`: from the stored pre-tanh samples instead of atanh of the stored actions."""
     rows = np.concatenate([buffer.rows(np.arange(s, s + n)) for s, n in zip(starts, lengths)])
@@ -213,7 +239,9 @@ def select_duo(
         if priorities is None:
             notes.append("no trajectory with positive on-policy priority: uniform generation")
             log.warning("DUO: %s (%d trajectories)", notes[-1], len(starts))
-    pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities)
+    pool = uniform_pairs(
+        starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities
+    )
     step_first = step_rewards(buffer, ensemble, pool.first, segment_length)  # [E, N, H]
     step_second = step_rewards(buffer, ensemble, pool.second, segment_length)
     probabilities = preference_probabilities(step_first, step_second)
@@ -241,36 +269,44 @@ def select_duo(
         representatives, sizes = clusters.chosen[keep], clusters.sizes[keep]
         chosen = candidates[representatives]
         # the k-means label of each representative's cluster (empty clusters have none)
-        cluster_of = {int(c): (int(clusters.labels[j]), int(size))
-                      for c, j, size in zip(chosen, representatives, sizes)}
+        cluster_of = {
+            int(c): (int(clusters.labels[j]), int(size)) for c, j, size in zip(chosen, representatives, sizes)
+        }
         k = clusters.k
         # the share of the one-cluster spread that K clusters leave (ev90 wants <= 1 - EV_SHARE)
         inertia_ratio = float(clusters.inertias[k - 1] / clusters.inertias[0]) if clusters.inertias[0] > 0 else 0.0
         if k > num_queries:
             notes.append(f"K={k} above the batch: the {num_queries} largest of its clusters asked")
         if elbow_rule == "ev90" and inertia_ratio > 1.0 - diversity.EV_SHARE:
-            notes.append(f"ev90: no K up to {len(clusters.inertias)} explains {diversity.EV_SHARE:.0%}: the largest taken")
+            notes.append(
+                f"ev90: no K up to {len(clusters.inertias)} explains {diversity.EV_SHARE:.0%}: the largest taken"
+            )
     else:
         chosen = candidates[:num_queries]
         cluster_of, k, inertia_ratio = {}, None, None
     o_prime = priorities if priorities is not None else np.zeros(len(starts))
-    name = name or {(False, True, True): "duo-no-o", (True, False, True): "duo-no-u",
-                    (True, True, False): "duo-no-d"}.get((onpolicy, uncertain, diverse), "duo")
+    name = name or {
+        (False, True, True): "duo-no-o",
+        (True, False, True): "duo-no-u",
+        (True, True, False): "duo-no-d",
+    }.get((onpolicy, uncertain, diverse), "duo")
     records = []
     for index in chosen:
         cluster, size = cluster_of.get(int(index), (None, None))
-        records.append({
-            "scheme": name,
-            "onpolicy_first": float(o_prime[pool.first_episode[index]]),
-            "onpolicy_second": float(o_prime[pool.second_episode[index]]),
-            "member_probabilities": probabilities[:, index].round(4).tolist(),
-            "interval_length": float(intervals[index]),
-            "cluster": cluster,
-            "cluster_size": size,
-            "k": k,
-            "inertia_ratio": inertia_ratio,
-            "pool_size": int(len(pool.first)),
-            "kept_by_uncertainty": int(len(candidates)),
-            "notes": notes,
-        })
+        records.append(
+            {
+                "scheme": name,
+                "onpolicy_first": float(o_prime[pool.first_episode[index]]),
+                "onpolicy_second": float(o_prime[pool.second_episode[index]]),
+                "member_probabilities": probabilities[:, index].round(4).tolist(),
+                "interval_length": float(intervals[index]),
+                "cluster": cluster,
+                "cluster_size": size,
+                "k": k,
+                "inertia_ratio": inertia_ratio,
+                "pool_size": int(len(pool.first)),
+                "kept_by_uncertainty": int(len(candidates)),
+                "notes": notes,
+            }
+        )
     return Selection(pool.first[chosen], pool.second[chosen], records)
