@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -104,34 +103,12 @@ def wait_for(proc: subprocess.Popen, timeout_s: float, system: System) -> None:
     assert code == 0, f"trainer exited {code}:\n{system.log('trainer.log')}\n{system.log('service.log')}"
 
 
-@pytest.fixture(scope="module")
-def two_runs(request, tmp_path_factory) -> Iterator[tuple[System, Path]]:
-    """One service and one REST teacher, and two trainers run to their end: the tiny preset's DUO
-    on walker_walk (in <tmp>/walker) and entropy on cheetah_run (in <tmp>/cheetah), with tokens
-    of their own. The whole-loop test checks the walker run, the two-runs test both: one set-up,
-    not two. Both tests are in one xdist group, so that it is made once."""
-    tmp = tmp_path_factory.mktemp("two-runs")
-    system = System(request, tmp)
-    system.service.start()
-    try:
-        second_token = token(system.database_url, "trainer", "trainer-2")
-        first = system.trainer(tmp / "walker")
-        second = system.spawn(["train", *TINY, "--env", "cheetah_run", "--scheme", "entropy", "--server",
-                               system.service.url, "--token", second_token, "--out", str(tmp / "cheetah")],
-                              "trainer-2.log")
-        system.teacher()  # takes whatever is next, from either run
-        wait_for(first, 420, system)
-        wait_for(second, 420, system)
-        yield system, tmp
-    finally:
-        system.close()
-
-
-@pytest.mark.xdist_group("e2e-two-runs")
-def test_trainer_service_and_rest_teacher_run_the_whole_loop(two_runs):
-    system, tmp_path = two_runs
-    summary = json.loads((tmp_path / "walker" / "summary.json").read_text())
-    run_id = json.loads((tmp_path / "walker" / "service-run.json").read_text())["run_id"]
+def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
+    system.teacher()
+    trainer = system.trainer(tmp_path / "run")
+    wait_for(trainer, 420, system)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    run_id = json.loads((tmp_path / "run" / "service-run.json").read_text())["run_id"]
     run = system.get(f"/api/v1/runs/{run_id}")
     # labels reached the trainer and the ensemble trained on them; both sides count the same
     assert summary["queries"] > 0 and summary["labels"] == summary["queries"] and summary["pending"] == 0
@@ -162,7 +139,7 @@ def test_trainer_service_and_rest_teacher_run_the_whole_loop(two_runs):
             decoded += 1
     assert decoded == summary["queries"]
     # one policy video per evaluation, listed latest first with the step and queries of eval.csv
-    with open(tmp_path / "walker" / "eval.csv") as handle:
+    with open(tmp_path / "run" / "eval.csv") as handle:
         evals = list(csv.DictReader(handle))
     videos = system.get(f"/api/v1/runs/{run_id}/evaluations")
     assert [(v["step"], v["queries"]) for v in videos] == [(int(e["step"]), int(e["queries"])) for e in reversed(evals)]
@@ -254,9 +231,14 @@ def test_a_trainer_killed_mid_batch_resumes_and_uses_each_label_once(system, tmp
     assert len({label["query_id"] for label in labels}) == len(labels)
 
 
-@pytest.mark.xdist_group("e2e-two-runs")
-def test_two_trainer_runs_share_one_service_and_one_teacher(two_runs):
-    system, tmp_path = two_runs
+def test_two_trainer_runs_share_one_service_and_one_teacher(system, tmp_path):
+    second_token = token(system.database_url, "trainer", "trainer-2")
+    first = system.trainer(tmp_path / "walker")
+    second = system.spawn(["train", *TINY, "--env", "cheetah_run", "--scheme", "entropy", "--server", system.service.url,
+                           "--token", second_token, "--out", str(tmp_path / "cheetah")], "trainer-2.log")
+    system.teacher()  # takes whatever is next, from either run
+    wait_for(first, 420, system)
+    wait_for(second, 420, system)
     runs = {r["env"]: r for r in system.get("/api/v1/runs")}
     assert set(runs) == {"walker_walk", "cheetah_run"}
     for env, folder in (("walker_walk", "walker"), ("cheetah_run", "cheetah")):
