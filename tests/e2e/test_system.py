@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -27,8 +28,19 @@ from tests.conftest import ROOT, ServiceProcess, free_port, fresh_database_url
 from tests.server.conftest import make_token
 from trainer.render import decode_frames
 
-TINY = ["--preset", "tiny", "--env", "walker_walk", "--scheme", "duo", "--steps", "1600", "--no-progress",
-        "--video-size", "96"]
+TINY = [
+    "--preset",
+    "tiny",
+    "--env",
+    "walker_walk",
+    "--scheme",
+    "duo",
+    "--steps",
+    "1600",
+    "--no-progress",
+    "--video-size",
+    "96",
+]
 
 
 def token(database_url: str, role: str, name: str) -> str:
@@ -52,22 +64,39 @@ class System:
     def spawn(self, args: list[str], log: str) -> subprocess.Popen:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         handle = open(self.tmp / log, "ab")
-        proc = subprocess.Popen([sys.executable, "-m", "server", *args], stdout=handle, stderr=subprocess.STDOUT,
-                                env=env, cwd=ROOT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "server", *args], stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=ROOT
+        )
         self.procs.append(proc)
         return proc
 
     def trainer(self, out: Path, *extra: str) -> subprocess.Popen:
-        return self.spawn(["train", *TINY, "--server", self.service.url, "--token", self.trainer_token,
-                           "--out", str(out), *extra], "trainer.log")
+        return self.spawn(
+            ["train", *TINY, "--server", self.service.url, "--token", self.trainer_token, "--out", str(out), *extra],
+            "trainer.log",
+        )
 
     def teacher(self, *extra: str) -> subprocess.Popen:
-        return self.spawn(["teacher", "--preset", "oracle", "--server", self.service.url, "--token", self.teacher_token,
-                           "--poll", "0.2", *extra], "teacher.log")
+        return self.spawn(
+            [
+                "teacher",
+                "--preset",
+                "oracle",
+                "--server",
+                self.service.url,
+                "--token",
+                self.teacher_token,
+                "--poll",
+                "0.2",
+                *extra,
+            ],
+            "teacher.log",
+        )
 
     def get(self, path: str, **params) -> dict | list:
-        response = httpx.get(f"{self.service.url}{path}", params=params, timeout=30,
-                             headers={"Authorization": f"Bearer {self.admin}"})
+        response = httpx.get(
+            f"{self.service.url}{path}", params=params, timeout=30, headers={"Authorization": f"Bearer {self.admin}"}
+        )
         assert response.status_code == 200, response.text
         return response.json()
 
@@ -99,16 +128,54 @@ def wait_for(proc: subprocess.Popen, timeout_s: float, system: System) -> None:
         code = proc.wait(timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
-        pytest.fail(f"trainer did not finish in {timeout_s} s:\n{system.log('trainer.log')}\n{system.log('teacher.log')}")
+        pytest.fail(
+            f"trainer did not finish in {timeout_s} s:\n{system.log('trainer.log')}\n{system.log('teacher.log')}"
+        )
     assert code == 0, f"trainer exited {code}:\n{system.log('trainer.log')}\n{system.log('service.log')}"
 
 
-def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
-    system.teacher()
-    trainer = system.trainer(tmp_path / "run")
-    wait_for(trainer, 420, system)
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    run_id = json.loads((tmp_path / "run" / "service-run.json").read_text())["run_id"]
+@pytest.fixture(scope="module")
+def two_runs(request, tmp_path_factory) -> Iterator[tuple[System, Path]]:
+    """One service and one REST teacher, and two trainers run to their end: the tiny preset's DUO
+    on walker_walk (in <tmp>/walker) and entropy on cheetah_run (in <tmp>/cheetah), with tokens
+    of their own. The whole-loop test checks the walker run, the two-runs test both: one set-up,
+    not two. Both tests are in one xdist group, so that it is made once."""
+    tmp = tmp_path_factory.mktemp("two-runs")
+    system = System(request, tmp)
+    system.service.start()
+    try:
+        second_token = token(system.database_url, "trainer", "trainer-2")
+        first = system.trainer(tmp / "walker")
+        second = system.spawn(
+            [
+                "train",
+                *TINY,
+                "--env",
+                "cheetah_run",
+                "--scheme",
+                "entropy",
+                "--server",
+                system.service.url,
+                "--token",
+                second_token,
+                "--out",
+                str(tmp / "cheetah"),
+            ],
+            "trainer-2.log",
+        )
+        system.teacher()  # takes whatever is next, from either run
+        wait_for(first, 420, system)
+        wait_for(second, 420, system)
+        yield system, tmp
+    finally:
+        system.close()
+
+
+@pytest.mark.xdist_group("e2e-two-runs")
+def test_trainer_service_and_rest_teacher_run_the_whole_loop(two_runs):
+    system, tmp_path = two_runs
+    summary = json.loads((tmp_path / "walker" / "summary.json").read_text())
+    run_id = json.loads((tmp_path / "walker" / "service-run.json").read_text())["run_id"]
     run = system.get(f"/api/v1/runs/{run_id}")
     # labels reached the trainer and the ensemble trained on them; both sides count the same
     assert summary["queries"] > 0 and summary["labels"] == summary["queries"] and summary["pending"] == 0
@@ -125,8 +192,10 @@ def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
         for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
             assert query["status"] == "labeled" and query["video"]["frames"] == query["segments"][0]["length"]
             assert "interval_length" in query["selection"] or query["selection"]["scheme"] == "uniform"
-            frames = [decode_frames(httpx.get(f"{system.service.url}{query['videos'][side]}", timeout=30).content)
-                      for side in ("left", "right")]
+            frames = [
+                decode_frames(httpx.get(f"{system.service.url}{query['videos'][side]}", timeout=30).content)
+                for side in ("left", "right")
+            ]
             for f, segment in zip(frames, query["segments"]):
                 assert f.shape == (segment["length"], 96, 96, 3)
                 assert f.std() > 10 and len(np.unique(f.reshape(-1, 3), axis=0)) > 50  # a scene, not a flat colour
@@ -139,7 +208,7 @@ def test_trainer_service_and_rest_teacher_run_the_whole_loop(system, tmp_path):
             decoded += 1
     assert decoded == summary["queries"]
     # one policy video per evaluation, listed latest first with the step and queries of eval.csv
-    with open(tmp_path / "run" / "eval.csv") as handle:
+    with open(tmp_path / "walker" / "eval.csv") as handle:
         evals = list(csv.DictReader(handle))
     videos = system.get(f"/api/v1/runs/{run_id}/evaluations")
     assert [(v["step"], v["queries"]) for v in videos] == [(int(e["step"]), int(e["queries"])) for e in reversed(evals)]
@@ -182,9 +251,27 @@ def test_service_restart_while_the_trainer_waits_loses_and_doubles_nothing(syste
 def test_demo_runs_the_loop_with_nobody_at_the_keyboard(tmp_path):
     port = free_port()
     done = subprocess.run(
-        [sys.executable, "-m", "server", "demo", "--preset", "tiny", "--steps", "1200", "--teacher", "oracle",
-         "--exit-when-done", "--port", str(port), "--data-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=420, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "demo",
+            "--preset",
+            "tiny",
+            "--steps",
+            "1200",
+            "--teacher",
+            "oracle",
+            "--exit-when-done",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=420,
+        cwd=ROOT,
     )
     assert done.returncode == 0, done.stdout + done.stderr + (tmp_path / "logs" / "trainer.log").read_text()[-2000:]
     assert f"label pairs at     http://127.0.0.1:{port}/" in done.stdout
@@ -231,14 +318,9 @@ def test_a_trainer_killed_mid_batch_resumes_and_uses_each_label_once(system, tmp
     assert len({label["query_id"] for label in labels}) == len(labels)
 
 
-def test_two_trainer_runs_share_one_service_and_one_teacher(system, tmp_path):
-    second_token = token(system.database_url, "trainer", "trainer-2")
-    first = system.trainer(tmp_path / "walker")
-    second = system.spawn(["train", *TINY, "--env", "cheetah_run", "--scheme", "entropy", "--server", system.service.url,
-                           "--token", second_token, "--out", str(tmp_path / "cheetah")], "trainer-2.log")
-    system.teacher()  # takes whatever is next, from either run
-    wait_for(first, 420, system)
-    wait_for(second, 420, system)
+@pytest.mark.xdist_group("e2e-two-runs")
+def test_two_trainer_runs_share_one_service_and_one_teacher(two_runs):
+    system, tmp_path = two_runs
     runs = {r["env"]: r for r in system.get("/api/v1/runs")}
     assert set(runs) == {"walker_walk", "cheetah_run"}
     for env, folder in (("walker_walk", "walker"), ("cheetah_run", "cheetah")):
@@ -252,8 +334,10 @@ def test_two_trainer_runs_share_one_service_and_one_teacher(system, tmp_path):
 def test_two_teachers_per_query_and_the_trainer_trains_on_both(system, tmp_path):
     second = token(system.database_url, "teacher", "second-opinion")
     system.teacher()
-    system.spawn(["teacher", "--preset", "oracle", "--server", system.service.url, "--token", second, "--poll", "0.2"],
-                 "teacher-2.log")
+    system.spawn(
+        ["teacher", "--preset", "oracle", "--server", system.service.url, "--token", second, "--poll", "0.2"],
+        "teacher-2.log",
+    )
     trainer = system.trainer(tmp_path / "run", "--labels-per-query", "2")
     wait_for(trainer, 420, system)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
@@ -261,7 +345,11 @@ def test_two_teachers_per_query_and_the_trainer_trains_on_both(system, tmp_path)
     run = system.get(f"/api/v1/runs/{run_id}")
     assert run["labels_per_query"] == 2 and summary["queries"] > 0 and summary["pending"] == 0
     # each query answered by both teachers; the trainer took each query once, when it was final
-    assert (run["n_queries"], run["n_labels"], run["n_labeled"]) == (summary["queries"], 2 * summary["queries"], summary["queries"])
+    assert (run["n_queries"], run["n_labels"], run["n_labeled"]) == (
+        summary["queries"],
+        2 * summary["queries"],
+        summary["queries"],
+    )
     assert summary["labels"] == summary["queries"]
     for batch in system.get(f"/api/v1/runs/{run_id}/batches"):
         for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
@@ -302,8 +390,9 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
     browser does); no true reward reaches the service, scripted teachers are refused with a clear
     message, and the run is evaluated by its policy videos and the learned reward's return."""
     person = token(system.database_url, "labeler", "person")
-    trainer = system.trainer(tmp_path / "run", "--no-task-reward", "--budget", "12",
-                             "--run-name", "wave the right hind leg")
+    trainer = system.trainer(
+        tmp_path / "run", "--no-task-reward", "--budget", "12", "--run-name", "wave the right hind leg"
+    )
     run_id = None
     with httpx.Client(base_url=system.service.url, headers={"Authorization": f"Bearer {person}"}, timeout=30) as http:
         deadline = time.monotonic() + 400
@@ -319,8 +408,9 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
             assert all(s["true_rewards"] is None for s in query["segments"]) and query["reference_step_reward"] is None
             if run_id is not None and query["run_id"] == run_id:
                 # a scripted teacher is refused, by run and by label, and is never handed the run's pairs
-                with httpx.Client(base_url=system.service.url, timeout=30,
-                                  headers={"Authorization": f"Bearer {system.teacher_token}"}) as teacher:
+                with httpx.Client(
+                    base_url=system.service.url, timeout=30, headers={"Authorization": f"Bearer {system.teacher_token}"}
+                ) as teacher:
                     refused = teacher.get("/api/v1/queries/next", params={"run_id": run_id})
                     assert refused.status_code == 403 and "no task reward" in refused.json()["detail"]
                     assert teacher.get("/api/v1/queries/next").status_code == 204  # although this one is open
@@ -341,10 +431,40 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
     stats = system.get(f"/api/v1/runs/{run_id}/stats")
     assert all(a["agreement"] is None for a in stats["annotators"])
     assert len(system.get(f"/api/v1/runs/{run_id}/evaluations")) >= 2  # judged by its videos
-    teacher = subprocess.run([sys.executable, "-m", "server", "teacher", "--server", system.service.url, "--token",
-                              system.teacher_token, "--run", str(run_id)], capture_output=True, text=True, timeout=60,
-                             cwd=ROOT)
+    teacher = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "teacher",
+            "--server",
+            system.service.url,
+            "--token",
+            system.teacher_token,
+            "--run",
+            str(run_id),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert teacher.returncode != 0 and "no task reward" in teacher.stderr
-    local = subprocess.run([sys.executable, "-m", "server", "train", "--preset", "tiny", "--no-task-reward",
-                            "--out", str(tmp_path / "local")], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    local = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "train",
+            "--preset",
+            "tiny",
+            "--no-task-reward",
+            "--out",
+            str(tmp_path / "local"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert local.returncode == 2 and "needs people to label it" in local.stderr
