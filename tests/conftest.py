@@ -5,6 +5,10 @@ temporary directory, a free port on 127.0.0.1, trust auth; stopped and deleted a
 or the server RLHF_TEST_POSTGRES_URL names. Each test session makes a database of its own
 there and drops it after.
 
+Under pytest-xdist (addopts: `-n auto`) the cluster is the run's: the controller starts it, each
+worker gets its address and makes a database of its own in it; session fixtures (that database,
+the SQLite template, `no_process_left_behind`) run once per worker, each over its own processes.
+
 The suite leaves no process behind (`no_process_left_behind`).
 """
 
@@ -164,7 +168,7 @@ def _postgres_admin_engine():
 
 @pytest.fixture(scope="session")
 def postgres_database() -> Iterator[str]:
-    """A fresh, migrated PostgreSQL database for this test session."""
+    """A fresh, migrated PostgreSQL database for this test session (for this xdist worker)."""
     admin = _postgres_admin_engine()
     try:
         with admin.connect() as conn:
