@@ -42,7 +42,7 @@ from sqlalchemy.orm import Session
 
 from . import schemas
 from .auth import Principal
-from .errors import Conflict, Forbidden, NotFound
+from .errors import Conflict, Forbidden, NotFound, Unprocessable
 from .models import Assignment, Batch, Label, Query, Run, Segment, UTCDateTime, utcnow
 from .prepared import Prepared
 
@@ -106,6 +106,8 @@ class Lease:
     assignment_id: int
     swapped: bool
     expires_at: datetime
+    instructions: str | None = None  # the run's, as `next` shows them above the pair
+    instructions_version: int = 0
 
 
 _LEASE_COLUMNS = (
@@ -274,6 +276,13 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
         rows = func.json_agg(aggregate_order_by(func.json_build_array(*_segment_columns(with_truth)), s.position))
         return type_coerce(select(rows).where(s.query_id == query_id).scalar_subquery(), JSON).label("segments")
 
+    def instructions(run_id):  # the run's instructions and their version, read in the statement's snapshot
+        r = _runs.c
+        return (
+            select(r.instructions).where(r.id == run_id).scalar_subquery().label("instructions"),
+            select(r.instructions_version).where(r.id == run_id).scalar_subquery().label("instructions_version"),
+        )
+
     lease_columns = [c.key for c in _LEASE_COLUMNS] + ["lease_expires_at"]
     old = select(
         *(held.c[k] for k in lease_columns),
@@ -282,6 +291,7 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
         held.c.expires_at,
         true().label("held"),
         segments(held.c.id),
+        *instructions(held.c.run_id),
     )
     new = (
         select(
@@ -291,6 +301,7 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
             assigned.c.expires_at,
             false().label("held"),
             segments(leased.c.id),
+            *instructions(leased.c.run_id),
         )
         .select_from(leased)
         .join(assigned, true())
@@ -299,6 +310,9 @@ def _next_statement(by_run: bool, excluding: bool, scripted: bool, with_truth: b
 
 
 _run_exists = Prepared(select(_runs.c.id, _runs.c.task_reward).where(_runs.c.id == bindparam("run_id")))
+_run_instructions = Prepared(
+    select(_runs.c.instructions, _runs.c.instructions_version).where(_runs.c.id == bindparam("run_id"))
+)
 
 
 def _refuse_scripted(caller: Principal, run_id: int, task_reward: bool) -> None:
@@ -378,6 +392,10 @@ def next_query(
     status = row.status
     if status == "assigned" and held and row.lease_expires_at is not None and row.lease_expires_at <= now:
         status = "ready"  # effective_status of a held lease's query whose earliest lease ran out
+    if postgresql:
+        instructions, instructions_version = row.instructions, row.instructions_version
+    else:  # (in the writer's transaction: the same snapshot as the lease)
+        instructions, instructions_version = _run_instructions.first(conn, {"run_id": row.run_id})
     return Lease(
         row.id,
         row.batch_id,
@@ -391,6 +409,8 @@ def next_query(
         assignment_id,
         swapped,
         expires_at,
+        instructions,
+        instructions_version,
     )
 
 
@@ -427,6 +447,7 @@ class LabelRow:
     age_steps: int | None
     age_updates: int | None
     age_s: float
+    instructions_version: int = 0
 
 
 @functools.cache
@@ -460,6 +481,7 @@ def _label_read_statement() -> Prepared:
             r.progress_step,
             r.progress_updates,
             r.task_reward,
+            r.instructions_version,
         )
         .select_from(
             _queries.join(_batches, b.id == q.batch_id)
@@ -592,6 +614,7 @@ _LABEL_FIELDS = (
     "age_steps",
     "age_updates",
     "age_s",
+    "instructions_version",
 )
 
 
@@ -609,7 +632,9 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
             rolls back on an exception).
         caller: The annotator answering (a `labeler`, `teacher` or `admin`).
         query_id: The query, as `next` handed it out.
-        data: The answer: `choice` (`left`, `right`, `equal` or `skip`) and `response_ms`.
+        data: The answer: `choice` (`left`, `right`, `equal` or `skip`), `response_ms`, and
+            `instructions_version` (the version of the run's instructions the pair was shown
+            with; None: the run's current one), which the label records.
 
     Returns:
         The stored label, with its canonical outcome, whether the sides were swapped, and the
@@ -618,6 +643,7 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
     Raises:
         NotFound: No such query.
         Forbidden: A scripted teacher answered a run with no task reward.
+        Unprocessable: `instructions_version` names a version the run's instructions have not reached.
         Conflict: The caller already labelled the query, the query takes no labels (final,
             withdrawn, or its videos not all there), it was never leased to the caller, or the lease ran out and someone else holds it now.
     """
@@ -632,6 +658,12 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
         raise Conflict(f"you have already labeled query {query_id}")
     if row.status not in LEASABLE:
         raise Conflict(f"query {query_id} is {row.status}: it takes no labels")
+    version = row.instructions_version if data.instructions_version is None else data.instructions_version
+    if version > row.instructions_version:  # (read under the run's lock: an edit waits, or went first)
+        raise Unprocessable(
+            f"instructions_version {version}: run {row.run_id}'s instructions are at version "
+            f"{row.instructions_version}; send the version `next` gave with the pair"
+        )
     if row.assignment_id is None:
         raise Conflict(f"query {query_id} is not assigned to you: get it from /api/v1/queries/next first")
     if row.expires_at <= now:
@@ -687,6 +719,8 @@ def submit_label(db: Session | Connection, caller: Principal, query_id: int, dat
         age_steps=since(row.step, progress_step),
         age_updates=since(row.updates, progress_updates),
         age_s=max(0.0, (now - row.batch_created_at).total_seconds()),
+        # the version of the instructions the pair was shown with (as the page says), else the current one
+        instructions_version=version,
     )
     (label_id,) = insert_label.first(
         conn, {"batch_id": row.batch_id, "now": now, **{f"new_{name}": value for name, value in label.items()}}

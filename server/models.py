@@ -16,6 +16,7 @@ from sqlalchemy import (
     Integer,
     MetaData,
     String,
+    Text,
     TypeDecorator,
     UniqueConstraint,
     text,
@@ -105,6 +106,10 @@ class Run(Base):
     # False: a behaviour taught with no reward (issue 19). Only people label it; no true rewards
     # are stored for it, and scripted teachers (which judge by them) are refused.
     task_reward: Mapped[bool] = mapped_column(Boolean, default=True, server_default=true())
+    # what the people who label it are asked to teach (Markdown without HTML; issue 40), and its
+    # version: 0 while it has none, 1 when made with them, one more at each edit
+    instructions: Mapped[str | None] = mapped_column(Text)
+    instructions_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
     owner: Mapped[Annotator] = relationship()
 
@@ -265,6 +270,8 @@ class Label(Base):
     age_steps: Mapped[int | None] = mapped_column(Integer)
     age_updates: Mapped[int | None] = mapped_column(Integer)
     age_s: Mapped[float | None] = mapped_column(Float)
+    # the run's instructions' version this answer was given under (0: the run had none)
+    instructions_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
     annotator: Mapped[Annotator] = relationship(lazy="joined")
 

@@ -39,6 +39,9 @@ none of the locks taken here but FOR UPDATE, which only a query's own writers ta
   and it for a run being finished), then upserts the video's row and the evaluation's.
 - A query's video upload locks the query's row, then upserts the video's.
 - A revocation locks the annotator's row: of two at once, the second is a 409.
+- An edit of a run's instructions locks the run's row (FOR NO KEY UPDATE), then updates it. A
+  label reads the run's instructions version in its first statement, under the same row's lock,
+  so a label that waits for an edit checks its version against the edit's.
 """
 
 from __future__ import annotations
@@ -136,6 +139,8 @@ def create_run(session: Session, owner: Principal, data: schemas.RunCreate, defa
         labels_per_query=data.labels_per_query,
         max_skips=data.max_skips or default_max_skips,
         task_reward=data.task_reward,
+        instructions=data.instructions,
+        instructions_version=0 if data.instructions is None else 1,
         owner_id=owner.id,
     )
     session.add(run)
@@ -216,6 +221,23 @@ def list_runs(session: Session, caller: Principal) -> list[Run]:
     if caller.role == "trainer":
         stmt = stmt.where(Run.owner_id == caller.id)
     return list(session.scalars(stmt))
+
+
+def set_instructions(session: Session, run: Run, text: str, replacing: int | None = None) -> Run:
+    """New labelling instructions for the run (already checked: Markdown without HTML), one
+    version on. The route has the run's row locked (get_run(lock="update")): two edits at once
+    number their versions in a line, and a label, which reads the version under the same row's
+    lock, is given either before the edit or under its version. `replacing`: the version the
+    editor saw; another by now is a 409, and nothing changes."""
+    if replacing is not None and replacing != run.instructions_version:
+        raise Conflict(
+            f"run {run.id}'s instructions are at version {run.instructions_version} now, not {replacing}: "
+            "someone edited them meanwhile; reload them and edit again"
+        )
+    run.instructions = text
+    run.instructions_version += 1
+    session.flush()
+    return run
 
 
 def set_progress(session: Session, run: Run, step: int, updates: int | None, now: datetime) -> None:

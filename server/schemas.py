@@ -46,9 +46,33 @@ def _check_json_size(value: dict[str, Any]) -> dict[str, Any]:
     return value
 
 
+MAX_INSTRUCTIONS_CHARS = 10_000
+# a raw HTML tag, comment or declaration: `<` then at once a letter, `/`, `!` or `?` (as a browser
+# reads a tag; `a < b` is no tag, and stays text)
+_HTML_TAG_RE = re.compile(r"<[A-Za-z/!?]")
+
+
+def _check_instructions(value: str) -> str:
+    """Labelling instructions: Markdown without HTML, not blank, at most MAX_INSTRUCTIONS_CHARS."""
+    if not value.strip():
+        raise ValueError("must not be empty: say what the people labelling should prefer")
+    if len(value) > MAX_INSTRUCTIONS_CHARS:
+        raise ValueError(f"too long: {len(value)} characters, at most {MAX_INSTRUCTIONS_CHARS}")
+    if any((ord(c) < 0x20 and c not in "\n\r\t") or ord(c) == 0x7F for c in value):
+        raise ValueError("must not contain control characters (other than line breaks and tabs)")
+    tag = _HTML_TAG_RE.search(value)
+    if tag is not None:
+        raise ValueError(
+            f"instructions are Markdown without HTML: found {value[tag.start() : tag.start() + 20]!r}; "
+            "write the text without tags (for a literal '<', put a space after it or use `code`)"
+        )
+    return value
+
+
 Name = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_check_name)]
 LongName = Annotated[str, Field(min_length=1, max_length=128), AfterValidator(_check_name)]
 JsonObject = Annotated[dict[str, Any], AfterValidator(_check_json_size)]
+Instructions = Annotated[str, AfterValidator(_check_instructions)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 MetricName = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_check_no_control)]
 
@@ -104,10 +128,33 @@ class RunCreate(Input):
         description="False: a behaviour taught with no reward. Only people label it "
         "(scripted teachers are refused) and no true rewards are taken for it.",
     )
+    instructions: Instructions | None = Field(
+        None,
+        description="What the people labelling are asked to teach: Markdown without HTML, at most "
+        f"{MAX_INSTRUCTIONS_CHARS} characters. Given, the run's instructions start at version 1; left out, "
+        "the run has none (version 0) until an admin sets them.",
+    )
 
 
 class RunUpdate(Input):
     status: RunStatus
+
+
+class InstructionsIn(Input):
+    instructions: Instructions = Field(description="The new text: Markdown without HTML.")
+    version: int | None = Field(
+        None,
+        ge=0,
+        le=DB_INT_MAX,
+        description="The version this edit replaces: a 409 if the run's is another "
+        "by now (someone else edited them meanwhile). Left out, the edit replaces whatever is there.",
+    )
+
+
+class InstructionsPublic(BaseModel):
+    run_id: int
+    instructions: str | None
+    version: int = Field(description="0 while the run has none; 1 when first given; one more at each edit.")
 
 
 class RunPublic(Output):
@@ -120,6 +167,8 @@ class RunPublic(Output):
     labels_per_query: int
     max_skips: int
     task_reward: bool = True
+    instructions: str | None = Field(None, description="What the people labelling are asked to teach (Markdown).")
+    instructions_version: int = Field(0, description="0 while the run has none; one more at each edit.")
     created_at: datetime
     n_batches: int = 0
     n_queries: int = 0
@@ -262,6 +311,9 @@ class LabelPublic(Output):
     )
     age_updates: int | None = Field(None, description="SAC updates between selecting the pair and this answer.")
     age_s: float | None = Field(None, description="Seconds between the batch's post and this answer.")
+    instructions_version: int = Field(
+        0, description="The version of the run's instructions this answer was given under (0: the run had none)."
+    )
 
 
 class QueryPublic(BaseModel):
@@ -292,6 +344,11 @@ class AssignedQuery(BaseModel):
     reference_step_reward: float | None = Field(None, description="Only for teacher and admin callers.")
     lease_expires_at: datetime
     assignment_id: int
+    instructions: str | None = Field(
+        None,
+        description="The run's instructions (Markdown without HTML), shown above the pair; null when the run has none.",
+    )
+    instructions_version: int = Field(0, description="Their version: send it back with the label.")
 
 
 class BatchPublic(BaseModel):
@@ -404,6 +461,14 @@ class Waiting(BaseModel):
 class LabelIn(Input):
     choice: Choice
     response_ms: int | None = Field(None, ge=0, le=86_400_000)
+    instructions_version: int | None = Field(
+        None,
+        ge=0,
+        le=DB_INT_MAX,
+        description="The version of the instructions the pair was shown with (as "
+        "`next` gave it). The label records it; left out, the run's current version. A version the run has "
+        "not reached is a 422.",
+    )
 
 
 class LabelFeed(BaseModel):

@@ -39,6 +39,7 @@ def label_public(label: Label | LabelRow, annotator_name: str | None = None) -> 
         age_steps=label.age_steps,
         age_updates=label.age_updates,
         age_s=label.age_s,
+        instructions_version=label.instructions_version,
     )
 
 
@@ -94,6 +95,8 @@ def assigned_public(lease: Lease, caller: Principal, media: MediaStore, ttl_s: i
         reference_step_reward=_truth(lease.reference_step_reward, caller),
         lease_expires_at=lease.expires_at,
         assignment_id=lease.assignment_id,
+        instructions=lease.instructions,
+        instructions_version=lease.instructions_version,
     )
 
 

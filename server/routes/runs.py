@@ -54,6 +54,21 @@ def update_run(run_id: Id, data: schemas.RunUpdate, caller: TrainerDep, session:
 
 
 @router.put(
+    "/{run_id}/instructions",
+    response_model=schemas.InstructionsPublic,
+    responses=error_responses(401, 403, 404, 409, 422, 503),
+)
+def put_instructions(run_id: Id, data: schemas.InstructionsIn, caller: AdminDep, session: WriteSession):
+    """New labelling instructions (Markdown without HTML): the run's version goes up by one, and
+    the pairs handed out from now on show them. Refused input (empty, too long, HTML) changes nothing."""
+    run = repo.get_run(session, caller, run_id, lock="update")
+    repo.set_instructions(session, run, data.instructions, data.version)
+    answer = schemas.InstructionsPublic(run_id=run.id, instructions=run.instructions, version=run.instructions_version)
+    session.commit()
+    return answer
+
+
+@router.put(
     "/{run_id}/progress", response_model=schemas.ProgressPublic, responses=error_responses(401, 403, 404, 409, 422, 503)
 )
 def put_progress(run_id: Id, data: schemas.ProgressIn, caller: TrainerDep, session: WriteSession):
