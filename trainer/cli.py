@@ -17,6 +17,25 @@ import typer
 
 from . import checkpoint
 
+# what the people labelling a run are asked to teach, when --instructions is not given (issue 40)
+DEFAULT_INSTRUCTIONS = {
+    "walker_walk": "Prefer the walker that **moves forward** (to the right of the screen) while staying **upright**, "
+    "torso high, at a **steady** pace. A walker that falls, kneels or hops in place does worse.",
+    "cheetah_run": "Prefer the cheetah that **runs forward faster** (to the right of the screen). Posture does not "
+    "matter, but a cheetah that flips over or stands still does worse.",
+    "quadruped_walk": "Prefer the quadruped that **walks forward** at a steady pace, its torso **upright** and off "
+    "the ground. One that rolls over or lies still does worse.",
+}
+METAWORLD_INSTRUCTIONS = (
+    "Prefer the robot arm that comes closer to completing the task: **{task}**. Reaching the right object first, "
+    "then moving it the right way, beats waving about; finishing it sooner is better still."
+)
+GENERIC_INSTRUCTIONS = (
+    "Prefer the clip in which the agent does the task **{task}** better: more progress towards its goal, "
+    "steadier, without falling or getting stuck."
+)
+MAX_INSTRUCTIONS_CHARS = 10_000  # as the service's limit (server/schemas.py), which checks them again
+
 
 def _stops_on_signals(command):
     """`command` under trainer/stopping.py: on SIGTERM or SIGINT it unwinds (its render worker
@@ -159,6 +178,12 @@ def train(
             help="--no-task-reward: teach a behaviour the task has no reward for (needs --server and people): no true rewards reach the service, scripted teachers are refused there, and evaluation is by the policy's videos and the learned reward's return.",
         ),
     ] = True,
+    instructions: Annotated[
+        str | None,
+        typer.Option(
+            help="With --server: what the people labelling are asked to teach, as Markdown without HTML (at most 10,000 characters), or @path/to/file.md to read them from a file. Shown above each pair on the labelling page; an admin can edit them on the dashboard. Default: the task's (walker_walk: forward, upright, steady; ...) or, with --objective, the objective's description. Required with --no-task-reward.",
+        ),
+    ] = None,
     withdraw_superseded: Annotated[
         bool,
         typer.Option(
@@ -179,6 +204,12 @@ def train(
             "a behaviour taught with no task reward needs people to label it: give --server "
             "(an in-process teacher judges by the task's reward)",
             param_hint="--no-task-reward",
+        )
+    if not task_reward and instructions is None:
+        raise typer.BadParameter(
+            "a behaviour taught with no task reward is known only to you: say what the people labelling should "
+            "prefer, as text or @file.md",
+            param_hint="--instructions",
         )
     if not task_reward and scheme == "sac":
         raise typer.BadParameter(
@@ -244,6 +275,7 @@ def train(
         if not token:
             raise typer.BadParameter("--server needs a trainer token (--token or RLHF_TOKEN)", param_hint="--token")
         cap = None if wait else (config.queries_per_session if max_unanswered is None else max_unanswered or None)
+        text = run_instructions(instructions, config.env, config.objective)
         source = _service_source(
             config,
             out,
@@ -258,12 +290,56 @@ def train(
             max_skips=max_skips,
             max_unanswered=cap,
             withdraw_superseded=withdraw_superseded and not wait,
+            instructions=text,
         )
     counters = run_training(config, out, resume=resume, progress=progress, label_source=source)
     typer.echo(
         f"done: {counters.step} steps, {counters.episode} episodes, {counters.queries} queries, "
         f"{counters.labels} labels; results in {out}"
     )
+
+
+def run_instructions(given: str | None, env: str, objective: str | None = None) -> str:
+    """The run's labelling instructions: `given` (text, or @path for a file's), else the
+    objective's description, else the task's default. A CLI error naming --instructions when
+    they cannot be read or the service would refuse them (blank, too long, raw HTML)."""
+    import re
+
+    if given is None:
+        if objective is not None:
+            from .objectives import OBJECTIVES
+
+            return OBJECTIVES[objective].description
+        if env in DEFAULT_INSTRUCTIONS:
+            return DEFAULT_INSTRUCTIONS[env]
+        from .envs import METAWORLD_TASKS
+
+        if env.removesuffix("-v3") in METAWORLD_TASKS:
+            return METAWORLD_INSTRUCTIONS.format(task=env.removesuffix("-v3").replace("-", " "))
+        return GENERIC_INSTRUCTIONS.format(task=env)
+    text = given
+    if given.startswith("@"):
+        path = Path(given[1:]).expanduser()
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise typer.BadParameter(f"cannot read {path}: {exc}", param_hint="--instructions") from exc
+    if not text.strip():
+        raise typer.BadParameter(
+            "the instructions are empty: say what the people labelling should prefer", param_hint="--instructions"
+        )
+    if len(text) > MAX_INSTRUCTIONS_CHARS:
+        raise typer.BadParameter(
+            f"the instructions are {len(text)} characters long, at most {MAX_INSTRUCTIONS_CHARS}",
+            param_hint="--instructions",
+        )
+    tag = re.search(r"<[A-Za-z/!?]", text)  # as the service checks (server/schemas.py)
+    if tag is not None:
+        raise typer.BadParameter(
+            f"instructions are Markdown without HTML: found {text[tag.start() : tag.start() + 20]!r}",
+            param_hint="--instructions",
+        )
+    return text
 
 
 def _log_progress_notes() -> None:
@@ -302,6 +378,7 @@ def _service_source(
     max_skips: int | None = None,
     max_unanswered: int | None = None,
     withdraw_superseded: bool = False,
+    instructions: str | None = None,
 ):
     """The service-backed label source; the service run is made once and kept in out/service-run.json."""
     import json
@@ -342,6 +419,7 @@ def _service_source(
                 labels_per_query=labels_per_query,
                 max_skips=max_skips,
                 task_reward=config.task_reward,
+                instructions=instructions,
             )
             Path(out).mkdir(parents=True, exist_ok=True)
             marker.write_text(json.dumps({"run_id": run["id"], "server": server}))

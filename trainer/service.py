@@ -121,8 +121,10 @@ class ServiceClient:
         labels_per_query: int = 1,
         max_skips: int | None = None,
         task_reward: bool = True,
+        instructions: str | None = None,
     ) -> dict:
-        """A new service run; `max_skips` None takes the service's default."""
+        """A new service run; `max_skips` None takes the service's default. `instructions` (Markdown
+        without HTML): what the people labelling it are shown above each pair."""
         body = {
             "env": env,
             "method": method,
@@ -132,6 +134,7 @@ class ServiceClient:
         }
         body |= {"name": name} if name else {}
         body |= {"max_skips": max_skips} if max_skips is not None else {}
+        body |= {"instructions": instructions} if instructions is not None else {}
         return self.request("POST", "/api/v1/runs", json=body).json()
 
     def get_run(self, run_id: int) -> dict:

@@ -388,12 +388,28 @@ def test_with_a_paced_teacher_the_run_never_has_more_than_the_cap_unanswered(sys
 def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
     """`--no-task-reward`: a person stand-in labels through the REST API (a labeler token, as the
     browser does); no true reward reaches the service, scripted teachers are refused with a clear
-    message, and the run is evaluated by its policy videos and the learned reward's return."""
+    message, and the run is evaluated by its policy videos and the learned reward's return.
+
+    The run's instructions (issue 40) come from `--instructions @file.md`; the stand-in does what
+    the labelling page does, reading them with each pair and sending their version back with the
+    label; an admin edits them after the first answer, and every label, in the feed and the export,
+    carries the version its pair was shown with."""
     person = token(system.database_url, "labeler", "person")
+    first_text = "Prefer the walker that **stands still** on one leg.\n\n- upright\n- torso high\n"
+    second_text = "Prefer the walker that *waves* its right leg while standing."
+    (tmp_path / "wave.md").write_text(first_text)
     trainer = system.trainer(
-        tmp_path / "run", "--no-task-reward", "--budget", "12", "--run-name", "wave the right hind leg"
+        tmp_path / "run",
+        "--no-task-reward",
+        "--budget",
+        "12",
+        "--run-name",
+        "wave the right hind leg",
+        "--instructions",
+        f"@{tmp_path / 'wave.md'}",
     )
-    run_id = None
+    run_id, shown, edited = None, {}, False
+    admin = {"Authorization": f"Bearer {system.admin}"}
     with httpx.Client(base_url=system.service.url, headers={"Authorization": f"Bearer {person}"}, timeout=30) as http:
         deadline = time.monotonic() + 400
         while trainer.poll() is None and time.monotonic() < deadline:
@@ -416,12 +432,37 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
                     assert teacher.get("/api/v1/queries/next").status_code == 204  # although this one is open
                     label = teacher.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left"})
                     assert label.status_code == 403 and "scripted teachers are refused" in label.json()["detail"]
-            answer = http.post(f"/api/v1/queries/{query['id']}/labels", json={"choice": "left", "response_ms": 900})
+            version = query["instructions_version"]
+            assert query["instructions"] == {1: first_text, 2: second_text}[version]
+            assert version == (2 if edited else 1)
+            shown[query["id"]] = version
+            answer = http.post(
+                f"/api/v1/queries/{query['id']}/labels",
+                json={"choice": "left", "response_ms": 900, "instructions_version": version},
+            )
             assert answer.status_code == 201, answer.text
+            assert answer.json()["instructions_version"] == version
+            if not edited:  # an admin edits them on the dashboard after the first answer
+                put = http.put(
+                    f"/api/v1/runs/{query['run_id']}/instructions",
+                    json={"instructions": second_text, "version": 1},
+                    headers=admin,
+                )
+                assert put.status_code == 200 and put.json()["version"] == 2, put.text
+                edited = True
     wait_for(trainer, 60, system)
     run = system.get(f"/api/v1/runs/{run_id}")
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert run["task_reward"] is False and run["config"]["task_reward"] is False
+    assert (run["instructions"], run["instructions_version"]) == (second_text, 2)
+    feed = system.get(f"/api/v1/runs/{run_id}/labels")["labels"]
+    assert {label["query_id"]: label["instructions_version"] for label in feed} == shown
+    assert set(shown.values()) == {1, 2}
+    export = httpx.get(f"{system.service.url}/api/v1/runs/{run_id}/export", headers=admin, timeout=30)
+    lines = [json.loads(line) for line in export.text.splitlines()]
+    assert lines[0]["instructions_version"] == 2 and lines[0]["instructions"] == second_text
+    exported = {q["id"]: [x["instructions_version"] for x in q["labels"]] for q in lines[1:] if q["labels"]}
+    assert exported == {query_id: [version] for query_id, version in shown.items()}
     assert 0 < run["n_labels"] == run["n_queries"] == summary["labels"] == summary["queries"]
     for batch in system.get(f"/api/v1/runs/{run_id}/batches"):  # nothing true reached the service
         for query in system.get(f"/api/v1/batches/{batch['id']}")["queries"]:
@@ -468,3 +509,12 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
         cwd=ROOT,
     )
     assert local.returncode == 2 and "needs people to label it" in local.stderr
+    untold = subprocess.run(
+        [sys.executable, "-m", "server", "train", "--preset", "tiny", "--no-task-reward", "--out", str(tmp_path / "x")]
+        + ["--server", system.service.url, "--token", system.trainer_token],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert untold.returncode == 2 and "--instructions" in untold.stderr and "known only to you" in untold.stderr
