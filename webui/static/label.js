@@ -8,6 +8,7 @@
 // reload, a lost connection, a restarting service or logging out loses none of them.
 
 import { $, api, session, show } from "./common.js";
+import { renderMarkdown } from "./markdown.js";
 
 const params = new URLSearchParams(location.search);
 const UNDO_MS = Number(params.get("undo_ms") ?? 2500);
@@ -16,6 +17,8 @@ const runId = (value) => (/^\d+$/.test(value ?? "") ? value : "");  // a run id,
 let RUN_ID = runId(params.get("run") ?? localStorage.getItem(RUN_KEY));
 let OUTBOX_KEY = null;  // rlhf.outbox.<annotator id>, once logged in
 const SPEED_KEY = "rlhf.speed";
+// rlhf.instructions.<run id>: the version of the run's instructions this browser has shown in full
+const SEEN_KEY = (run) => `rlhf.instructions.${run}`;
 
 const left = $("left");
 const right = $("right");
@@ -86,6 +89,16 @@ function outbox() {
 // an answer leaves the outbox by its pair, not by its place: another tab may have changed the list
 function drop(answer) { saveOutbox(outbox().filter((a) => a.query_id !== answer.query_id)); }
 
+// what the service stores: the answer, and the version of the instructions its pair was shown with
+function body(answer) {
+  return { choice: answer.choice, response_ms: answer.response_ms, instructions_version: answer.instructions_version };
+}
+
+function heldAnswer() {
+  return { query_id: held.query.id, choice: held.choice, response_ms: held.response_ms,
+    instructions_version: held.query.instructions_version };
+}
+
 function saveOutbox(items) { localStorage.setItem(OUTBOX_KEY, JSON.stringify(items)); }
 
 function enqueue(answer) {
@@ -100,8 +113,7 @@ async function flush({ keepalive = false } = {}) {
     while (outbox().length) {
       const answer = outbox()[0];
       try {
-        await api("POST", `/api/v1/queries/${answer.query_id}/labels`,
-          { choice: answer.choice, response_ms: answer.response_ms }, { keepalive });
+        await api("POST", `/api/v1/queries/${answer.query_id}/labels`, body(answer), { keepalive });
         labelled += 1;
         drop(answer);
         banner(null);
@@ -161,8 +173,28 @@ left.addEventListener("timeupdate", () => {
   if (Math.abs(right.currentTime - left.currentTime) > 0.15 && right.readyState >= 2) right.currentTime = left.currentTime;
 });
 
+// The run's instructions above the pair: in full the first time this browser shows their version,
+// folded (one click away) on every pair after; a new version (an admin edited them) unfolds again.
+function showInstructions(query) {
+  const panel = $("instructions");
+  if (!query.instructions) { show(panel, false); return; }
+  const version = String(query.instructions_version);
+  if (panel.dataset.run !== String(query.run_id) || panel.dataset.version !== version) {
+    $("instructions-text").innerHTML = renderMarkdown(query.instructions);  // escaped, then a safe subset
+    $("instructions-version").textContent = `(version ${version})`;
+    panel.dataset.run = String(query.run_id);
+    panel.dataset.version = version;
+  }
+  let seen = null;
+  try { seen = localStorage.getItem(SEEN_KEY(query.run_id)); } catch { /* storage off: always in full */ }
+  panel.open = seen !== version;
+  try { localStorage.setItem(SEEN_KEY(query.run_id), version); } catch { /* as above */ }
+  show(panel, true);
+}
+
 function display(query) {
   current = query;
+  showInstructions(query);
   const pair = $("pair");
   pair.dataset.queryId = query.id;
   pair.dataset.leftStart = query.segments[0].start_step;
@@ -266,7 +298,7 @@ function disableUndo() {
 function commitHeld() {
   if (!held) return;
   clearTimeout(held.timer);
-  enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+  enqueue(heldAnswer());
   disableUndo();
   held = null;
   $("toast").textContent = "";
@@ -376,7 +408,7 @@ async function showPolicy() {
 function sendBeforeLeaving() {
   if (held) {
     clearTimeout(held.timer);
-    enqueue({ query_id: held.query.id, choice: held.choice, response_ms: held.response_ms });
+    enqueue(heldAnswer());
     disableUndo();
     held = null;
     $("toast").textContent = "";
@@ -385,8 +417,7 @@ function sendBeforeLeaving() {
   // a POST is in flight, and the page may be gone before it ends: send every answer now with
   // keepalive; one stored twice over is refused as "already labeled"
   for (const a of outbox()) {
-    api("POST", `/api/v1/queries/${a.query_id}/labels`, { choice: a.choice, response_ms: a.response_ms },
-      { keepalive: true }).then(() => drop(a), () => {});
+    api("POST", `/api/v1/queries/${a.query_id}/labels`, body(a), { keepalive: true }).then(() => drop(a), () => {});
   }
 }
 
