@@ -133,3 +133,32 @@ def test_instructions_that_hold_html_are_shown_as_text(world, page, clips):
     assert '<img src=x onerror="window.pwned=1"><script>window.pwned=2</script>' in text.inner_text()
     assert text.locator("strong").inner_text() == "still bold"
     assert page.evaluate("window.pwned") is None
+
+
+def test_the_dashboard_shows_the_instructions_and_an_admin_edits_them(world, page, clips):
+    run = run_with_instructions(world, clips, n=1)
+    log_in(page, f"{world.service.url}/admin#run/{run['id']}", world.admin)
+    page.wait_for_selector("#run-instructions strong")
+    assert page.inner_text("#run-instructions strong") == "forward"
+    assert "(version 1)" in page.inner_text("#instructions-version")
+    page.click("#instructions-edit summary")
+    assert page.input_value("#instructions-input") == TEXT
+    # refused: HTML, with the service's reason, and nothing changes
+    page.fill("#instructions-input", "Prefer the <b>upright</b> one.")
+    page.click("#instructions-form button[type=submit]")
+    page.wait_for_selector("#instructions-error:has-text('Markdown without HTML')")
+    page.fill("#instructions-input", "Prefer the walker that *waves* its leg.")
+    page.click("#instructions-form button[type=submit]")
+    page.wait_for_selector("#run-instructions em:has-text('waves')")
+    assert "(version 2)" in page.inner_text("#instructions-version")
+    with world.http(world.admin) as http:
+        got = http.get(f"/api/v1/runs/{run['id']}").json()
+    assert (got["instructions"], got["instructions_version"]) == ("Prefer the walker that *waves* its leg.", 2)
+    # an edit from a page that still shows version 2, after someone else made version 3: a 409
+    with world.http(world.admin) as http:
+        assert http.put(f"/api/v1/runs/{run['id']}/instructions", json={"instructions": "Three."}).status_code == 200
+    page.click("#instructions-edit summary")  # (closed by the save; reopened: it starts from what it shows)
+    page.evaluate("document.getElementById('instructions-input').dataset.base = '2'")
+    page.fill("#instructions-input", "Four.")
+    page.click("#instructions-form button[type=submit]")
+    page.wait_for_selector("#instructions-error:has-text('someone edited them meanwhile')")

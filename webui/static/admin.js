@@ -3,6 +3,7 @@
 // #batch/ID, #tokens. Views refresh every few seconds while shown.
 
 import { $, api, fmt, session, show } from "./common.js";
+import { renderMarkdown } from "./markdown.js";
 
 const view = $("view");
 const charts = [];
@@ -95,6 +96,17 @@ async function runView(runId, first, live = () => true) {
     view.innerHTML = `<p><a href="#runs">← Runs</a></p>
       <div class="card"><h2 id="run-title"></h2><p id="run-summary" class="muted"></p>
         <p><a href="/api/v1/runs/${run.id}/export" download>Export queries and labels (JSON Lines)</a></p></div>
+      <div class="card instructions-card"><h3>Instructions for the people labelling <span id="instructions-version" class="muted"></span></h3>
+        <div id="run-instructions" class="markdown"></div>
+        <details id="instructions-edit" class="instructions-edit"><summary>Edit them</summary>
+          <form id="instructions-form">
+            <label for="instructions-input">Markdown without HTML (paragraphs, - lists, **bold**, *italic*, \`code\`,
+              [links](https://...)), at most 10,000 characters. Saving makes a new version: the pairs handed out from
+              then on show it, and each label records the version it was given under.</label>
+            <textarea id="instructions-input" maxlength="10000"></textarea>
+            <button class="primary" type="submit">Save as a new version</button>
+            <p id="instructions-error" class="error" role="alert"></p>
+          </form></details></div>
       <div class="card"><h3>What the policy does</h3>
         <p class="muted">One deterministic episode at each evaluation, latest first. Pick one to play it on the left, or
           “compare” to play it on the right beside it.</p>
@@ -157,7 +169,9 @@ async function runView(runId, first, live = () => true) {
     paceChart.options.plugins.legend.display = true;
     const ageChart = lineChart($("chart-age"), "age at answer (env steps)", [], "#9a6700");
     Object.assign(ageChart.data.datasets[0], { showLine: false, pointRadius: 3 });
+    wireInstructions(run.id);
   }
+  showRunInstructions(run);
   $("run-title").textContent = `Run ${run.id}: ${run.name}`;
   $("run-summary").textContent = `${run.env} · ${run.method} · ${run.status} · ${asked(run)} queries asked` +
     (run.config?.budget ? ` of a budget of ${run.config.budget}` : "") + ` · ${run.n_labels} labels` +
@@ -191,6 +205,51 @@ async function runView(runId, first, live = () => true) {
 // The policy's videos (GET /runs/{id}/evaluations): a timeline, latest first; the newest plays
 // on the left until another is picked; "compare" plays one on the right.
 const policyView = { left: null, right: null, steps: "" };
+// The run's labelling instructions, rendered as the labelling page shows them (escaped, then a
+// safe subset of Markdown); redrawn only when their version moves on.
+function showRunInstructions(run) {
+  const shown = $("run-instructions");
+  if (shown.dataset.version === String(run.instructions_version)) return;
+  shown.dataset.version = String(run.instructions_version);
+  shown.dataset.text = run.instructions ?? "";
+  if (run.instructions) shown.innerHTML = renderMarkdown(run.instructions);
+  else shown.innerHTML = `<p class="muted">None yet: the people labelling see only the pair. Add some below.</p>`;
+  $("instructions-version").textContent = run.instructions_version ? `(version ${run.instructions_version})` : "";
+}
+
+// the edit box starts from the text shown when it is opened; saving names that version, so that
+// an edit made meanwhile by someone else is not overwritten (a 409 says so)
+function wireInstructions(runId) {
+  const edit = $("instructions-edit"), input = $("instructions-input"), error = $("instructions-error");
+  edit.addEventListener("toggle", () => {
+    if (!edit.open) return;
+    input.value = $("run-instructions").dataset.text ?? "";
+    input.dataset.base = $("run-instructions").dataset.version;
+    error.textContent = "";
+  });
+  $("instructions-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    error.textContent = "";
+    try {
+      const saved = await api("PUT", `/api/v1/runs/${runId}/instructions`,
+        { instructions: input.value, version: Number(input.dataset.base) });
+      showRunInstructions({ instructions: saved.instructions, instructions_version: saved.version });
+      edit.open = false;
+    } catch (e) {
+      error.textContent = `Not saved: ${e.status === 422 ? validationMessage(e.message) : e.message}`;
+    }
+  });
+}
+
+// a 422's detail is pydantic's list of issues: their messages, without the echo of the input
+function validationMessage(detail) {
+  try {
+    const issues = JSON.parse(detail);
+    if (Array.isArray(issues)) return issues.map((i) => String(i.msg ?? "").replace(/^Value error, /, "")).join("; ");
+  } catch { /* a plain message */ }
+  return detail;
+}
+
 function showPolicyVideos(evaluations, first) {
   if (first) Object.assign(policyView, { left: null, right: null, steps: "" });
   const steps = evaluations.map((e) => `${e.step}:${e.video.split("?")[0]}`).join(",");
