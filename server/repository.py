@@ -671,6 +671,8 @@ def run_pace(session: Session, run: Run, window_s: int, now: datetime, points: i
         timeline.append({"at": at, "asked": asked, "labels": given})
     span_min = (events[-1][0] - events[0][0]).total_seconds() / 60 if events else 0.0
     since = now - timedelta(seconds=window_s)
+    created = run.created_at if run.created_at.tzinfo else run.created_at.replace(tzinfo=now.tzinfo)
+    recent_s = max(1.0, min(float(window_s), (now - created).total_seconds()))
     recent_asked = sum(n for at, n in asks if at > since)
     recent_labels = sum(label.created_at > since for label in labels)
     ages = [
@@ -692,8 +694,11 @@ def run_pace(session: Session, run: Run, window_s: int, now: datetime, points: i
         "window_s": window_s,
         "ask_per_min": (posted - withdrawn) / span_min if span_min > 0 else None,
         "answer_per_min": len(labels) / span_min if span_min > 0 else None,
-        "recent_ask_per_min": recent_asked / (window_s / 60),
-        "recent_answer_per_min": recent_labels / (window_s / 60),
+        # over the window, or over the run's life where it is younger: a run a minute old has not
+        # had ten minutes to ask in, and dividing by ten would understate its rate tenfold
+        "recent_window_s": recent_s,
+        "recent_ask_per_min": recent_asked / (recent_s / 60),
+        "recent_answer_per_min": recent_labels / (recent_s / 60),
         "age_steps": _summary([label.age_steps for label in labels]),
         "age_updates": _summary([label.age_updates for label in labels]),
         "age_s": _summary([label.age_s for label in labels]),

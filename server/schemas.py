@@ -425,7 +425,11 @@ class RunPace(BaseModel):
     unanswered: int = Field(description="Queries still waiting for a final label (not expired or withdrawn).")
     withdrawn: int
     labels: int
-    window_s: int = Field(description="The recent window of the recent rates, in seconds up to now.")
+    window_s: int = Field(description="The recent window asked for, in seconds up to now.")
+    recent_window_s: float = Field(
+        description="The seconds the recent rates are over: the window, or the run's "
+        "life so far where that is shorter (a run a minute old is not divided by ten)."
+    )
     ask_per_min: float | None = Field(description="Queries asked per minute, from the first batch to the last event.")
     answer_per_min: float | None = Field(description="Labels per minute over the same span.")
     recent_ask_per_min: float = Field(description="Queries asked per minute over the recent window.")

@@ -155,9 +155,13 @@ def test_the_runs_pace(api):
     assert pace["age_updates"]["median"] == 350.0 and pace["age_s"]["labels"] == 2
     assert [a["step"] for a in pace["ages"]] == [1200, 1500] and pace["progress_step"] == 2000
     assert [(p["asked"], p["labels"]) for p in pace["timeline"]] == [(3, 0), (3, 1), (3, 2), (4, 2)]
-    assert pace["recent_ask_per_min"] == pytest.approx(4 / 10) and pace["recent_answer_per_min"] == pytest.approx(
-        2 / 10
+    # the run is seconds old: its recent rates are over its life so far, not over ten minutes
+    assert 0 < pace["recent_window_s"] < 600 and pace["window_s"] == 600
+    minutes = pace["recent_window_s"] / 60
+    assert pace["recent_ask_per_min"] == pytest.approx(4 / minutes) and pace["recent_answer_per_min"] == pytest.approx(
+        2 / minutes
     )
+    assert pace["recent_ask_per_min"] > 4 / 10  # (over ten minutes it would have read 0.4)
     assert pace["ask_per_min"] > 0 and pace["answer_per_min"] > 0
     assert (
         api.client.get(f"/api/v1/runs/{run['id']}/pace", params={"window_s": 5}, headers=auth(api.admin)).status_code

@@ -122,7 +122,7 @@ async function runView(runId, first, live = () => true) {
         <div class="chart"><canvas id="chart-sessions" aria-label="queries asked in each feedback session" role="img"></canvas></div></div></div>
       <div class="card"><h3>Pace: queries asked, answered, and how old they were when answered</h3>
         <p id="pace-summary"></p>
-        <table aria-label="Pace"><thead><tr><th></th><th>last ${Math.round(pace.window_s / 60)} minutes</th><th>whole run</th></tr></thead>
+        <table aria-label="Pace"><thead><tr><th></th><th>${pace.recent_window_s < pace.window_s ? `since the run began (${Math.max(1, Math.round(pace.recent_window_s / 60))} min)` : `last ${Math.round(pace.window_s / 60)} minutes`}</th><th>whole run</th></tr></thead>
           <tbody id="pace-rates"></tbody></table>
         <table aria-label="Age at answer"><thead><tr><th>age at answer</th><th>median</th><th>mean</th><th>90th percentile</th></tr></thead>
           <tbody id="pace-ages"></tbody></table>
