@@ -774,8 +774,12 @@ def test_the_dashboard_shows_how_fast_a_run_asks_and_is_answered_and_how_old_the
         "4 asked, 2 answered, 2 unanswered now (at most 4 unanswered at once); 2 withdrawn unseen (budget given back)"
     )
     rates = page.locator("table[aria-label='Pace'] tbody tr")
-    assert rates.nth(0).inner_text().split("\t")[:2] == ["queries asked", "0.4 / min"]  # 4 in the last 10 minutes
-    assert rates.nth(1).inner_text().split("\t")[:2] == ["answers", "0.2 / min"]
+    # the run is seconds old: its recent rate is over its life so far, not 4 over ten minutes (0.4)
+    assert "since the run began" in page.inner_text("table[aria-label='Pace'] thead")
+    name, recent = rates.nth(0).inner_text().split("\t")[:2]
+    assert name == "queries asked" and float(recent.removesuffix(" / min")) > 0.4
+    name, recent = rates.nth(1).inner_text().split("\t")[:2]
+    assert name == "answers" and float(recent.removesuffix(" / min")) > 0.2
     ages = page.locator("#pace-ages tr")
     assert ages.nth(0).inner_text().split("\t") == ["environment steps", "450", "450", "570"]  # median, mean, p90
     assert ages.nth(1).inner_text().split("\t") == ["policy updates", "450", "450", "570"]
