@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import statistics
 import sys
 import time
@@ -36,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from trainer import mrn  # noqa: E402
 from trainer.buffer import ReplayBuffer  # noqa: E402
 from trainer.config import preset  # noqa: E402
+from trainer.loop import _cpu_model  # noqa: E402
 from trainer.reward_model import RewardConfig, RewardEnsemble  # noqa: E402
 from trainer.sac import SAC  # noqa: E402
 from trainer.surf import fit_surf  # noqa: E402
@@ -127,8 +127,7 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in {**fits, **updates}.items()}
     surf_per_step = med["surf"] / surf_steps
     lines = [
-        f"host: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, float32, "
-        f"medians of {args.repeats}",
+        f"host: {_cpu_model()}, torch {torch.__version__}, 1 thread, float32, medians of {args.repeats}",
         "| what | seconds | ratio |",
         "| --- | --- | --- |",
         f"| PEBBLE reward fit, 100 labels, 50 epochs | {med['pebble']:.2f} | 1 |",
