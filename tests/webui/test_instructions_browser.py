@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from playwright.sync_api import expect
 
 from tests.webui import test_browser as base
 from tests.webui.test_browser import CHROMIUM, LENGTH, SIZE, log_in, shown
@@ -142,7 +143,8 @@ def test_the_dashboard_shows_the_instructions_and_an_admin_edits_them(world, pag
     assert page.inner_text("#run-instructions strong") == "forward"
     assert "(version 1)" in page.inner_text("#instructions-version")
     page.click("#instructions-edit summary")
-    assert page.input_value("#instructions-input") == TEXT
+    # the box is filled by the details' toggle event, which comes after the click: wait for it
+    expect(page.locator("#instructions-input")).to_have_value(TEXT)
     # refused: HTML, with the service's reason, and nothing changes
     page.fill("#instructions-input", "Prefer the <b>upright</b> one.")
     page.click("#instructions-form button[type=submit]")
