@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from queries import runner, stats  # noqa: E402  (this folder is on the path when run as a script)
+from queries import report, runner, stats  # noqa: E402  (this folder is on the path when run as a script)
 
 RESULTS = ROOT / "benchmarks" / "results" / "teach"
 PAGE = ROOT / "docs" / "benchmarks" / "teach.md"
@@ -268,10 +268,8 @@ def lines(rows: list[dict]) -> str:
 
 
 def write_page(table: str) -> None:
-    text = PAGE.read_text()
-    head, rest = text.split(PAGE_START, 1)
-    _, tail = rest.split(PAGE_END, 1)
-    PAGE.write_text(f"{head}{PAGE_START}\n{table}\n{PAGE_END}{tail}")
+    """The table between the docs page's two marker lines."""
+    report.write_readme(table, PAGE_START, PAGE_END, PAGE)
 
 
 def main() -> None:

@@ -11,38 +11,18 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.e2e.test_system import System, wait_for
+from tests.e2e.test_system import TINY, system, wait_for  # noqa: F401  (system: the fixture)
 from trainer.render import decode_frames
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-HOPPER = [
-    "--preset",
-    "tiny",
-    "--env",
-    "Hopper-v5",
-    "--scheme",
-    "duo",
-    "--steps",
-    "1600",
-    "--no-progress",
-    "--video-size",
-    "96",
-]
+HOPPER = [("Hopper-v5" if arg == "walker_walk" else arg) for arg in TINY]  # the same tiny run, on Hopper
 
 PLAYS = """() => { const v = document.getElementById('v');
   return v.readyState >= 2 && v.duration > 0 && v.videoWidth === 96 && !v.paused && v.currentTime > 0.2; }"""
 
 
-@pytest.fixture
-def system(request, tmp_path):
-    s = System(request, tmp_path)
-    s.service.start()
-    yield s
-    s.close()
-
-
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (scripts/setup.sh)")
-def test_hopper_trains_through_the_service_and_its_videos_play_in_chromium(system, tmp_path):
+def test_hopper_trains_through_the_service_and_its_videos_play_in_chromium(system, tmp_path):  # noqa: F811
     system.teacher()
     trainer = system.spawn(
         [
