@@ -52,6 +52,7 @@ OPS = (
     "metrics",
     "progress",
     "token_revoke",
+    "instructions",
 )
 PAIRS = list(itertools.combinations_with_replacement(OPS, 2))
 REPS = 3
@@ -238,6 +239,8 @@ def play(op: str, side: int, world: World, people: People, http: httpx.Client, l
         call("PUT", f"{run}/progress", people.trainer, json={"step": 100 + side, "updates": side})
     elif op == "token_revoke":
         call("POST", f"/api/v1/annotators/{world.labeller[0]}/revoke", people.admin)
+    elif op == "instructions":  # an admin's edit of the version they saw (the run starts with none: 0)
+        call("PUT", f"{run}/instructions", people.admin, json={"instructions": f"Walk, side {side}.", "version": 0})
     else:
         raise AssertionError(op)
 
@@ -298,7 +301,31 @@ def check(database, worlds: list[World], requests: list[Request], pair: tuple[st
             if batch.status == "open" and status[batch.run_id] != "running":
                 broken.append(f"run {batch.run_id} is {status[batch.run_id]} with batch {batch.id} open")
         broken += lost_writes(session, worlds, requests)
+        broken += instructions_kept(session, worlds, requests, labels)
     return [f"{pair[0]} x {pair[1]}: {b}" for b in broken]
+
+
+def instructions_kept(session, worlds: list[World], requests: list[Request], labels: list[Label]) -> list[str]:
+    """Edits of version 0: exactly one is taken (version 1, its text), a second at once is refused
+    with a 409; a label records a version the run has had (0 before the edit, 1 under it)."""
+    broken = []
+    edits = [r for r in requests if r.op == "instructions"]
+    if not edits:
+        return broken
+    for world in worlds:
+        run = session.get(Run, world.run_id)
+        taken = [r.body for r in edits if r.status == 200 and r.body["run_id"] == world.run_id]
+        if len(taken) != 1:  # the first to lock the run's row finds version 0
+            broken.append(f"run {world.run_id}: {len(taken)} edits of version 0 taken, not 1")
+        if taken and (run.instructions, run.instructions_version) != (taken[0]["instructions"], 1):
+            broken.append(f"run {world.run_id}: edit acknowledged as version 1, stored {run.instructions_version}")
+        for label in labels:
+            if label.run_id == world.run_id and label.instructions_version not in (0, run.instructions_version):
+                broken.append(f"label {label.id} records instructions version {label.instructions_version}")
+    statuses = Counter(r.status for r in edits)
+    if set(statuses) - {200, 409}:
+        broken.append(f"instructions edits answered {dict(statuses)}")
+    return broken
 
 
 def lost_writes(session, worlds: list[World], requests: list[Request]) -> list[str]:
