@@ -118,14 +118,16 @@ class SegmentRenderer:
             self.env = GymnasiumEnv(env_name, 0, render_size=(spec.width, spec.height))
             check_renderable(self.env)
             self.env.reset()  # Gymnasium renders only after a reset
-            self.env.render()  # its viewer is made at the first render: then its scene is made plain
-            self._plain_scene()
             self.camera = None
             self._model, self._data = self.env.model, self.env.data
             self.fps = video_fps(self.env, spec.max_fps)
             self.step_rate = video_fps(self.env, max_fps=10_000)
-            self._model.vis.quality.offsamples = 0  # before the environment's renderer makes its context
+            # before the first render, which makes the environment's GL context: no multisampling
+            # (4x on llvmpipe made a 224-pixel frame 4-5x dearer) and the simplified meshes uploaded
+            self._model.vis.quality.offsamples = 0
             self.triangles = simplify_meshes(self._model) if simplify else (int(self._model.mesh_facenum.sum()),) * 2
+            self.env.render()  # its viewer is made at the first render: then its scene is made plain
+            self._plain_scene()
             self._renderer = None
             return
         self.env = make_env(env_name, seed=0)

@@ -84,10 +84,13 @@ def test_pairs_render_from_saved_states_at_the_video_size():
     with SegmentRenderer("Hopper-v5", VideoSpec(64, 48)) as renderer:
         frames = renderer.frames(np.stack(states))
         again = renderer.frames(np.stack(states[:1]))
+        viewer = renderer.env._env.unwrapped.mujoco_renderer.viewer
+        samples = viewer.con.offSamples  # the context was made with the model's settings as they were then
     assert frames.shape == (16, 48, 64, 3) and frames.std() > 5
     assert np.abs(frames[0].astype(int) - frames[-1]).mean() > 0.5  # the body moved
     assert np.array_equal(frames[0], again[0])  # the same state, the same frame
     assert renderer.fps == 30  # Hopper's 125 steps a second, capped
+    assert samples == 0  # no multisampling, as the dm_control tasks draw (4x made a frame 2x dearer)
 
 
 def test_a_robot_of_ones_own_trains_by_module_and_id(tmp_path):
