@@ -290,3 +290,21 @@ class Evaluation(Base):
     labels: Mapped[int] = mapped_column(Integer)
     video: Mapped[str] = mapped_column(ForeignKey("videos.sha256"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class InstructionsVersion(Base):
+    """Each version of a run's labelling instructions, as given: a label records the version it
+    was given under (`Label.instructions_version`), and this is that version's text. Written with
+    the run (version 1) and at each edit; `author_id` is the admin who edited (none for the text
+    the run was made with, or for a version kept by migration 0010 from before this table)."""
+
+    __tablename__ = "instructions_versions"
+    __table_args__ = (UniqueConstraint("run_id", "version", name="uq_instructions_versions_run_version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    version: Mapped[int] = mapped_column(Integer)
+    text: Mapped[str] = mapped_column(Text)
+    author_id: Mapped[int | None] = mapped_column(ForeignKey("annotators.id", ondelete="SET NULL"))
+    # when it was given; None for a version migration 0010 found already edited (when is not known)
+    created_at: Mapped[datetime | None] = mapped_column(default=utcnow)

@@ -73,7 +73,20 @@ from .leases import (  # noqa: F401
     next_query,
     submit_label,
 )
-from .models import Annotator, Assignment, Batch, Evaluation, Label, Metric, Query, Run, Segment, Video, utcnow
+from .models import (
+    Annotator,
+    Assignment,
+    Batch,
+    Evaluation,
+    InstructionsVersion,
+    Label,
+    Metric,
+    Query,
+    Run,
+    Segment,
+    Video,
+    utcnow,
+)
 
 
 def _for_update(session: Session, stmt: Select, **kwargs) -> Select:
@@ -145,6 +158,9 @@ def create_run(session: Session, owner: Principal, data: schemas.RunCreate, defa
     )
     session.add(run)
     session.flush()
+    if data.instructions is not None:
+        session.add(InstructionsVersion(run_id=run.id, version=1, text=data.instructions))
+        session.flush()
     return run
 
 
@@ -223,12 +239,15 @@ def list_runs(session: Session, caller: Principal) -> list[Run]:
     return list(session.scalars(stmt))
 
 
-def set_instructions(session: Session, run: Run, text: str, replacing: int | None = None) -> Run:
+def set_instructions(
+    session: Session, run: Run, text: str, replacing: int | None = None, author_id: int | None = None
+) -> Run:
     """New labelling instructions for the run (already checked: Markdown without HTML), one
     version on. The route has the run's row locked (get_run(lock="update")): two edits at once
     number their versions in a line, and a label, which reads the version under the same row's
     lock, is given either before the edit or under its version. `replacing`: the version the
-    editor saw; another by now is a 409, and nothing changes."""
+    editor saw; another by now is a 409, and nothing changes. The new version's text is kept
+    beside the earlier ones' (`InstructionsVersion`), with its author."""
     if replacing is not None and replacing != run.instructions_version:
         raise Conflict(
             f"run {run.id}'s instructions are at version {run.instructions_version} now, not {replacing}: "
@@ -236,8 +255,22 @@ def set_instructions(session: Session, run: Run, text: str, replacing: int | Non
         )
     run.instructions = text
     run.instructions_version += 1
+    session.add(InstructionsVersion(run_id=run.id, version=run.instructions_version, text=text, author_id=author_id))
     session.flush()
     return run
+
+
+def instructions_history(session: Session, run_ids: list[int]) -> dict[int, list[InstructionsVersion]]:
+    """Each run's kept versions of its instructions, oldest first (a run made with none: [])."""
+    history: dict[int, list[InstructionsVersion]] = {run_id: [] for run_id in run_ids}
+    rows = session.scalars(
+        select(InstructionsVersion)
+        .where(InstructionsVersion.run_id.in_(run_ids))
+        .order_by(InstructionsVersion.run_id, InstructionsVersion.version)
+    )
+    for row in rows:
+        history[row.run_id].append(row)
+    return history
 
 
 def set_progress(session: Session, run: Run, step: int, updates: int | None, now: datetime) -> None:

@@ -157,6 +157,21 @@ class InstructionsPublic(BaseModel):
     version: int = Field(description="0 while the run has none; 1 when first given; one more at each edit.")
 
 
+class InstructionsVersionPublic(BaseModel):
+    version: int
+    instructions: str = Field(description="The text of this version, as given.")
+    author_id: int | None = Field(None, description="The admin who edited it in; null for the run's first text.")
+    created_at: datetime | None = Field(
+        None, description="When it was given; null for a version kept by migration 0010 from an earlier edit."
+    )
+
+
+class InstructionsHistory(InstructionsPublic):
+    versions: list[InstructionsVersionPublic] = Field(
+        description="Every kept version, oldest first: the text a label's `instructions_version` was given under."
+    )
+
+
 class RunPublic(Output):
     id: int
     name: str

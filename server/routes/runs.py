@@ -62,10 +62,33 @@ def put_instructions(run_id: Id, data: schemas.InstructionsIn, caller: AdminDep,
     """New labelling instructions (Markdown without HTML): the run's version goes up by one, and
     the pairs handed out from now on show them. Refused input (empty, too long, HTML) changes nothing."""
     run = repo.get_run(session, caller, run_id, lock="update")
-    repo.set_instructions(session, run, data.instructions, data.version)
+    repo.set_instructions(session, run, data.instructions, data.version, author_id=caller.id)
     answer = schemas.InstructionsPublic(run_id=run.id, instructions=run.instructions, version=run.instructions_version)
     session.commit()
     return answer
+
+
+@router.get("/{run_id}/instructions", response_model=schemas.InstructionsHistory, responses=RUN_ERRORS)
+def get_instructions(run_id: Id, caller: TrainerDep, session: ReadSession):
+    """The run's instructions now and every version they have had, oldest first: what a label's
+    `instructions_version` was given under."""
+    run = repo.get_run(session, caller, run_id)
+    return instructions_history(session, run)
+
+
+def instructions_history(session, run) -> schemas.InstructionsHistory:
+    versions = repo.instructions_history(session, [run.id])[run.id]
+    return schemas.InstructionsHistory(
+        run_id=run.id,
+        instructions=run.instructions,
+        version=run.instructions_version,
+        versions=[
+            schemas.InstructionsVersionPublic(
+                version=v.version, instructions=v.text, author_id=v.author_id, created_at=v.created_at
+            )
+            for v in versions
+        ],
+    )
 
 
 @router.put(
@@ -185,7 +208,8 @@ def run_pace(
     responses={200: {"content": {"application/x-ndjson": {}}}, **RUN_ERRORS},
 )
 def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Request):
-    """Every query of the run, one JSON object a line, with its segments, selection and labels."""
+    """Every query of the run, one JSON object a line, with its segments, selection and labels;
+    first the run's line, with every version of its instructions (`instructions_history`)."""
     run = repo.get_run(session, caller, run_id)  # a 403/404 before the response starts
 
     def lines():
@@ -197,7 +221,8 @@ def export_run(run_id: Id, caller: AdminDep, session: ReadSession, request: Requ
                 export_session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
             snapshot = export_session.get(type(run), run.id)
             run_row = repo.run_public(export_session, [snapshot])[0]
-            yield json.dumps({"type": "run", **run_row.model_dump(mode="json")}) + "\n"
+            history = instructions_history(export_session, snapshot).model_dump(mode="json")["versions"]
+            yield json.dumps({"type": "run", **run_row.model_dump(mode="json"), "instructions_history": history}) + "\n"
             for chunk in repo.iter_run_queries(export_session, snapshot):
                 labels = repo.labels_of_queries(export_session, [q.id for q in chunk])
                 block = []

@@ -83,6 +83,49 @@ def test_an_admin_edit_moves_the_version_on_and_the_labels_record_theirs(api):
     assert versions == {first: [1], second: [2], third: [2]}
 
 
+def test_every_version_is_kept_and_the_export_reads_a_labels_text_back(api):
+    run = api.create_run(instructions=TEXT)
+    first, second = (q["id"] for q in api.ready_batch(run["id"], 2)["queries"])
+    api.next(api.labeler)
+    assert api.label(api.labeler, first, "left").json()["instructions_version"] == 1
+    assert _put(api, run["id"], "Prefer the walker that moves **backwards**.", version=1).status_code == 200
+    assert _put(api, run["id"], "Prefer the walker that **hops**.", version=2).status_code == 200
+    api.next(api.labeler)
+    assert api.label(api.labeler, second, "right").json()["instructions_version"] == 3
+
+    history = api.client.get(f"/api/v1/runs/{run['id']}/instructions", headers=auth(api.trainer))
+    assert history.status_code == 200, history.text
+    body = history.json()
+    assert (body["run_id"], body["version"], body["instructions"]) == (run["id"], 3, "Prefer the walker that **hops**.")
+    versions = body["versions"]
+    assert [v["version"] for v in versions] == [1, 2, 3]
+    assert versions[0]["instructions"] == TEXT and versions[0]["author_id"] is None  # made with the run
+    assert "backwards" in versions[1]["instructions"] and "hops" in versions[2]["instructions"]
+    admin_id = api.client.get("/api/v1/me", headers=auth(api.admin)).json()["id"]
+    assert {v["author_id"] for v in versions[1:]} == {admin_id}
+    assert all(v["created_at"] for v in versions)
+
+    lines = _export(api, run["id"])
+    texts = {v["version"]: v["instructions"] for v in lines[0]["instructions_history"]}
+    assert lines[0]["instructions_history"] == versions
+    shown = {q["id"]: texts[q["labels"][0]["instructions_version"]] for q in lines[1:]}
+    assert shown == {first: TEXT, second: "Prefer the walker that **hops**."}
+
+
+def test_a_stale_or_refused_edit_keeps_no_version(api):
+    run = api.create_run(instructions=TEXT)
+    assert _put(api, run["id"], "Second.", version=1).status_code == 200
+    assert _put(api, run["id"], "Third.", version=1).status_code == 409
+    assert _put(api, run["id"], "<b>Third</b>").status_code == 422
+    body = api.client.get(f"/api/v1/runs/{run['id']}/instructions", headers=auth(api.admin)).json()
+    assert [(v["version"], v["instructions"]) for v in body["versions"]] == [(1, TEXT), (2, "Second.")]
+    bare = api.create_run()
+    empty = api.client.get(f"/api/v1/runs/{bare['id']}/instructions", headers=auth(api.admin)).json()
+    assert (empty["version"], empty["instructions"], empty["versions"]) == (0, None, [])
+    assert api.client.get(f"/api/v1/runs/{run['id']}/instructions", headers=auth(api.labeler)).status_code == 403
+    assert api.client.get("/api/v1/runs/999999/instructions", headers=auth(api.admin)).status_code == 404
+
+
 def test_a_label_may_not_claim_a_version_the_run_has_not_reached(api):
     run = api.create_run(instructions=TEXT)
     query_id = api.ready_batch(run["id"], 1)["queries"][0]["id"]

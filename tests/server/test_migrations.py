@@ -155,6 +155,41 @@ def test_0006_keeps_existing_rows_and_its_downgrade_turns_withdrawn_queries_expi
     migrate.check(url)
 
 
+def test_0010_keeps_each_runs_current_instructions_as_its_current_version(empty_database_url):
+    from alembic import command
+
+    url = empty_database_url
+    migrate.upgrade(url, "0009")
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        run_and_batch(conn)  # run 1: no instructions
+        for run_id, version, instructions in ((2, 1, "'Walk.'"), (3, 4, "'Hop.'")):
+            conn.execute(
+                text(
+                    "INSERT INTO runs (id, name, env, method, status, config, labels_per_query, max_skips, "
+                    f"owner_id, created_at, instructions, instructions_version) VALUES ({run_id}, 'r', "
+                    f"'walker_walk', 'duo', 'running', '{{}}', 1, 3, 1, '2026-01-02 03:04:05', {instructions}, "
+                    f"{version})"
+                )
+            )
+    engine.dispose()
+    migrate.upgrade(url)
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        rows = conn.execute(
+            text("SELECT run_id, version, text, author_id, created_at FROM instructions_versions ORDER BY run_id")
+        ).all()
+    engine.dispose()
+    # the version a run was made with keeps the run's time; a later one's time is not known
+    assert [(r[0], r[1], r[2], r[3]) for r in rows] == [(2, 1, "Walk.", None), (3, 4, "Hop.", None)]
+    assert rows[0][4] is not None and str(rows[0][4]).startswith("2026-01-02 03:04:05")
+    assert rows[1][4] is None
+    command.downgrade(migrate.alembic_config(url), "0009")
+    assert "instructions_versions" not in _tables(url)
+    migrate.upgrade(url)
+    migrate.check(url)
+
+
 def test_downgrade_and_upgrade_keep_the_rows_of_a_database_in_use(tmp_path):
     """SQLite rebuilds a table to drop a column; with foreign keys enforced that drop would fail
     (annotators, queries) or cascade (segments, labels of a rebuilt queries table)."""

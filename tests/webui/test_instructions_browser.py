@@ -153,6 +153,12 @@ def test_the_dashboard_shows_the_instructions_and_an_admin_edits_them(world, pag
     page.click("#instructions-form button[type=submit]")
     page.wait_for_selector("#run-instructions em:has-text('waves')")
     assert "(version 2)" in page.inner_text("#instructions-version")
+    # the version the first labels were given under is still there to read, rendered the same way
+    page.click("#instructions-history summary")
+    earlier = page.locator("#instructions-versions > li")
+    expect(earlier).to_have_count(1)
+    assert "version 1" in earlier.first.inner_text()
+    assert earlier.first.locator("strong").inner_text() == "forward"
     with world.http(world.admin) as http:
         got = http.get(f"/api/v1/runs/{run['id']}").json()
     assert (got["instructions"], got["instructions_version"]) == ("Prefer the walker that *waves* its leg.", 2)

@@ -3,7 +3,7 @@
 // #batch/ID, #tokens. Views refresh every few seconds while shown.
 
 import { $, api, fmt, session, show } from "./common.js";
-import { renderMarkdown } from "./markdown.js";
+import { escapeHtml, renderMarkdown } from "./markdown.js";
 
 const view = $("view");
 const charts = [];
@@ -106,7 +106,9 @@ async function runView(runId, first, live = () => true) {
             <textarea id="instructions-input" maxlength="10000"></textarea>
             <button class="primary" type="submit">Save as a new version</button>
             <p id="instructions-error" class="error" role="alert"></p>
-          </form></details></div>
+          </form></details>
+        <details id="instructions-history" class="instructions-edit" hidden><summary>Earlier versions</summary>
+          <ol id="instructions-versions" reversed></ol></details></div>
       <div class="card"><h3>What the policy does</h3>
         <p class="muted">One deterministic episode at each evaluation, latest first. Pick one to play it on the left, or
           “compare” to play it on the right beside it.</p>
@@ -215,6 +217,29 @@ function showRunInstructions(run) {
   if (run.instructions) shown.innerHTML = renderMarkdown(run.instructions);
   else shown.innerHTML = `<p class="muted">None yet: the people labelling see only the pair. Add some below.</p>`;
   $("instructions-version").textContent = run.instructions_version ? `(version ${run.instructions_version})` : "";
+  if (run.instructions_version > 1) showEarlierInstructions(run.id);
+  else $("instructions-history").hidden = true;
+}
+
+// every version before the current one (GET /runs/{id}/instructions), newest first: what the
+// labels given under them were told; the texts are rendered as the labelling page showed them
+async function showEarlierInstructions(runId) {
+  let history;
+  try {
+    history = await api("GET", `/api/v1/runs/${runId}/instructions`);
+  } catch { return; }  // the card still shows the current text
+  const earlier = history.versions.filter((v) => v.version < history.version).reverse();
+  const list = $("instructions-versions");
+  list.replaceChildren(...earlier.map((v) => {
+    const item = document.createElement("li");
+    item.value = v.version;
+    item.className = "instructions-version";
+    const when = v.created_at ? new Date(v.created_at + (v.created_at.endsWith("Z") ? "" : "Z")).toLocaleString() : "";
+    item.innerHTML = `<p class="muted">version ${v.version}${when ? ` · ${escapeHtml(when)}` : ""}</p>` +
+      `<div class="markdown">${renderMarkdown(v.instructions)}</div>`;
+    return item;
+  }));
+  $("instructions-history").hidden = earlier.length === 0;
 }
 
 // the edit box starts from the text shown when it is opened; saving names that version, so that
@@ -233,7 +258,7 @@ function wireInstructions(runId) {
     try {
       const saved = await api("PUT", `/api/v1/runs/${runId}/instructions`,
         { instructions: input.value, version: Number(input.dataset.base) });
-      showRunInstructions({ instructions: saved.instructions, instructions_version: saved.version });
+      showRunInstructions({ id: runId, instructions: saved.instructions, instructions_version: saved.version });
       edit.open = false;
     } catch (e) {
       error.textContent = `Not saved: ${e.status === 422 ? validationMessage(e.message) : e.message}`;
