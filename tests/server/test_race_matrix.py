@@ -34,7 +34,17 @@ from sqlalchemy import func, select
 from server import repository as repo
 from server import schemas
 from server.auth import Principal
-from server.models import Annotator, Assignment, Batch, Evaluation, Label, Metric, Query, Run
+from server.models import (
+    Annotator,
+    Assignment,
+    Batch,
+    Evaluation,
+    InstructionsVersion,
+    Label,
+    Metric,
+    Query,
+    Run,
+)
 from tests.server.conftest import auth, fake_mp4, make_token
 
 pytestmark = pytest.mark.slow
@@ -306,8 +316,8 @@ def check(database, worlds: list[World], requests: list[Request], pair: tuple[st
 
 
 def instructions_kept(session, worlds: list[World], requests: list[Request], labels: list[Label]) -> list[str]:
-    """Edits of version 0: exactly one is taken (version 1, its text), a second at once is refused
-    with a 409; a label records a version the run has had (0 before the edit, 1 under it)."""
+    """Edits of version 0: exactly one is taken (version 1, its text, kept as the run's one version),
+    a second at once is refused with a 409; a label records a version the run has had (0 before the edit, 1 under it)."""
     broken = []
     edits = [r for r in requests if r.op == "instructions"]
     if not edits:
@@ -319,6 +329,13 @@ def instructions_kept(session, worlds: list[World], requests: list[Request], lab
             broken.append(f"run {world.run_id}: {len(taken)} edits of version 0 taken, not 1")
         if taken and (run.instructions, run.instructions_version) != (taken[0]["instructions"], 1):
             broken.append(f"run {world.run_id}: edit acknowledged as version 1, stored {run.instructions_version}")
+        kept = session.execute(
+            select(InstructionsVersion.version, InstructionsVersion.text).where(
+                InstructionsVersion.run_id == world.run_id
+            )
+        ).all()
+        if sorted(kept) != ([(1, taken[0]["instructions"])] if taken else []):
+            broken.append(f"run {world.run_id}: versions kept {sorted(kept)}")
         for label in labels:
             if label.run_id == world.run_id and label.instructions_version not in (0, run.instructions_version):
                 broken.append(f"label {label.id} records instructions version {label.instructions_version}")
