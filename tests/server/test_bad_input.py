@@ -310,6 +310,7 @@ def every_endpoint(w: World) -> Iterator[dict]:
     yield w.req("GET", f"/api/v1/runs/{w.run}/stats", None)
     yield w.req("PUT", f"/api/v1/runs/{w.run}/progress", None, json={"step": 10, "updates": 9})
     yield w.req("PUT", f"/api/v1/runs/{w.run}/instructions", None, json={"instructions": "Prefer the upright one."})
+    yield w.req("GET", f"/api/v1/runs/{w.run}/instructions", None)
     yield w.req("GET", f"/api/v1/runs/{w.run}/pace", None)
     yield w.req(
         "PUT",
