@@ -93,6 +93,7 @@ CALLERS: dict[str, tuple[str, ...]] = {
     "GET /api/v1/runs/{run_id}/stats": TRAINER,
     "PUT /api/v1/runs/{run_id}/progress": TRAINER,
     "PUT /api/v1/runs/{run_id}/instructions": (),  # an admin's edit
+    "GET /api/v1/runs/{run_id}/instructions": TRAINER,
     "GET /api/v1/runs/{run_id}/pace": TRAINER,
     "PUT /api/v1/runs/{run_id}/evaluations/{step}/video": TRAINER,
     "GET /api/v1/runs/{run_id}/evaluations": ("labeler", "trainer"),
