@@ -202,6 +202,26 @@ def run_all(parts: list[str], jobs: int, runs_dir: Path) -> None:
                 raise SystemExit("a run failed; see its log.txt")
 
 
+LEARNT_SUCCESS = (
+    0.5  # an evaluation (the curve's, every 5000 steps) shows the behaviour learnt: half its episodes succeed
+)
+
+
+def learnt_by(curve: Path) -> int | None:
+    """The env step from which the run stays learnt: the first evaluation from which every later
+    one has a success rate of at least LEARNT_SUCCESS; None where the last one has not. Where every scheme's final success is 1.0, this is what still tells them apart:
+    how soon the behaviour was taught."""
+    with open(curve, newline="") as handle:
+        points = sorted((int(r["step"]), float(r["eval_success"])) for r in csv.DictReader(handle))
+    since = None
+    for step, success in points:
+        if success >= LEARNT_SUCCESS:
+            since = step if since is None else since
+        else:
+            since = None
+    return since
+
+
 def summary(runs: list[TeachRun]) -> list[dict]:
     """Per part, objective and scheme: the final success rate (mean over seeds, 95% bootstrap
     interval), the objective's return, and P(DUO > entropy) on the success rate."""
@@ -209,8 +229,9 @@ def summary(runs: list[TeachRun]) -> list[dict]:
     for run in runs:
         if run.final.exists():
             part = "teach" if run.scheme != "sac" or run.seed else "ceiling"
+            learnt = learnt_by(run.result) if run.result.exists() else None
             cells.setdefault((run.objective, run.scheme), []).append(
-                {"part": part, **json.loads(run.final.read_text())}
+                {"part": part, **json.loads(run.final.read_text()), "learnt_by": learnt}
             )
     rows = []
     for (objective, scheme), finals in cells.items():
@@ -231,6 +252,8 @@ def summary(runs: list[TeachRun]) -> list[dict]:
             "return_low": round(r_low, 1),
             "return_high": round(r_high, 1),
             "p_duo_over_pebble": "",
+            # per seed, the env step from which it stayed learnt ("-": not by the end)
+            "learnt_by": " ".join("-" if f["learnt_by"] is None else f"{f['learnt_by'] // 1000}k" for f in finals),
         }
         rows.append(row)
     by = {(r["objective"], r["scheme"]): r for r in rows}
@@ -251,8 +274,8 @@ def summary(runs: list[TeachRun]) -> list[dict]:
 def lines(rows: list[dict]) -> str:
     out = [
         "| objective | task | scheme | seeds | queries | success rate over 10 final episodes [95% CI] | "
-        "objective's return [95% CI] | P(DUO > PEBBLE) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "objective's return [95% CI] | P(DUO > PEBBLE) | learnt for good from, per seed |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         scheme = "SAC on the objective (ceiling)" if r["scheme"] == "sac" else r["scheme"]
@@ -260,10 +283,11 @@ def lines(rows: list[dict]) -> str:
         out.append(
             f"| {r['objective']} | {r['env']} | {scheme} | {r['seeds']} | {r['queries']} | "
             f"{ci(r['success_rate'], r['success_low'], r['success_high'], 2)} | "
-            f"{ci(r['objective_return'], r['return_low'], r['return_high'], 0)} | {r['p_duo_over_pebble'] or '-'} |"
+            f"{ci(r['objective_return'], r['return_low'], r['return_high'], 0)} | {r['p_duo_over_pebble'] or '-'} | "
+            f"{r['learnt_by'] or '-'} |"
         )
     if not rows:
-        out.append("| no run has finished yet | | | | | | | |")
+        out.append("| no run has finished yet | | | | | | | | |")
     return "\n".join(out)
 
 

@@ -69,6 +69,20 @@ def test_the_table_has_each_scheme_with_its_interval_and_duos_probability(tmp_pa
     assert "SAC on the objective (ceiling)" in table and (tmp_path / "summary.csv").exists()
 
 
+def test_learnt_by_is_the_first_evaluation_from_which_every_later_one_succeeds(tmp_path):
+    curve = tmp_path / "run.csv"
+
+    def write(successes):
+        rows = ["step,eval_return,eval_success"] + [f"{5000 * i},1.0,{x}" for i, x in enumerate(successes)]
+        curve.write_text("\n".join(rows) + "\n")
+        return bench_teach.learnt_by(curve)
+
+    assert write([0.0, 0.2, 1.0, 1.0, 1.0]) == 10_000
+    assert write([0.0, 1.0, 0.0, 0.6, 1.0]) == 15_000  # learnt at 5k, lost at 10k: counted from 15k
+    assert write([0.0, 1.0, 1.0, 0.4]) is None  # not learnt at the end
+    assert write([0.5, 0.5]) == 0
+
+
 def test_a_runs_final_evaluation_scores_its_policy_on_ten_episodes_of_the_objective(tmp_path):
     from trainer.config import preset
     from trainer.loop import train
