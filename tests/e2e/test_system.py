@@ -461,6 +461,11 @@ def test_a_behaviour_taught_with_no_task_reward(system, tmp_path):
     export = httpx.get(f"{system.service.url}/api/v1/runs/{run_id}/export", headers=admin, timeout=30)
     lines = [json.loads(line) for line in export.text.splitlines()]
     assert lines[0]["instructions_version"] == 2 and lines[0]["instructions"] == second_text
+    # each version's words, so a label's version reads back as what its pair was shown with
+    assert [(v["version"], v["instructions"]) for v in lines[0]["instructions_history"]] == [
+        (1, first_text),
+        (2, second_text),
+    ]
     exported = {q["id"]: [x["instructions_version"] for x in q["labels"]] for q in lines[1:] if q["labels"]}
     assert exported == {query_id: [version] for query_id, version in shown.items()}
     assert 0 < run["n_labels"] == run["n_queries"] == summary["labels"] == summary["queries"]
