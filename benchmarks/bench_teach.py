@@ -202,15 +202,14 @@ def run_all(parts: list[str], jobs: int, runs_dir: Path) -> None:
                 raise SystemExit("a run failed; see its log.txt")
 
 
-LEARNT_SUCCESS = (
-    0.5  # an evaluation (the curve's, every 5000 steps) shows the behaviour learnt: half its episodes succeed
-)
+# an evaluation (the curve's, every 5000 steps) shows the behaviour learnt: half its episodes succeed
+LEARNT_SUCCESS = 0.5
 
 
 def learnt_by(curve: Path) -> int | None:
     """The env step from which the run stays learnt: the first evaluation from which every later
-    one has a success rate of at least LEARNT_SUCCESS; None where the last one has not. Where every scheme's final success is 1.0, this is what still tells them apart:
-    how soon the behaviour was taught."""
+    one has a success rate of at least LEARNT_SUCCESS; None where the last one has not. Where every
+    scheme's final success is 1.0, this is what still tells them apart: how soon it was taught."""
     with open(curve, newline="") as handle:
         points = sorted((int(r["step"]), float(r["eval_success"])) for r in csv.DictReader(handle))
     since = None

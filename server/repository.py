@@ -260,17 +260,10 @@ def set_instructions(
     return run
 
 
-def instructions_history(session: Session, run_ids: list[int]) -> dict[int, list[InstructionsVersion]]:
-    """Each run's kept versions of its instructions, oldest first (a run made with none: [])."""
-    history: dict[int, list[InstructionsVersion]] = {run_id: [] for run_id in run_ids}
-    rows = session.scalars(
-        select(InstructionsVersion)
-        .where(InstructionsVersion.run_id.in_(run_ids))
-        .order_by(InstructionsVersion.run_id, InstructionsVersion.version)
-    )
-    for row in rows:
-        history[row.run_id].append(row)
-    return history
+def instructions_history(session: Session, run_id: int) -> list[InstructionsVersion]:
+    """The run's kept versions of its instructions, oldest first (a run made with none: [])."""
+    stmt = select(InstructionsVersion).where(InstructionsVersion.run_id == run_id).order_by(InstructionsVersion.version)
+    return list(session.scalars(stmt))
 
 
 def set_progress(session: Session, run: Run, step: int, updates: int | None, now: datetime) -> None:

@@ -77,7 +77,7 @@ def get_instructions(run_id: Id, caller: TrainerDep, session: ReadSession):
 
 
 def instructions_history(session, run) -> schemas.InstructionsHistory:
-    versions = repo.instructions_history(session, [run.id])[run.id]
+    versions = repo.instructions_history(session, run.id)
     return schemas.InstructionsHistory(
         run_id=run.id,
         instructions=run.instructions,
