@@ -80,20 +80,20 @@ class ReplayBuffer:
         self._open_episode_start = self.total
 
     def stored_episodes(self, last: int | None = None, min_length: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """(starts, lengths) of finished episodes still wholly in the buffer, oldest first: of the
-        `last` ones, those of at least `min_length` steps. Segments are cut from these with
+        """(starts, lengths) of finished episodes still wholly in the buffer, oldest first: of those
+        of at least `min_length` steps, the `last` ones. Segments are cut from these with
         `min_length` the segment's length, so a segment never spans two episodes, and an episode cut
         short (a Gymnasium robot that fell) shorter than a segment gives none: its steps train SAC
-        but are never asked about, and every segment's true return stays exact (no padding)."""
+        but are never asked about, and every segment's true return stays exact (no padding). The
+        window counts only episodes a segment can come from, so a run of falls (the last ten
+        Hopper episodes all shorter than a segment) leaves QPA's window its last ten long ones,
+        not none."""
         starts = np.asarray(self.episode_starts, dtype=np.int64)
         lengths = np.asarray(self.episode_lengths, dtype=np.int64)
-        keep = starts >= self.total - self.capacity
+        keep = (starts >= self.total - self.capacity) & (lengths >= min_length)
         starts, lengths = starts[keep], lengths[keep]
         if last is not None:
             starts, lengths = starts[-last:], lengths[-last:]
-        if min_length:
-            long_enough = lengths >= min_length
-            starts, lengths = starts[long_enough], lengths[long_enough]
         return starts, lengths
 
     def rows(self, t: np.ndarray) -> np.ndarray:

@@ -74,6 +74,27 @@ def test_segments_come_only_from_episodes_long_enough_and_never_span_two():
         assert starts[episode] <= start and start + 25 <= starts[episode] + lengths[episode]
 
 
+def test_a_run_of_falls_leaves_the_recent_window_its_last_long_episodes():
+    # QPA's window is the last ten episodes; on Hopper the last ten can all be falls shorter than a
+    # segment. The window counts only the episodes a segment can come from (a Hopper qpa run of
+    # the gym part once stopped at 6k steps: "no finished episode to draw segments from")
+    from trainer.queries.schemes import select
+
+    buffer = ReplayBuffer(1000, 1, 1, 1)
+    for length in (60, 70, 80, *[8] * 12):  # three long episodes, then twelve falls
+        for _ in range(length):
+            buffer.add(np.zeros(1), np.zeros(1), 0.0, 0.0, np.zeros(1), False, np.zeros(1))
+        buffer.end_episode()
+    starts, lengths = buffer.stored_episodes(last=2, min_length=50)
+    assert starts.tolist() == [60, 130] and lengths.tolist() == [70, 80]
+    assert buffer.stored_episodes(last=10)[1].tolist() == [8] * 10  # no min_length: the last ten
+    for scheme in ("qpa", "uniform"):
+        chosen = select(scheme, buffer, None, 6, 50, np.random.default_rng(0), recent_episodes=10)
+        assert chosen.records[0]["window_episodes"] == 3
+        for start in np.concatenate([chosen.first, chosen.second]):
+            assert any(s <= start and start + 50 <= s + n for s, n in ((0, 60), (60, 70), (130, 80)))
+
+
 def test_pairs_render_from_saved_states_at_the_video_size():
     env = make_env("Hopper-v5", 0)
     env.reset()
