@@ -11,10 +11,21 @@ import math
 import numpy as np
 
 from . import paths
-from .curves import final_scores, groups, mean_or_blank, read_curve, return_at, run_accuracy, sac_numerics, write_csv
+from .curves import (
+    final_scores,
+    groups,
+    mean_or_blank,
+    read_curve,
+    return_at,
+    run_accuracy,
+    sac_numerics,
+    scored_by_success,
+    write_csv,
+)
 from .plots import plot, plot_mechanism
 from .runner import (
     BASELINES,
+    GYM_TASK,
     MAIN_SCHEMES,
     METHOD_TASKS,
     SEEDS,
@@ -63,7 +74,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
             # SAC's numerics per seed, from machine.json (bf16 autocast where the CPU is fast at it);
             # runs from before machine.json was kept are counted as unrecorded
             **sac_numerics(members),
-            "metric": "success rate" if "-" in env else "return",
+            "metric": "success rate" if scored_by_success(env) else "return",
             "final_mean": round(mean, 3),
             "final_ci_low": round(mean_low, 3),
             "final_ci_high": round(mean_high, 3),
@@ -157,6 +168,75 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
     return rows
 
 
+def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
+    """The gym part (issue 41) against dm_control's answer: on the Gymnasium task, duo and qpa
+    (both at 20 a session, float32) as fractions of SAC's mean on the true reward, DUO - QPA seed
+    by seed (the two share their first 5000 steps on one host) with the one-sided sign-flip p each
+    way and the verdict it earns, P(DUO > QPA), and each scheme's mean held-out accuracy (the
+    reward on pairs no label or candidate touched); then, beside it, the same DUO - QPA comparison
+    on each dm_control task of the main parts (both at 20 a session there too). The answer
+    carries over where the Gymnasium task's verdict is one the dm_control tasks gave."""
+    part, env = "gym", GYM_TASK
+    members = {
+        scheme: grouped.get((part, env, Run(part, env, scheme, "oracle", 100, 0, pinned=True).label), [])
+        for scheme in ("duo", "qpa", "sac")
+    }
+    if not members["duo"] or not members["qpa"]:
+        write_csv("gym.csv", [], empty_header="env")
+        return []
+    sac = float(np.mean(final_scores(members["sac"]))) if members["sac"] else math.nan
+    row = {"env": env, "sac_seeds": len(members["sac"]), "sac_mean": round(sac, 1)}
+    for scheme in ("duo", "qpa"):
+        finals = final_scores(members[scheme])
+        mean, low, high = interval(finals, "mean")
+        row |= {
+            f"{scheme}_seeds": len(finals),
+            f"{scheme}_mean": round(mean, 1),
+            f"{scheme}_ci_low": round(low, 1),
+            f"{scheme}_ci_high": round(high, 1),
+            f"{scheme}_of_sac": round(mean / sac, 3) if sac > 0 else math.nan,
+            f"{scheme}_heldout_accuracy": mean_or_blank(
+                [run_accuracy(read_curve(r.result), key="heldout_accuracy") for r in members[scheme]]
+            ),
+        }
+    p, low, high = probability_of_improvement(final_scores(members["duo"]), final_scores(members["qpa"]))
+    row |= {"duo_p": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
+
+    def versus(duo: list[Run], qpa: list[Run], task: str) -> dict:
+        paired = paired_stats(duo, qpa, task)
+        if paired is None:
+            return {}
+        d, stats = paired
+        ahead, behind = sign_flip_p(d), sign_flip_p(-d)
+        return {
+            "seeds": stats["seeds"],
+            "differences": stats["differences"],
+            "mean_difference": stats["mean_difference"],
+            "wins": stats["wins"],
+            "p_ahead": round(ahead, 4),
+            "p_behind": round(behind, 4),
+            "verdict": verdict(float(d.mean()), ahead, behind),
+        }
+
+    row |= {f"duo_minus_qpa_{k}": v for k, v in versus(members["duo"], members["qpa"], env).items()}
+    elsewhere = {
+        task: versus(grouped.get((main, task, "duo"), []), grouped.get((main, task, "qpa"), []), task)
+        for main, task in TASKS.items()
+        if task in METHOD_TASKS  # the two dm_control tasks with every seed in
+    }
+    row["dm_control"] = "; ".join(
+        f"{task}: {v['verdict']} ({v['mean_difference']:+.0f}, {v['wins']} of {v['seeds']})"
+        for task, v in elsewhere.items()
+        if v
+    )
+    row["carries_over"] = bool(
+        row.get("duo_minus_qpa_verdict")
+        and row["duo_minus_qpa_verdict"] in {v.get("verdict") for v in elsewhere.values()}
+    )
+    write_csv("gym.csv", [row], empty_header="env")
+    return [row]
+
+
 def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     """The paper's second setting set against the first: per task and baseline, the runs asked at
     DUO's spread beside the same scheme at 20 a session. If spreading the labels alone lifts a
@@ -181,7 +261,7 @@ def spread_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[di
             "per_session": spread[0].per_session,
             "seeds": len(spread),
             "burst_seeds": len(burst),
-            "metric": "success rate" if "-" in env else "return",
+            "metric": "success rate" if scored_by_success(env) else "return",
             "burst_mean": round(float(np.mean(final_scores(burst))), 3),
             "spread_mean": round(float(np.mean(final_scores(spread))), 3),
             "duo_mean": round(float(np.mean(final_scores(duo))), 3),
@@ -308,7 +388,7 @@ def across_tasks(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
 def sac_scale(grouped: dict[tuple[str, str, str], list[Run]], part: str, env: str) -> float | None:
     """What a task's scores are divided by to pool tasks: SAC's mean final return on the true
     reward (None until all its seeds are in); 1 for a Meta-World success rate."""
-    if "-" in env:
+    if scored_by_success(env):
         return 1.0
     sac = grouped.get((part, env, "SAC, true reward"), [])
     return float(np.mean(final_scores(sac))) if len(sac) >= len(SEEDS) else None
@@ -533,7 +613,7 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
                 labels.setdefault(env, []).append(label)
     rows = []
     for env, runs in per_env.items():
-        metaworld = "-" in env
+        metaworld = scored_by_success(env)
         half = TOTAL_STEPS // 2
         score = lambda p: p["success"] if metaworld else p["eval_return"]  # noqa: E731
         mean_acc = np.array([run_accuracy(c) for _, c in runs])

@@ -44,10 +44,18 @@ def heldout_rows(curve: list[dict]) -> bool:
     return any(np.isfinite(p["heldout_accuracy"]) for p in curve)
 
 
+def scored_by_success(env: str) -> bool:
+    """Whether a task is scored by its success rate: Meta-World's (`drawer-open`) are; dm_control's
+    (`walker_walk`) and Gymnasium's (`Hopper-v5`, whose name has a hyphen too) by their return."""
+    from trainer.envs import is_gymnasium
+
+    return "-" in env and not is_gymnasium(env)
+
+
 def final_scores(members: list[Run]) -> np.ndarray:
     """Final return per seed (success rate on Meta-World tasks)."""
     curves = [read_curve(r.result) for r in members]
-    metaworld = "-" in members[0].env
+    metaworld = scored_by_success(members[0].env)
     return np.array([c[-1]["success"] if metaworld else c[-1]["eval_return"] for c in curves])
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import paths
-from .curves import read_curve
+from .curves import read_curve, scored_by_success
 from .runner import BUDGET, TASKS, Run
 
 SPREAD_PAIRS = (
@@ -123,7 +123,7 @@ def plot(grouped: dict[tuple[str, str, str], list[Run]]) -> None:
     for (part, env, label), members in grouped.items():
         figures.setdefault((part, env), []).append((label, members))
     for (part, env), series in figures.items():
-        metric, metric_name = ("success", "success rate") if "-" in env else ("eval_return", "true return")
+        metric, metric_name = ("success", "success rate") if scored_by_success(env) else ("eval_return", "true return")
         if part in ("variants", "control", "best", "spread"):  # beside DUO and the baselines of the main part
             series = series + [
                 (label, m)

@@ -13,6 +13,7 @@ from .compare import (
     across_tasks,
     aggregate,
     control_comparison,
+    gym_comparison,
     mechanism_vs_outcome,
     methods_comparison,
     paired_comparison,
@@ -83,6 +84,39 @@ def methods_lines(rows: list[dict]) -> str:
         )
     if not rows:
         lines.append("| no method run has finished yet | | | | | | | | |")
+    return "\n".join(lines)
+
+
+def gym_lines(rows: list[dict]) -> str:
+    lines = [
+        "| env | SAC, true reward (seeds) | duo: mean [95% CI], of SAC | qpa: mean [95% CI], of SAC | "
+        "DUO - QPA per seed | DUO vs QPA | P(DUO > QPA) [95% CI] | held-out accuracy: duo, qpa | "
+        "the same on dm_control (20 a session) | carries over |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        cells = [
+            f"{r[f'{s}_mean']:.0f} [{r[f'{s}_ci_low']:.0f}, {r[f'{s}_ci_high']:.0f}] ({r[f'{s}_seeds']}), "
+            + ("-" if not np.isfinite(r[f"{s}_of_sac"]) else f"{r[f'{s}_of_sac']:.2f}")
+            for s in ("duo", "qpa")
+        ]
+        accuracy = ", ".join(
+            "-" if r[f"{s}_heldout_accuracy"] == "" else f"{r[f'{s}_heldout_accuracy']:.3f}" for s in ("duo", "qpa")
+        )
+        versus = (
+            f"{r['duo_minus_qpa_verdict']}: mean {r['duo_minus_qpa_mean_difference']:+.0f}, {r['duo_minus_qpa_wins']} "
+            f"of {r['duo_minus_qpa_seeds']}, p ahead {r['duo_minus_qpa_p_ahead']:.3f}, "
+            f"p behind {r['duo_minus_qpa_p_behind']:.3f}"
+            if "duo_minus_qpa_verdict" in r
+            else "-"
+        )
+        lines.append(
+            f"| {r['env']} | {r['sac_mean']:.0f} ({r['sac_seeds']}) | {cells[0]} | {cells[1]} | "
+            f"{r.get('duo_minus_qpa_differences', '-')} | {versus} | {r['duo_p']:.2f} [{r['duo_p_low']:.2f}, "
+            f"{r['duo_p_high']:.2f}] | {accuracy} | {r['dm_control'] or '-'} | {'yes' if r['carries_over'] else 'no'} |"
+        )
+    if not rows:
+        lines.append("| no gym run pair has finished yet | | | | | | | | | |")
     return "\n".join(lines)
 
 
@@ -265,6 +299,8 @@ CONTROL_START = "<!-- bench-queries control: written by `benchmarks/bench_querie
 CONTROL_END = "<!-- end of bench-queries control -->"
 METHODS_START = "<!-- bench-queries methods: written by `benchmarks/bench_queries.py --readme` -->"
 METHODS_END = "<!-- end of bench-queries methods -->"
+GYM_START = "<!-- bench-queries gym: written by `benchmarks/bench_queries.py --readme` -->"
+GYM_END = "<!-- end of bench-queries gym -->"
 
 
 def write_readme(table: str, start: str = README_START, end: str = README_END, path: Path | None = None) -> None:
@@ -311,6 +347,8 @@ def report(readme: bool = False) -> None:
     print(control_lines(control))
     methods = methods_comparison(groups(everything))
     print(methods_lines(methods))
+    gym = gym_comparison(groups(everything))
+    print(gym_lines(gym))
     print(status_lines())
     if readme:
         write_readme(status_lines(), STATUS_START, STATUS_END)
@@ -322,4 +360,5 @@ def report(readme: bool = False) -> None:
         write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
         write_readme(control_lines(control), CONTROL_START, CONTROL_END)
         write_readme(methods_lines(methods), METHODS_START, METHODS_END, paths.METHODS_PAGE)
+        write_readme(gym_lines(gym), GYM_START, GYM_END)
     print(f"results: {paths.RESULTS}")

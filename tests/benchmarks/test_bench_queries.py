@@ -922,3 +922,48 @@ def test_the_gym_part_sets_duo_and_qpa_beside_sac_on_a_gymnasium_task_in_float32
     assert (
         duo.pinned and "--no-bf16" in duo.command() and duo.command()[duo.command().index("--env") + 1] == "Hopper-v5"
     )
+
+
+def test_the_gym_table_sets_duo_against_qpa_on_hopper_beside_the_same_comparison_on_dm_control(tmp_path, monkeypatch):
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    assert compare.gym_comparison(curves.groups(runner.plan(["gym"], list(runner.SEEDS)))) == []  # nothing in yet
+    hopper = "Hopper-v5"
+    runs = (
+        _five(hopper, "duo", [400, 500, 600, 700, 800], part="gym", pinned=True)
+        + _five(hopper, "qpa", [300, 400, 500, 600, 700], part="gym", pinned=True)
+        + _five(hopper, "sac", [1000] * 5, part="gym", pinned=True)
+        # the main parts: DUO ahead of QPA on walker_walk on every seed, behind on four of cheetah_run's
+        + _five("walker_walk", "duo", [200, 210, 220, 230, 240], part="walker")
+        + _five("walker_walk", "qpa", [100, 110, 120, 130, 140], part="walker")
+        + _five("cheetah_run", "duo", [100, 100, 100, 100, 300], part="cheetah")
+        + _five("cheetah_run", "qpa", [150, 150, 150, 150, 150], part="cheetah")
+    )
+    (row,) = compare.gym_comparison(curves.groups(runs))
+    assert (row["duo_mean"], row["qpa_mean"], row["sac_mean"]) == (600, 500, 1000)
+    assert (row["duo_of_sac"], row["qpa_of_sac"]) == (0.6, 0.5)
+    assert row["duo_minus_qpa_differences"] == "100 100 100 100 100" and row["duo_minus_qpa_wins"] == 5
+    assert (
+        row["duo_minus_qpa_p_ahead"] == pytest.approx(1 / 32, abs=1e-4)
+        and row["duo_minus_qpa_verdict"] == "ahead (resolved)"
+    )
+    assert (
+        row["duo_p"] == 0.68 and row["duo_heldout_accuracy"] == ""
+    )  # 17 of 25 pairs, ties half; no held-out column here
+    assert row["dm_control"] == (
+        "walker_walk: ahead (resolved) (+100, 5 of 5); cheetah_run: leans behind (-10, 1 of 5)"
+    )
+    assert row["carries_over"] is True  # walker_walk gave the same verdict
+    lines = report.gym_lines([row])
+    assert "ahead (resolved): mean +100, 5 of 5" in lines and "| yes |" in lines
+    assert (tmp_path / "gym.csv").read_text().splitlines()[0].startswith("env,sac_seeds,sac_mean")
+    # QPA ahead on Hopper where no dm_control task put it ahead: the answer does not carry over
+    qpa_ahead = _five(hopper, "qpa", [500, 600, 700, 800, 900], part="gym", pinned=True)
+    (row,) = compare.gym_comparison(
+        curves.groups([r for r in runs if r.env != hopper or r.scheme != "qpa"] + qpa_ahead)
+    )
+    assert row["duo_minus_qpa_verdict"] == "behind (resolved)" and row["carries_over"] is False
+    assert "| no |" in report.gym_lines([row])
+    # Hopper-v5's name has a hyphen as Meta-World's do, but it is scored by its return
+    hopper_duo = next(r for r in compare.aggregate(runs) if r["env"] == hopper and r["scheme"] == "duo")
+    assert hopper_duo["metric"] == "return" and hopper_duo["final_mean"] == 600
+    assert curves.scored_by_success("drawer-open") and not curves.scored_by_success("Hopper-v5")
