@@ -142,6 +142,36 @@ def test_a_robot_of_ones_own_trains_by_module_and_id(tmp_path):
         assert renderer.frames(trainer.buffer.sim_states[:3]).shape == (3, 32, 32, 3)
 
 
+def test_qpa_with_surf_spends_its_budget_on_hopper_through_runs_of_falls(tmp_path, monkeypatch):
+    # the schemes that draw from the last episodes (qpa's ten, and SURF's unlabelled pairs) on a
+    # robot that falls within a segment most episodes: a session whose last ten episodes are all
+    # falls still finds its segments (the ten long enough before them)
+    config = replace(
+        preset("tiny", "Hopper-v5", "qpa"),
+        steps=1300,
+        random_steps=600,
+        pretrain_steps=100,
+        session_every_steps=150,
+        budget=100,
+        queries_per_session=5,
+    )
+    # segments of 35 steps (45 stored with SURF's crop room): most random Hopper episodes are shorter
+    config = replace(config, surf=replace(config.surf, enabled=True), reward=replace(config.reward, segment_length=35))
+    trainer = Trainer(config, tmp_path)
+    windows, session = [], Trainer.feedback_session
+
+    def recording(self, scheme):  # the last ten episodes' lengths as each session begins
+        windows.append(self.buffer.stored_episodes(last=config.recent_episodes)[1])
+        return session(self, scheme)
+
+    monkeypatch.setattr(Trainer, "feedback_session", recording)
+    trainer.run(progress=False)
+    c = trainer.counters
+    assert c.sessions == len(windows) == 4 and c.queries == c.labels == 20  # every session asked its 5
+    assert len(trainer.unlabelled) > 0
+    assert any((w < config.query_length).all() for w in windows), windows  # it happened: ten falls in a row
+
+
 class _NotMuJoCo:
     pass
 
