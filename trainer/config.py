@@ -18,6 +18,7 @@ from typing import Literal
 
 from .queries.schemes import METHOD_SCHEMES, SCHEMES
 from .reward_model import RewardConfig
+from .envs import is_metaworld
 from .sac import SACConfig
 
 Preset = Literal["cpu", "gpu"]
@@ -178,10 +179,6 @@ class TrainConfig:
         return self
 
 
-def _is_metaworld(env: str) -> bool:
-    return "-" in env
-
-
 def preset(name: str, env: str, scheme: str | None = None) -> TrainConfig:
     """The named preset for an environment (and a scheme, which may bring settings of its own:
     qpa's); override fields with `dataclasses.replace`."""
@@ -216,10 +213,11 @@ def with_qpa_settings(config: TrainConfig) -> TrainConfig:
     """QPA's own settings (huxiao09/QPA's code, for DMC): queries uniform from the last 10
     episodes, hybrid replay of half of every SAC batch from the last 10 episodes while the budget
     lasts, one reward network, temporal-crop augmentation x20 on dm_control (not Meta-World),
-    reward training until 0.98 accuracy (0.97 on Meta-World, as its Meta-World scripts). The
+    reward training until 0.98 accuracy (0.97 on Meta-World, as its Meta-World scripts); a
+    Gymnasium task (MuJoCo locomotion, like dm_control's) gets dm_control's settings. The
     run's budget, sessions, networks and reward epochs stay the preset's (see docs/training.md's QPA
     paragraph for where that departs from QPA's scripts)."""
-    metaworld = _is_metaworld(config.env)
+    metaworld = is_metaworld(config.env)
     reward = replace(
         config.reward, ensemble_size=1, accuracy_stop=0.97 if metaworld else 0.98, crop_repeats=0 if metaworld else 20
     )
@@ -228,7 +226,7 @@ def with_qpa_settings(config: TrainConfig) -> TrainConfig:
 
 def _preset(name: str, env: str) -> TrainConfig:
     if name == "gpu":
-        if _is_metaworld(env):
+        if is_metaworld(env):
             sac = SACConfig(hidden_dim=256, hidden_depth=3, batch_size=512, actor_lr=3e-4, critic_lr=3e-4)
         else:
             lr = 1e-4 if env.startswith("quadruped") else 5e-4

@@ -357,6 +357,12 @@ def is_gymnasium(name: str) -> bool:
     return name in gym.registry
 
 
+def is_metaworld(name: str) -> bool:
+    """Meta-World's names (`drawer-open`, `drawer-open-v3`): hyphenated, and not a Gymnasium id,
+    whose names are hyphenated too (`Hopper-v5`)."""
+    return "-" in name and not is_gymnasium(name)
+
+
 def _metaworld_names() -> set[str]:
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE

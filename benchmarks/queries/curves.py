@@ -47,9 +47,9 @@ def heldout_rows(curve: list[dict]) -> bool:
 def scored_by_success(env: str) -> bool:
     """Whether a task is scored by its success rate: Meta-World's (`drawer-open`) are; dm_control's
     (`walker_walk`) and Gymnasium's (`Hopper-v5`, whose name has a hyphen too) by their return."""
-    from trainer.envs import is_gymnasium
+    from trainer.envs import is_metaworld
 
-    return "-" in env and not is_gymnasium(env)
+    return is_metaworld(env)
 
 
 def final_scores(members: list[Run]) -> np.ndarray:

@@ -27,6 +27,18 @@ def test_a_gymnasium_id_is_told_from_dm_control_and_meta_world_names():
     assert type(make_env("drawer-open-v3", 0)).__name__ == "MetaWorldEnv"
 
 
+def test_a_gymnasium_task_gets_dm_controls_settings_not_meta_worlds_though_its_name_has_a_hyphen():
+    from trainer.envs import is_metaworld
+
+    assert is_metaworld("drawer-open") and is_metaworld("drawer-open-v3")
+    assert not is_metaworld("Hopper-v5") and not is_metaworld(SLIDER) and not is_metaworld("walker_walk")
+    for env in ("Hopper-v5", SLIDER):  # QPA's dm_control settings (crops x20, 0.98), the gpu preset's 2x1024
+        qpa, walker = preset("cpu", env, "qpa").reward, preset("cpu", "walker_walk", "qpa").reward
+        assert (qpa.crop_repeats, qpa.accuracy_stop) == (walker.crop_repeats, walker.accuracy_stop) == (20, 0.98)
+        assert (preset("gpu", env).sac.hidden_dim, preset("gpu", env).sac.hidden_depth) == (1024, 2)
+    assert preset("cpu", "drawer-open", "qpa").reward.crop_repeats == 0
+
+
 def test_hopper_ends_an_episode_when_it_falls_and_keeps_that_apart_from_the_time_limit():
     env = make_env("Hopper-v5", 0)
     assert isinstance(env, GymnasiumEnv) and (env.obs_dim, env.action_dim, env.max_episode_steps) == (11, 3, 1000)
