@@ -16,9 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from .envs import is_metaworld
 from .queries.schemes import METHOD_SCHEMES, SCHEMES
 from .reward_model import RewardConfig
-from .envs import is_metaworld
 from .sac import SACConfig
 
 Preset = Literal["cpu", "gpu"]
