@@ -169,13 +169,17 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
 
 
 def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
-    """The gym part (issue 41) against dm_control's answer: on the Gymnasium task, duo and qpa
-    (both at 20 a session, float32) as fractions of SAC's mean on the true reward, DUO - QPA seed
-    by seed (the two share their first 5000 steps on one host) with the one-sided sign-flip p each
-    way and the verdict it earns, P(DUO > QPA), and each scheme's mean held-out accuracy (the
-    reward on pairs no label or candidate touched); then, beside it, the same DUO - QPA comparison
-    on each dm_control task of the main parts (both at 20 a session there too). The answer
-    carries over where the Gymnasium task's verdict is one the dm_control tasks gave."""
+    """The gym part (issue 41) against dm_control's answer. On the Gymnasium task: duo and qpa (both
+    at 20 a session, float32) as fractions of SAC's mean on the true reward, DUO - QPA seed by seed
+    (a seed fixes the start states and initial weights; QPA's runs share the seed with DUO's, not
+    their steps), the one-sided sign-flip p each way and the verdict it earns (one comparison: no
+    correction), P(DUO > QPA), and each scheme's mean held-out accuracy (the reward on pairs no
+    label or candidate touched). Beside it, the same DUO - QPA comparison on the main parts'
+    dm_control tasks, each and pooled as fractions of SAC (both at 20 a session there too).
+
+    The answer carries over when, with every seed in, the Gymnasium task's verdict is of the kind
+    the pooled dm_control one is: both unresolved ("the data does not decide"), or both resolved
+    the same way. Which way an unresolved comparison leans is noise, so it is not compared."""
     part, env = "gym", GYM_TASK
     members = {
         scheme: grouped.get((part, env, Run(part, env, scheme, "oracle", 100, 0, pinned=True).label), [])
@@ -202,36 +206,46 @@ def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]
     p, low, high = probability_of_improvement(final_scores(members["duo"]), final_scores(members["qpa"]))
     row |= {"duo_p": round(p, 3), "duo_p_low": round(low, 3), "duo_p_high": round(high, 3)}
 
-    def versus(duo: list[Run], qpa: list[Run], task: str) -> dict:
-        paired = paired_stats(duo, qpa, task)
-        if paired is None:
-            return {}
-        d, stats = paired
+    def versus(d: np.ndarray | None) -> dict:
+        if d is None:
+            return {"mean_difference": "", "wins": "", "seeds": 0, "p_ahead": "", "p_behind": "", "verdict": ""}
         ahead, behind = sign_flip_p(d), sign_flip_p(-d)
         return {
-            "seeds": stats["seeds"],
-            "differences": stats["differences"],
-            "mean_difference": stats["mean_difference"],
-            "wins": stats["wins"],
+            "mean_difference": round(float(d.mean()), 3),
+            "wins": int((d > 0).sum()),
+            "seeds": len(d),
             "p_ahead": round(ahead, 4),
             "p_behind": round(behind, 4),
             "verdict": verdict(float(d.mean()), ahead, behind),
         }
 
-    row |= {f"duo_minus_qpa_{k}": v for k, v in versus(members["duo"], members["qpa"], env).items()}
-    elsewhere = {
-        task: versus(grouped.get((main, task, "duo"), []), grouped.get((main, task, "qpa"), []), task)
-        for main, task in TASKS.items()
-        if task in METHOD_TASKS  # the two dm_control tasks with every seed in
-    }
-    row["dm_control"] = "; ".join(
-        f"{task}: {v['verdict']} ({v['mean_difference']:+.0f}, {v['wins']} of {v['seeds']})"
-        for task, v in elsewhere.items()
-        if v
-    )
-    row["carries_over"] = bool(
-        row.get("duo_minus_qpa_verdict")
-        and row["duo_minus_qpa_verdict"] in {v.get("verdict") for v in elsewhere.values()}
+    paired = paired_stats(members["duo"], members["qpa"], env)
+    row["duo_minus_qpa_differences"] = paired[1]["differences"] if paired else ""
+    row |= {f"duo_minus_qpa_{k}": v for k, v in versus(paired[0] if paired else None).items()}
+    tasks, pooled = [], []
+    for main, task in TASKS.items():
+        if task not in METHOD_TASKS:  # the two dm_control tasks whose main parts are complete
+            continue
+        dm = paired_stats(grouped.get((main, task, "duo"), []), grouped.get((main, task, "qpa"), []), task)
+        scale = sac_scale(grouped, main, task)
+        if dm is None or scale is None:
+            continue
+        v = versus(dm[0])
+        tasks.append(f"{task}: {v['verdict']} ({v['mean_difference']:+.0f}, {v['wins']} of {v['seeds']})")
+        pooled.append(dm[0] / scale)
+    whole = versus(np.concatenate(pooled)) if len(pooled) == len(METHOD_TASKS) else versus(None)
+    if whole["verdict"]:
+        tasks.append(
+            f"pooled: {whole['verdict']} ({whole['mean_difference']:+.2f} of SAC, {whole['wins']} of {whole['seeds']})"
+        )
+    row |= {"dm_control": "; ".join(tasks), "dm_control_verdict": whole["verdict"]}
+
+    def kind(word: str) -> str:  # "ahead (resolved)", "behind (resolved)", or unresolved
+        return word if "resolved" in word else "unresolved"
+
+    done = row["duo_seeds"] >= len(SEEDS) and row["qpa_seeds"] >= len(SEEDS) and row["duo_minus_qpa_verdict"]
+    row["carries_over"] = (
+        (kind(row["duo_minus_qpa_verdict"]) == kind(whole["verdict"])) if done and whole["verdict"] else ""
     )
     write_csv("gym.csv", [row], empty_header="env")
     return [row]

@@ -88,32 +88,35 @@ def methods_lines(rows: list[dict]) -> str:
 
 
 def gym_lines(rows: list[dict]) -> str:
+    def num(value: float | str, spec: str = ".0f") -> str:  # blank or nan (too few seeds yet): "-"
+        return "-" if value == "" or not np.isfinite(value) else format(value, spec)
+
     lines = [
-        "| env | SAC, true reward (seeds) | duo: mean [95% CI], of SAC | qpa: mean [95% CI], of SAC | "
-        "DUO - QPA per seed | DUO vs QPA | P(DUO > QPA) [95% CI] | held-out accuracy: duo, qpa | "
-        "the same on dm_control (20 a session) | carries over |",
+        "| env | SAC, true reward: mean (seeds) | duo: mean [95% CI] (seeds), of SAC | qpa: mean [95% CI] (seeds), "
+        "of SAC | DUO - QPA per seed | DUO vs QPA (one comparison) | P(DUO > QPA) [95% CI] | "
+        "held-out accuracy: duo, qpa | the same on dm_control, 20 a session | carries over |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         cells = [
-            f"{r[f'{s}_mean']:.0f} [{r[f'{s}_ci_low']:.0f}, {r[f'{s}_ci_high']:.0f}] ({r[f'{s}_seeds']}), "
-            + ("-" if not np.isfinite(r[f"{s}_of_sac"]) else f"{r[f'{s}_of_sac']:.2f}")
+            f"{num(r[f'{s}_mean'])} [{num(r[f'{s}_ci_low'])}, {num(r[f'{s}_ci_high'])}] ({r[f'{s}_seeds']}), "
+            f"{num(r[f'{s}_of_sac'], '.2f')}"
             for s in ("duo", "qpa")
         ]
-        accuracy = ", ".join(
-            "-" if r[f"{s}_heldout_accuracy"] == "" else f"{r[f'{s}_heldout_accuracy']:.3f}" for s in ("duo", "qpa")
-        )
+        accuracy = ", ".join(num(r[f"{s}_heldout_accuracy"], ".3f") for s in ("duo", "qpa"))
         versus = (
             f"{r['duo_minus_qpa_verdict']}: mean {r['duo_minus_qpa_mean_difference']:+.0f}, {r['duo_minus_qpa_wins']} "
             f"of {r['duo_minus_qpa_seeds']}, p ahead {r['duo_minus_qpa_p_ahead']:.3f}, "
             f"p behind {r['duo_minus_qpa_p_behind']:.3f}"
-            if "duo_minus_qpa_verdict" in r
+            if r["duo_minus_qpa_verdict"]
             else "-"
         )
+        carries = {True: "yes", False: "no"}.get(r["carries_over"], "- (every seed first)")
         lines.append(
-            f"| {r['env']} | {r['sac_mean']:.0f} ({r['sac_seeds']}) | {cells[0]} | {cells[1]} | "
-            f"{r.get('duo_minus_qpa_differences', '-')} | {versus} | {r['duo_p']:.2f} [{r['duo_p_low']:.2f}, "
-            f"{r['duo_p_high']:.2f}] | {accuracy} | {r['dm_control'] or '-'} | {'yes' if r['carries_over'] else 'no'} |"
+            f"| {r['env']} | {num(r['sac_mean'])} ({r['sac_seeds']}) | {cells[0]} | {cells[1]} | "
+            f"{r['duo_minus_qpa_differences'] or '-'} | {versus} | {num(r['duo_p'], '.2f')} "
+            f"[{num(r['duo_p_low'], '.2f')}, {num(r['duo_p_high'], '.2f')}] | {accuracy} | "
+            f"{r['dm_control'] or '-'} | {carries} |"
         )
     if not rows:
         lines.append("| no gym run pair has finished yet | | | | | | | | | |")

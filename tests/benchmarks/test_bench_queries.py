@@ -928,41 +928,47 @@ def test_the_gym_table_sets_duo_against_qpa_on_hopper_beside_the_same_comparison
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     assert compare.gym_comparison(curves.groups(runner.plan(["gym"], list(runner.SEEDS)))) == []  # nothing in yet
     hopper = "Hopper-v5"
+    # the main parts as the data has them: DUO - QPA leans ahead on walker_walk (4 of 5, p 2/32)
+    # and leans behind on cheetah_run, unresolved pooled
+    dm_control = (
+        _five("walker_walk", "duo", [200, 210, 220, 230, 240], part="walker")
+        + _five("walker_walk", "qpa", [100, 250, 120, 130, 140], part="walker")
+        + _five("walker_walk", "sac", [500] * 5, part="walker")
+        + _five("cheetah_run", "duo", [100, 100, 100, 100, 300], part="cheetah")
+        + _five("cheetah_run", "qpa", [150] * 5, part="cheetah")
+        + _five("cheetah_run", "sac", [400] * 5, part="cheetah")
+    )
+    # one seed of each on Hopper and no SAC yet: no nan in the table, and no answer before every seed
+    first = _five(hopper, "duo", [400], part="gym", pinned=True) + _five(hopper, "qpa", [300], part="gym", pinned=True)
+    (row,) = compare.gym_comparison(curves.groups(dm_control + first))
+    assert row["carries_over"] == "" and row["duo_minus_qpa_verdict"] == "" and row["sac_seeds"] == 0
+    lines = report.gym_lines([row])
+    assert "nan" not in lines and "- (every seed first)" in lines and "| 400 [-, -] (1), - |" in lines
     runs = (
-        _five(hopper, "duo", [400, 500, 600, 700, 800], part="gym", pinned=True)
+        dm_control
+        + _five(hopper, "duo", [400, 500, 600, 700, 800], part="gym", pinned=True)
         + _five(hopper, "qpa", [300, 400, 500, 600, 700], part="gym", pinned=True)
         + _five(hopper, "sac", [1000] * 5, part="gym", pinned=True)
-        # the main parts: DUO ahead of QPA on walker_walk on every seed, behind on four of cheetah_run's
-        + _five("walker_walk", "duo", [200, 210, 220, 230, 240], part="walker")
-        + _five("walker_walk", "qpa", [100, 110, 120, 130, 140], part="walker")
-        + _five("cheetah_run", "duo", [100, 100, 100, 100, 300], part="cheetah")
-        + _five("cheetah_run", "qpa", [150, 150, 150, 150, 150], part="cheetah")
     )
     (row,) = compare.gym_comparison(curves.groups(runs))
     assert (row["duo_mean"], row["qpa_mean"], row["sac_mean"]) == (600, 500, 1000)
     assert (row["duo_of_sac"], row["qpa_of_sac"]) == (0.6, 0.5)
     assert row["duo_minus_qpa_differences"] == "100 100 100 100 100" and row["duo_minus_qpa_wins"] == 5
-    assert (
-        row["duo_minus_qpa_p_ahead"] == pytest.approx(1 / 32, abs=1e-4)
-        and row["duo_minus_qpa_verdict"] == "ahead (resolved)"
+    assert row["duo_minus_qpa_p_ahead"] == pytest.approx(1 / 32, abs=1e-4)
+    assert row["duo_minus_qpa_verdict"] == "ahead (resolved)"  # one comparison: no correction
+    assert row["duo_p"] == 0.68 and row["duo_heldout_accuracy"] == ""  # 17 of 25 pairs, ties half; no held-out column
+    assert row["dm_control"].startswith(
+        "walker_walk: leans ahead (+72, 4 of 5); cheetah_run: leans behind (-10, 1 of 5); pooled: leans ahead"
     )
-    assert (
-        row["duo_p"] == 0.68 and row["duo_heldout_accuracy"] == ""
-    )  # 17 of 25 pairs, ties half; no held-out column here
-    assert row["dm_control"] == (
-        "walker_walk: ahead (resolved) (+100, 5 of 5); cheetah_run: leans behind (-10, 1 of 5)"
-    )
-    assert row["carries_over"] is True  # walker_walk gave the same verdict
-    lines = report.gym_lines([row])
-    assert "ahead (resolved): mean +100, 5 of 5" in lines and "| yes |" in lines
+    assert row["dm_control_verdict"] == "leans ahead"
+    # dm_control's answer is "the data does not decide"; a resolved lead on Hopper is not that answer
+    assert row["carries_over"] is False and "| no |" in report.gym_lines([row])
     assert (tmp_path / "gym.csv").read_text().splitlines()[0].startswith("env,sac_seeds,sac_mean")
-    # QPA ahead on Hopper where no dm_control task put it ahead: the answer does not carry over
-    qpa_ahead = _five(hopper, "qpa", [500, 600, 700, 800, 900], part="gym", pinned=True)
-    (row,) = compare.gym_comparison(
-        curves.groups([r for r in runs if r.env != hopper or r.scheme != "qpa"] + qpa_ahead)
-    )
-    assert row["duo_minus_qpa_verdict"] == "behind (resolved)" and row["carries_over"] is False
-    assert "| no |" in report.gym_lines([row])
+    # unresolved on Hopper too, whichever way it leans: the answer carries over
+    mixed = _five(hopper, "qpa", [300, 550, 470, 720, 790], part="gym", pinned=True)  # DUO +100 -50 +130 -20 +10
+    (row,) = compare.gym_comparison(curves.groups([r for r in runs if r.env != hopper or r.scheme != "qpa"] + mixed))
+    assert row["duo_minus_qpa_verdict"] == "leans ahead" and row["carries_over"] is True
+    assert "| yes |" in report.gym_lines([row])
     # Hopper-v5's name has a hyphen as Meta-World's do, but it is scored by its return
     hopper_duo = next(r for r in compare.aggregate(runs) if r["env"] == hopper and r["scheme"] == "duo")
     assert hopper_duo["metric"] == "return" and hopper_duo["final_mean"] == 600
