@@ -25,6 +25,7 @@ from .curves import (
 from .plots import plot, plot_mechanism
 from .runner import (
     BASELINES,
+    BUDGET,
     GYM_TASK,
     MAIN_SCHEMES,
     METHOD_TASKS,
@@ -182,7 +183,7 @@ def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]
     the same way. Which way an unresolved comparison leans is noise, so it is not compared."""
     part, env = "gym", GYM_TASK
     members = {
-        scheme: grouped.get((part, env, Run(part, env, scheme, "oracle", 100, 0, pinned=True).label), [])
+        scheme: grouped.get((part, env, Run(part, env, scheme, "oracle", BUDGET, 0, pinned=True).label), [])
         for scheme in ("duo", "qpa", "sac")
     }
     if not members["duo"] or not members["qpa"]:
