@@ -220,7 +220,7 @@ def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]
             "verdict": verdict(float(d.mean()), ahead, behind),
         }
 
-    paired = paired_stats(members["duo"], members["qpa"], env)
+    paired = paired_stats(members["duo"], members["qpa"], env, min_seeds=1)  # shown from the first pair
     row["duo_minus_qpa_differences"] = paired[1]["differences"] if paired else ""
     row |= {f"duo_minus_qpa_{k}": v for k, v in versus(paired[0] if paired else None).items()}
     tasks, pooled = [], []

@@ -941,7 +941,8 @@ def test_the_gym_table_sets_duo_against_qpa_on_hopper_beside_the_same_comparison
     # one seed of each on Hopper and no SAC yet: no nan in the table, and no answer before every seed
     first = _five(hopper, "duo", [400], part="gym", pinned=True) + _five(hopper, "qpa", [300], part="gym", pinned=True)
     (row,) = compare.gym_comparison(curves.groups(dm_control + first))
-    assert row["carries_over"] == "" and row["duo_minus_qpa_verdict"] == "" and row["sac_seeds"] == 0
+    assert row["carries_over"] == "" and row["sac_seeds"] == 0  # no answer before every seed
+    assert row["duo_minus_qpa_differences"] == "100" and row["duo_minus_qpa_verdict"] == "leans ahead"  # p 1/2
     lines = report.gym_lines([row])
     assert "nan" not in lines and "- (every seed first)" in lines and "| 400 [-, -] (1), - |" in lines
     runs = (
