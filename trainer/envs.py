@@ -7,6 +7,7 @@ later can be re-rendered without rendering during training.
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import sys
@@ -363,12 +364,13 @@ def is_metaworld(name: str) -> bool:
     return "-" in name and not is_gymnasium(name)
 
 
-def _metaworld_names() -> set[str]:
+@functools.cache
+def _metaworld_names() -> frozenset[str]:
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
     except ImportError:  # pragma: no cover - installed with the trainer
-        return set()
-    return {k.removesuffix("-v3-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE}
+        return frozenset()
+    return frozenset(k.removesuffix("-v3-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE)
 
 
 def make_env(name: str, seed: int) -> Env:

@@ -94,7 +94,8 @@ def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tu
     if len(seeds) < min_seeds:
         return None
     d = final_scores([x[s] for s in seeds]) - final_scores([y[s] for s in seeds])
-    digits = 3 if scored_by_success(env) else 1
+    success = scored_by_success(env)
+    digits = 3 if success else 1
     low = high = math.nan
     if len(d) >= 2:
         draws = d[np.random.default_rng(0).integers(0, len(d), (BOOTSTRAP_REPS, len(d)))].mean(axis=1)
@@ -102,7 +103,7 @@ def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tu
     shared = [return_at(x[s], 5000) == return_at(y[s], 5000) for s in seeds]
     return d, {
         "seeds": len(seeds),
-        "differences": " ".join(f"{v:.{2 if scored_by_success(env) else 0}f}" for v in d),
+        "differences": " ".join(f"{v:.{2 if success else 0}f}" for v in d),
         "mean_difference": round(float(d.mean()), digits),
         "ci_low": low,
         "ci_high": high,
