@@ -14,6 +14,7 @@ from . import paths
 from .curves import (
     final_scores,
     groups,
+    late_scores,
     mean_or_blank,
     read_curve,
     return_at,
@@ -175,7 +176,8 @@ def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]
     (a seed fixes the start states and initial weights; QPA's runs share the seed with DUO's, not
     their steps), the one-sided sign-flip p each way and the verdict it earns (one comparison: no
     correction), P(DUO > QPA), and each scheme's mean held-out accuracy (the reward on pairs no
-    label or candidate touched). Beside it, the same DUO - QPA comparison on the main parts'
+    label or candidate touched). The same DUO - QPA again on each run's mean over its last three
+    evaluations (late_*), whether one evaluation's swing decides it. Beside it, the same DUO - QPA comparison on the main parts'
     dm_control tasks, each and pooled as fractions of SAC (both at 20 a session there too).
 
     The answer carries over when, with every seed in, the Gymnasium task's verdict is of the kind
@@ -223,6 +225,13 @@ def gym_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]
     paired = paired_stats(members["duo"], members["qpa"], env, min_seeds=1)  # shown from the first pair
     row["duo_minus_qpa_differences"] = paired[1]["differences"] if paired else ""
     row |= {f"duo_minus_qpa_{k}": v for k, v in versus(paired[0] if paired else None).items()}
+    # the same on the mean of the last three evaluations: whether one evaluation's swing decides it
+    late = {s: dict(zip((r.seed for r in members[s]), late_scores(members[s]))) for s in ("duo", "qpa", "sac")}
+    common = sorted(set(late["duo"]) & set(late["qpa"]))
+    d_late = np.array([late["duo"][s] - late["qpa"][s] for s in common]) if common else None
+    row |= {f"{s}_late_mean": round(float(np.mean(list(late[s].values()))), 1) if late[s] else math.nan for s in late}
+    row["late_duo_minus_qpa_differences"] = " ".join(f"{v:.0f}" for v in d_late) if common else ""
+    row |= {f"late_duo_minus_qpa_{k}": v for k, v in versus(d_late).items()}
     tasks, pooled = [], []
     for main, task in TASKS.items():
         if task not in METHOD_TASKS:  # the two dm_control tasks whose main parts are complete

@@ -59,6 +59,13 @@ def final_scores(members: list[Run]) -> np.ndarray:
     return np.array([c[-1]["success"] if metaworld else c[-1]["eval_return"] for c in curves])
 
 
+def late_scores(members: list[Run], last: int = 3) -> np.ndarray:
+    """Per seed, the mean return over a run's last `last` evaluations (50k, 55k and 60k steps on the
+    fair profile): a steadier reading than the final one where a single evaluation swings by
+    hundreds (Hopper's falls), beside it and not instead of it."""
+    return np.array([np.mean([p["eval_return"] for p in read_curve(r.result)[-last:]]) for r in members])
+
+
 def return_at(run: Run, step: int) -> float:
     return next((p["eval_return"] for p in read_curve(run.result) if p["step"] == step), math.nan)
 

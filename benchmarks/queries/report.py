@@ -94,8 +94,9 @@ def gym_lines(rows: list[dict]) -> str:
     lines = [
         "| env | SAC, true reward: mean (seeds) | duo: mean [95% CI] (seeds), of SAC | qpa: mean [95% CI] (seeds), "
         "of SAC | DUO - QPA per seed | DUO vs QPA (one comparison) | P(DUO > QPA) [95% CI] | "
-        "held-out accuracy: duo, qpa | the same on dm_control, 20 a session | carries over |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "held-out accuracy: duo, qpa | last three evaluations (50-60k): duo, qpa, SAC; DUO - QPA per seed, verdict "
+        "| the same on dm_control, 20 a session | carries over |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         cells = [
@@ -111,15 +112,19 @@ def gym_lines(rows: list[dict]) -> str:
             if r["duo_minus_qpa_verdict"]
             else "-"
         )
+        late = (
+            f"{num(r['duo_late_mean'])}, {num(r['qpa_late_mean'])}, {num(r['sac_late_mean'])}; "
+            f"{r['late_duo_minus_qpa_differences']}, {r['late_duo_minus_qpa_verdict']}"
+        )
         carries = {True: "yes", False: "no"}.get(r["carries_over"], "- (every seed first)")
         lines.append(
             f"| {r['env']} | {num(r['sac_mean'])} ({r['sac_seeds']}) | {cells[0]} | {cells[1]} | "
             f"{r['duo_minus_qpa_differences'] or '-'} | {versus} | {num(r['duo_p'], '.2f')} "
-            f"[{num(r['duo_p_low'], '.2f')}, {num(r['duo_p_high'], '.2f')}] | {accuracy} | "
+            f"[{num(r['duo_p_low'], '.2f')}, {num(r['duo_p_high'], '.2f')}] | {accuracy} | {late} | "
             f"{r['dm_control'] or '-'} | {carries} |"
         )
     if not rows:
-        lines.append("| no gym run pair has finished yet | | | | | | | | | |")
+        lines.append("| no gym run pair has finished yet | | | | | | | | | | |")
     return "\n".join(lines)
 
 

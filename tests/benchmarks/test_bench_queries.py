@@ -974,3 +974,24 @@ def test_the_gym_table_sets_duo_against_qpa_on_hopper_beside_the_same_comparison
     hopper_duo = next(r for r in compare.aggregate(runs) if r["env"] == hopper and r["scheme"] == "duo")
     assert hopper_duo["metric"] == "return" and hopper_duo["final_mean"] == 600
     assert curves.scored_by_success("drawer-open") and not curves.scored_by_success("Hopper-v5")
+
+
+def test_the_gym_table_reads_duo_against_qpa_again_on_the_last_three_evaluations(tmp_path, monkeypatch):
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    hopper, steps, flat = "Hopper-v5", [0, 5000, 50_000, 55_000, 60_000], [0, 0, 100, 100, 100]
+    runs = []
+    for seed in range(5):
+        # duo's last evaluation is a lucky swing above qpa's; over the last three qpa is 100 ahead
+        for scheme, late in (("duo", [300, 300, 700]), ("qpa", [600, 600, 400])):
+            run = runner.Run("gym", hopper, scheme, "oracle", 100, seed, pinned=True)
+            _curve(run.result, steps, flat, [0.5] * 5, [1.0, 50.0 + seed, *late], sessions=14)
+            runs.append(run)
+    (row,) = compare.gym_comparison(curves.groups(runs))
+    assert (
+        row["duo_minus_qpa_differences"] == "300 300 300 300 300" and row["duo_minus_qpa_verdict"] == "ahead (resolved)"
+    )
+    assert (row["duo_late_mean"], row["qpa_late_mean"]) == (433.3, 533.3) and math.isnan(row["sac_late_mean"])
+    assert row["late_duo_minus_qpa_differences"] == "-100 -100 -100 -100 -100"
+    assert row["late_duo_minus_qpa_verdict"] == "behind (resolved)" and row["late_duo_minus_qpa_wins"] == 0
+    line = report.gym_lines([row]).splitlines()[-1]
+    assert "| 433, 533, -; -100 -100 -100 -100 -100, behind (resolved) |" in line and "nan" not in line
