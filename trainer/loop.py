@@ -338,7 +338,8 @@ class Trainer:
         length, stored, pad = config.reward.segment_length, config.query_length, config.surf.window
         pad = pad if config.surf.enabled else 0
         num = min(config.queries_per_session, config.budget - c.queries, self._room())
-        if num <= 0 or len(self.buffer.stored_episodes(min_length=stored)[0]) == 0:
+        starts, lengths = self.buffer.stored_episodes(min_length=stored)
+        if num <= 0 or np.sum(lengths - stored + 1) < 2:  # no two different segments to set side by side yet
             return False
         selection = schemes.select(
             scheme,
@@ -351,6 +352,9 @@ class Trainer:
             pool_multiplier=config.pool_multiplier,
             log_prob=self.log_prob,
         )
+        if len(selection.first) == 0:  # the scheme's window holds a single segment: next step, again
+            log.warning("step %d: the %s window holds no two different segments; session put off", c.step, scheme)
+            return False
         queries = []
         for first, second, record in zip(selection.first, selection.second, selection.records):
             first, second = int(first) + pad, int(second) + pad  # the judged part's first steps

@@ -179,7 +179,11 @@ def test_qpa_with_surf_spends_its_budget_on_hopper_through_runs_of_falls(tmp_pat
     monkeypatch.setattr(Trainer, "feedback_session", recording)
     trainer.run(progress=False)
     c = trainer.counters
-    assert c.sessions == len(windows) == 4 and c.queries == c.labels == 20  # every session asked its 5
+    # every session asked its 5, less a pair drawn twice or a segment drawn against itself, which is left out
+    assert c.sessions == len(windows) == 4 and c.queries == c.labels and 16 <= c.queries <= 20
+    first, second = (trainer.labels.state()[k] for k in ("first", "second"))
+    asked = [tuple(sorted((a.tobytes(), b.tobytes()))) for a, b in zip(first, second)]
+    assert len(asked) == c.labels and len(set(asked)) == len(asked) and all(a != b for a, b in asked)
     assert len(trainer.unlabelled) > 0
     assert any((w < config.query_length).all() for w in windows), windows  # it happened: ten falls in a row
 

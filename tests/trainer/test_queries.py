@@ -79,7 +79,7 @@ def test_select_takes_the_top_of_the_pool(filled, scheme):
     scores = [r["score"] for r in chosen.records]
     assert scores == sorted(scores, reverse=True)
     # the same draws give the same pool: the chosen ones beat every other pool member
-    pool = uniform_pairs(*buffer.stored_episodes(last=100), 50, 10, np.random.default_rng(2))
+    pool = uniform_pairs(*buffer.stored_episodes(last=100), 50, 10, np.random.default_rng(2), distinct=True)
     p = ensemble.preference_probabilities(buffer.segment_inputs(pool.first, 10), buffer.segment_inputs(pool.second, 10))
     all_scores = uncertainty.disagreement(p) if scheme == "disagreement" else uncertainty.entropy(p)
     assert min(scores) >= np.sort(all_scores)[-5] - 1e-6  # the test recomputes in float32
@@ -89,3 +89,37 @@ def test_unknown_scheme(filled):
     buffer, ensemble = filled
     with pytest.raises(ValueError, match="unknown query scheme"):
         select("random-forest", buffer, ensemble, 3, 10, np.random.default_rng(0))
+
+
+def test_distinct_pairs_leave_out_a_segment_against_itself_and_repeated_pairs():
+    # three episodes exactly a segment long: each holds one segment, so three pairs can be asked
+    starts, lengths = np.array([0, 10, 20]), np.array([10, 10, 10])
+    every = uniform_pairs(starts, lengths, 40, 10, np.random.default_rng(0))
+    unordered = [tuple(sorted(p)) for p in zip(every.first.tolist(), every.second.tolist())]
+    assert (every.first == every.second).any() and len(set(unordered)) < len(unordered)  # what it removes
+    pairs = uniform_pairs(starts, lengths, 40, 10, np.random.default_rng(0), distinct=True)
+    kept = [tuple(sorted(p)) for p in zip(pairs.first.tolist(), pairs.second.tolist())]
+    assert sorted(kept) == [(0, 10), (0, 20), (10, 20)] and len(pairs.first_episode) == 3
+    # it draws nothing more: the kept pairs are the first of each pair among the plain draws, in order
+    first_of_each = [p for i, p in enumerate(unordered) if p[0] != p[1] and p not in unordered[:i]]
+    assert kept == first_of_each
+    assert np.all(starts[pairs.first_episode] == pairs.first)
+
+
+@pytest.mark.parametrize("scheme", ["uniform", "qpa", "disagreement", "entropy", "duo"])
+def test_no_scheme_asks_a_segment_against_itself_or_one_pair_twice_on_falls(scheme):
+    # Hopper-like falls: episodes 10-12 steps long with segments of 10, one to three starts each
+    rng = np.random.default_rng(5)
+    buffer = ReplayBuffer(400, 3, 1, 1)
+    for length in rng.integers(10, 13, size=12):
+        for _ in range(length):
+            buffer.add(rng.normal(size=3), rng.uniform(-1, 1, 1), 0.0, 0.0, rng.normal(size=3), False, np.zeros(1))
+        buffer.end_episode()
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble(4, RewardConfig(hidden_dim=16), torch.device("cpu"))  # obs 3 + action 1
+    log_prob = lambda obs, actions, pre_tanh=False: -(actions**2).sum(axis=1) - obs[:, 0]  # noqa: E731
+    for seed in range(5):
+        chosen = select(scheme, buffer, ensemble, 20, 10, np.random.default_rng(seed), log_prob=log_prob)
+        pairs = [tuple(sorted(p)) for p in zip(chosen.first.tolist(), chosen.second.tolist())]
+        assert pairs and all(a != b for a, b in pairs) and len(set(pairs)) == len(pairs)
+        assert len(chosen.records) == len(pairs)

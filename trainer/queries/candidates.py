@@ -39,14 +39,36 @@ def uniform_pairs(
     segment_length: int,
     rng: np.random.Generator,
     episode_weights: np.ndarray | None = None,
+    distinct: bool = False,
 ) -> Pairs:
-    """Each segment from an episode drawn independently (uniformly, or by `episode_weights`)."""
+    """Each segment from an episode drawn independently (uniformly, or by `episode_weights`).
+
+    `distinct` (every query scheme's candidates): a pair that sets a segment against itself, or
+    the same two segments as a pair drawn before it (in either order), is left out, so that no one
+    is asked to compare a clip with itself or asked the same question twice. Fewer than
+    `num_pairs` then come back. Where episodes are long (dm_control's 1000 steps) such a pair
+    is rare; where they end a few steps after a segment's length (Hopper's falls) a segment has
+    few starts and they are common. Leaving them out draws nothing more from `rng`, so the
+    other pairs are those drawn without it."""
     if len(episode_starts) == 0:
         raise ValueError("no finished episode to draw segments from")
     p = None if episode_weights is None else episode_weights / episode_weights.sum()
     episodes = rng.choice(len(episode_starts), size=2 * num_pairs, replace=True, p=p)
     starts = segment_starts(episode_starts, episode_lengths, episodes, segment_length, rng)
-    return Pairs(starts[:num_pairs], starts[num_pairs:], episodes[:num_pairs], episodes[num_pairs:])
+    pairs = Pairs(starts[:num_pairs], starts[num_pairs:], episodes[:num_pairs], episodes[num_pairs:])
+    if distinct:
+        keep = ~repeated(pairs.first, pairs.second)
+        pairs = Pairs(*(a[keep] for a in pairs))
+    return pairs
+
+
+def repeated(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Which pairs are a segment against itself, or the same two segments (either order) as an
+    earlier pair; the first of each set of equal pairs is not."""
+    unordered = np.stack([np.minimum(first, second), np.maximum(first, second)], axis=1)
+    seen = np.zeros(len(first), dtype=bool)
+    seen[np.unique(unordered, axis=0, return_index=True)[1]] = True
+    return (first == second) | ~seen
 
 
 # DUO's xi_O (paper section 4.1): trajectories more likely under the current policy first.

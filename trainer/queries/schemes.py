@@ -29,8 +29,12 @@ Choices the paper leaves open (its appendix is not public), fixed here:
   per-step mean O(tau)/T, so that episodes cut short are not favoured for being short. On tasks
   of fixed episode length (all of dm_control's and Meta-World's) this is the paper's z-score.
 - The pool is 10 x batch (as BPref's), xi_U keeps 2 x batch, k-means scans K = 1..batch.
+- No candidate sets a segment against itself or repeats an earlier pair (either order): such
+  draws are left out of the pool (`uniform_pairs(distinct=True)`), so that episodes a few steps
+  longer than a segment (Hopper's falls) do not fill xi_U's keep with copies of one pair.
 - Fallbacks, each named in the selection record: no trajectory with a positive priority
-  (a single trajectory, or all equally likely) -> uniform generation; every pair consensual
+  (a single trajectory, or all equally likely), or positive ones that hold only a single
+  segment between them -> uniform generation; every pair consensual
   -> the longest intervals among all pairs; fewer candidates than wanted -> all of them.
 
 Every chosen pair carries a selection record (plain JSON-able values) saying why it was asked.
@@ -151,15 +155,17 @@ def select(
         )
     starts, lengths = buffer.stored_episodes(last=recent_episodes, min_length=segment_length)
     if scheme in ("uniform", "qpa"):
-        pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng)
+        pairs = uniform_pairs(starts, lengths, num_queries, segment_length, rng, distinct=True)
         return Selection(
             pairs.first,
             pairs.second,
-            [{"scheme": scheme, "window_episodes": int(len(starts))} for _ in range(num_queries)],
+            [{"scheme": scheme, "window_episodes": int(len(starts))} for _ in pairs.first],
         )
     if scheme not in ("disagreement", "entropy"):
         raise ValueError(f"unknown query scheme {scheme!r}; choose from {', '.join(SCHEMES)}")
-    pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng)
+    pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, distinct=True)
+    if len(pool.first) == 0:  # the window holds a single segment's worth of steps
+        return Selection(pool.first, pool.second, [])
     probabilities = member_probabilities(buffer, ensemble, pool, segment_length)
     score = uncertainty.disagreement(probabilities) if scheme == "disagreement" else uncertainty.entropy(probabilities)
     chosen = uncertainty.top_k(score, num_queries)
@@ -240,8 +246,15 @@ def select_duo(
             notes.append("no trajectory with positive on-policy priority: uniform generation")
             log.warning("DUO: %s (%d trajectories)", notes[-1], len(starts))
     pool = uniform_pairs(
-        starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities
+        starts, lengths, num_queries * pool_multiplier, segment_length, rng, episode_weights=priorities, distinct=True
     )
+    if len(pool.first) == 0 and priorities is not None:  # the likely episodes hold one segment between them
+        notes.append("the on-policy episodes hold a single segment: uniform generation")
+        log.warning("DUO: %s (%d trajectories)", notes[-1], len(starts))
+        priorities = None
+        pool = uniform_pairs(starts, lengths, num_queries * pool_multiplier, segment_length, rng, distinct=True)
+    if len(pool.first) == 0:  # every stored episode together holds a single segment
+        return Selection(pool.first, pool.second, [])
     step_first = step_rewards(buffer, ensemble, pool.first, segment_length)  # [E, N, H]
     step_second = step_rewards(buffer, ensemble, pool.second, segment_length)
     probabilities = preference_probabilities(step_first, step_second)
