@@ -24,7 +24,8 @@ Parts, run in this order (each a list of `rlhf train --preset cpu` runs, seeds 0
   best        the variant with the highest mean final return on walker_walk, on cheetah_run, so
               that each task has a row for DUO's best variant; once all the variants' runs are in
   methods     the paper's other baselines and their compositions with DUO (issue 37), with SAC's
-              numerics pinned to float32 (--no-bf16) so that a seed is the same run on every host:
+              numerics pinned (float32 by --no-bf16, torch's AVX2 kernels by ATEN_CPU_CAPABILITY=avx2)
+              so that a seed is the same run on every host:
               per task (walker_walk, cheetah_run) and seed, duo and qpa at DUO's pace again in
               float32 (the comparators), then surf, rune, mrn (each with disagreement selection,
               as their code runs them), duo+surf and duo+rune; duo+mrn once MRN's five seeds beat

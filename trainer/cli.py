@@ -115,7 +115,7 @@ def train(
         bool | None,
         typer.Option(
             "--bf16/--no-bf16",
-            help="SAC's network passes, and DUO's log pi, under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16). --no-bf16 pins float32, so that a seed is the same run on any host.",
+            help="SAC's network passes, and DUO's log pi, under bfloat16 autocast (default: the preset's; cpu: where the hardware has fast bf16). --no-bf16 pins float32; with ATEN_CPU_CAPABILITY=avx2 in the environment as well (bench-queries sets it), a seed is the same run on hosts with and without AVX-512.",
         ),
     ] = None,
     fused_adam: Annotated[

@@ -681,6 +681,8 @@ def train(
             "sac_bf16": trainer.agent.bf16,
             "onpolicy_bf16": trainer.log_prob.keywords["bf16"],
             "cpu_flags": _cpu_flags(),
+            # the kernels torch dispatched to (AVX2, AVX512, ...; ATEN_CPU_CAPABILITY chooses)
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "torch": torch.__version__,
         },
     }

@@ -79,7 +79,7 @@ class Run:
     seed: int
     per_session: int = 0  # queries per session; 0: QUERIES_PER_SESSION
     rerun: bool = False  # the same run again (the control part), kept under a name of its own
-    pinned: bool = False  # SAC and DUO's log pi in float32 (--no-bf16): the same run on every host
+    pinned: bool = False  # float32 (--no-bf16) and torch's AVX2 kernels (environment()): the same run on every host
 
     @property
     def queries_per_session(self) -> int:
@@ -109,6 +109,16 @@ class Run:
     @property
     def result(self) -> Path:
         return paths.RESULTS / "runs" / self.env / f"{self.name}.csv"
+
+    def environment(self) -> dict[str, str]:
+        """What the trainer's process gets beside this process's environment. A pinned run's
+        float32 alone is not the same run on every host: torch's own kernels (its reductions,
+        Adam's step) take AVX-512 paths where the CPU has them and sum in another order, and a
+        seed's runs part within its first 5000 steps (Hopper's duo seed 0: 53.514855 on an
+        AVX2-only host, 53.514876 on an AVX-512 one). ATEN_CPU_CAPABILITY=avx2 gives every
+        x86 host with AVX2 torch's AVX2 kernels: that run, on an AVX-512 host, evaluates to the
+        AVX2-only host's 53.51485529370147 exactly."""
+        return {"ATEN_CPU_CAPABILITY": "avx2"} if self.pinned else {}
 
     def command(self) -> list[str]:
         scheme, *composed = self.scheme.split("+")  # duo+surf: --scheme duo --surf
@@ -297,6 +307,7 @@ def execute(run: Run, runs_dir: Path, tag: str = "bench-queries") -> bool:
         # a stopped benchmark leaves no run going on alone.
         proc = subprocess.Popen(
             cmd,
+            env=os.environ | run.environment(),
             stdout=log,
             stderr=subprocess.STDOUT,
             cwd=paths.ROOT,

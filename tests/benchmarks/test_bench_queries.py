@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -995,3 +997,19 @@ def test_the_gym_table_reads_duo_against_qpa_again_on_the_last_three_evaluations
     assert row["late_duo_minus_qpa_verdict"] == "behind (resolved)" and row["late_duo_minus_qpa_wins"] == 0
     line = report.gym_lines([row]).splitlines()[-1]
     assert "| 433, 533, -; -100 -100 -100 -100 -100, behind (resolved) |" in line and "nan" not in line
+
+
+def test_a_pinned_run_gets_torchs_avx2_kernels_on_every_host():
+    pinned, native = (
+        runner.method_run("walker_walk", "duo", 0),
+        runner.Run("walker", "walker_walk", "duo", "oracle", 100, 0),
+    )
+    assert pinned.pinned and pinned.environment() == {"ATEN_CPU_CAPABILITY": "avx2"}
+    assert native.environment() == {}  # the main parts' runs keep the host's kernels, as they ran
+    # what the trainer's process is given takes: torch dispatches to AVX2 kernels, not AVX-512's,
+    # even where the CPU has AVX-512 (a CPU without AVX2 falls back to the default kernels)
+    probe = "import torch; print(torch.backends.cpu.get_cpu_capability())"
+    got = subprocess.run(
+        [sys.executable, "-c", probe], env=os.environ | pinned.environment(), capture_output=True, text=True, check=True
+    )
+    assert got.stdout.strip() in ("AVX2", "DEFAULT")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from trainer.config import preset
 from trainer.loop import Trainer, train
@@ -71,6 +72,7 @@ def test_metaworld_task_reports_success(tmp_path):
     # the summary says which numerics the run had (the tiny preset's SAC is float32), and on what CPU
     assert summary["machine"]["sac_bf16"] is False and config.sac.bf16 is False
     assert summary["machine"]["cpu"]
+    assert summary["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # AVX2, AVX512, ...
 
 
 def test_unknown_task_is_a_clear_cli_error(tmp_path):
