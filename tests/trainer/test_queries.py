@@ -123,3 +123,23 @@ def test_no_scheme_asks_a_segment_against_itself_or_one_pair_twice_on_falls(sche
         pairs = [tuple(sorted(p)) for p in zip(chosen.first.tolist(), chosen.second.tolist())]
         assert pairs and all(a != b for a, b in pairs) and len(set(pairs)) == len(pairs)
         assert len(chosen.records) == len(pairs)
+
+
+def test_duo_falls_back_to_uniform_generation_where_its_likely_episodes_hold_one_segment():
+    # the one episode with a positive on-policy priority is exactly a segment long: every pair
+    # xi_O draws from it is that segment against itself, so DUO draws from all episodes instead
+    rng = np.random.default_rng(6)
+    buffer = ReplayBuffer(400, 3, 1, 1)
+    for episode, length in enumerate([10, 30, 30, 30, 30]):
+        for _ in range(length):
+            obs = np.r_[5.0 if episode == 0 else 0.0, rng.normal(size=2)]
+            buffer.add(obs, rng.uniform(-1, 1, 1), 0.0, 0.0, obs, False, np.zeros(1))
+        buffer.end_episode()
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble(4, RewardConfig(hidden_dim=16), torch.device("cpu"))
+    chosen = select(
+        "duo", buffer, ensemble, 5, 10, np.random.default_rng(0), log_prob=lambda o, a, pre_tanh=False: o[:, 0]
+    )
+    assert len(chosen.first) > 0 and np.all(chosen.first != chosen.second)
+    assert all("the on-policy episodes hold a single segment: uniform generation" in r["notes"] for r in chosen.records)
+    assert all(r["onpolicy_first"] == r["onpolicy_second"] == 0.0 for r in chosen.records)  # no priority used
