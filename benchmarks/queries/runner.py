@@ -413,27 +413,40 @@ def run_seconds(run: Run) -> float | None:
 
 
 def time_left(runs: list[Run], jobs: int) -> str:
-    """What is left of `runs`, in hours at `jobs` runs at a time, from each task's median seconds
-    over its finished runs that kept one (on whatever hosts they ran: a rough figure, not a timing)."""
+    """What is left of `runs`, in hours at `jobs` runs at a time: each run at the median seconds of
+    its own kind's finished runs (the same task, scheme, pace and numerics: SURF's fits make its
+    runs take up to twice DUO's), else at its task's median over every finished run that kept one
+    (on whatever hosts they ran: a rough figure, not a timing)."""
     todo = [r for r in runs if not r.result.exists()]
     if not todo:
         return "nothing left to run"
     per_env: dict[str, list[float]] = {}
+    per_kind: dict[tuple, list[float]] = {}
     for r in plan(list(PARTS), list(SEEDS)):  # every finished run times its task, whatever parts were asked
         if r.result.exists() and (seconds := run_seconds(r)) is not None:
             per_env.setdefault(r.env, []).append(seconds)
+            per_kind.setdefault(_kind(r), []).append(seconds)
     known = [r for r in todo if r.env in per_env]
-    hours = sum(float(np.median(per_env[r.env])) for r in known) / max(jobs, 1) / 3600
+    own = [r for r in known if _kind(r) in per_kind]
+    seconds = [float(np.median(per_kind.get(_kind(r)) or per_env[r.env])) for r in known]
+    hours = sum(seconds) / max(jobs, 1) / 3600
     basis = ", ".join(
         f"{env} {np.median(v) / 60:.0f} min a run (median of {len(v)})"
         for env, v in per_env.items()
         if any(r.env == env for r in todo)
     )
-    untimed = sorted({r.env for r in todo} - set(per_env))
     text = f"{len(todo)} runs to go: about {hours:.1f} h at --jobs {jobs}" + (f" ({basis})" if basis else "")
+    if own:
+        text += f"; {len(own)} of them at their own kind's median"
+    untimed = sorted({r.env for r in todo} - set(per_env))
     if untimed:
         text += f"; {len(todo) - len(known)} more on {', '.join(untimed)}, not yet timed"
     return text
+
+
+def _kind(run: Run) -> tuple:
+    """Runs that take alike: one task, scheme (method and composition included), pace and numerics."""
+    return (run.env, run.scheme, run.per_session, run.pinned)
 
 
 def answers_path(run: Run) -> Path:

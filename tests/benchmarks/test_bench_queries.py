@@ -506,7 +506,7 @@ def test_run_all_keeps_both_cores_busy_and_reads_the_plan_again_as_runs_end(tmp_
     assert log == [runner.plan(["variants"], [0])[2]]
 
 
-def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp_path, monkeypatch):
+def test_list_says_how_long_the_runs_left_take_from_their_kinds_and_tasks_finished_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     steps = [0, 30_000, 60_000]
 
@@ -525,8 +525,17 @@ def test_list_says_how_long_the_runs_left_take_from_each_tasks_finished_runs(tmp
     runs = runner.plan(["walker"], list(runner.SEEDS))  # 30 runs, 4 finished
     # 26 walker runs at the median 1200 s, two at a time: 26 * 1200 / 2 s = 4.33 h; cheetah's
     # finished run counts for nothing here since no cheetah run is asked
-    assert (
-        runner.time_left(runs, 2) == "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3))"
+    assert runner.time_left(runs, 2) == (
+        "26 runs to go: about 4.3 h at --jobs 2 (walker_walk 20 min a run (median of 3)); "
+        "1 of them at their own kind's median"
+    )
+    # a slower kind (SURF's fits, say) times its own runs: entropy's four left at its 3600 s, duo's
+    # one at its 1200, the other twenty at the task's median of four, 1300 s:
+    # (1200 + 4 * 3600 + 20 * 1300) / 2 s = 5.78 h
+    finish("walker", "walker_walk", "entropy", 0, {"wall_s": 3600.0})
+    assert runner.time_left(runs, 2) == (
+        "25 runs to go: about 5.8 h at --jobs 2 (walker_walk 22 min a run (median of 4)); "
+        "5 of them at their own kind's median"
     )
     runs = runner.plan(["cheetah", "quadruped"], [0])  # cheetah: 5 left at 600 s; quadruped untimed
     assert runner.time_left(runs, 1) == (
