@@ -665,7 +665,7 @@ def mechanism_vs_outcome(grouped: dict[tuple[str, str, str], list[Run]]) -> list
         for label in dict.fromkeys(labels[env]):
             picked = np.array([x == label for x in labels[env]]) & np.isfinite(mean_acc) & np.isfinite(final)
             if picked.sum() >= len(SEEDS):
-                within.append(f"{label} {rank_correlation(mean_acc[picked], final[picked])[0]:.2f}")
+                within.append(f"{label} {rank_correlation(mean_acc[picked], final[picked], bootstrap=False)[0]:.2f}")
         row["within_schemes"] = "; ".join(within)
         rows.append(row)
         plot_mechanism(env, runs, mean_acc, final, row)

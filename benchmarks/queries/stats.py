@@ -118,18 +118,30 @@ def paired_stats(a: list[Run], b: list[Run], env: str, min_seeds: int = 2) -> tu
     }
 
 
-def rank_correlation(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float, float]:
+def rank_correlation(
+    x: np.ndarray, y: np.ndarray, seed: int = 0, bootstrap: bool = True
+) -> tuple[float, float, float, float]:
     """Spearman's rho between paired values, its 95% percentile bootstrap interval (resampling
-    the pairs) and its p-value; nans with fewer than four pairs."""
+    the pairs; nans with bootstrap=False) and its p-value; nans with fewer than four pairs."""
     from scipy import stats
 
     if len(x) < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return math.nan, math.nan, math.nan, math.nan
     result = stats.spearmanr(x, y)
-    rng = np.random.default_rng(seed)
-    draws = [
-        stats.spearmanr(x[i], y[i]).statistic if np.ptp(x[i]) and np.ptp(y[i]) else math.nan
-        for i in rng.integers(0, len(x), (BOOTSTRAP_REPS, len(x)))
-    ]  # a draw of one repeated run has no rho
-    low, high = np.nanpercentile(draws, [2.5, 97.5])
+    if not bootstrap:
+        return float(result.statistic), math.nan, math.nan, float(result.pvalue)
+    i = np.random.default_rng(seed).integers(0, len(x), (BOOTSTRAP_REPS, len(x)))
+    low, high = np.nanpercentile(spearman_rows(x[i], y[i]), [2.5, 97.5])
     return float(result.statistic), float(low), float(high), float(result.pvalue)
+
+
+def spearman_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman's rho of each row pair at once (Pearson's r of the rows' average ranks, as
+    scipy's spearmanr computes it one pair at a time); nan for a row of one repeated value."""
+    from scipy import stats
+
+    rx, ry = (r - r.mean(axis=1, keepdims=True) for r in (stats.rankdata(x, axis=1), stats.rankdata(y, axis=1)))
+    denominator = np.sqrt((rx**2).sum(axis=1) * (ry**2).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rho = (rx * ry).sum(axis=1) / denominator
+    return np.where(denominator > 0, np.clip(rho, -1.0, 1.0), math.nan)
