@@ -264,6 +264,7 @@ def _preset(name: str, env: str) -> TrainConfig:
             session_every_steps=300,
             eval_every_steps=1000,
             eval_episodes=1,
+            heldout_episodes=1,  # five would be 5 of a test run's 7 rollouts at each evaluation
             checkpoint_every_steps=1000,
             device="cpu",
             threads=1,
