@@ -45,6 +45,20 @@ def test_rank_correlation_orders_and_refuses_too_few_pairs():
     assert all(math.isnan(v) for v in stats.rank_correlation(x[:3], x[:3]))
 
 
+def test_spearman_rows_is_scipys_rho_row_by_row_with_ties_and_nan_for_a_constant_row():
+    from scipy import stats as scipy_stats
+
+    rng = np.random.default_rng(3)
+    x = rng.integers(0, 5, (200, 9)).astype(float)  # small integers: many ties, as bootstrap draws repeat runs
+    y = x + rng.normal(0, 2, x.shape)
+    x[7] = 2.0  # one run drawn nine times: no rho
+    rho = stats.spearman_rows(x, y)
+    expected = [scipy_stats.spearmanr(a, b).statistic if np.ptp(a) else math.nan for a, b in zip(x, y)]
+    assert math.isnan(rho[7]) and np.isnan(rho).sum() == sum(math.isnan(e) for e in expected)
+    np.testing.assert_allclose(rho, expected, atol=1e-12)
+    assert np.ptp(rho[np.isfinite(rho)]) > 0.5  # the rows differ, so a broadcast of one row would fail
+
+
 def _curve(
     path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float], sessions: int = 1
 ) -> None:
