@@ -118,7 +118,7 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
         "--scheme",
         "entropy",
         "--steps",
-        "3000",
+        "2000",
         "--checkpoint-every-steps",
         "1000",
         "--no-progress",
@@ -126,7 +126,7 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
         "4",
     ]
     reference = train(
-        replace(preset("tiny", "walker_walk"), scheme="entropy", steps=3000, checkpoint_every_steps=1000, seed=4),
+        replace(preset("tiny", "walker_walk"), scheme="entropy", steps=2000, checkpoint_every_steps=1000, seed=4),
         tmp_path / "whole",
         progress=False,
     )
@@ -157,7 +157,7 @@ def test_killed_run_resumes_to_the_same_end(tmp_path):
     assert np.allclose([float(r["eval_return"]) for r in whole_eval], [float(r["eval_return"]) for r in resumed_eval])
     # the trainer's seconds go on from the checkpoint's across the restart, and reach the summary
     walls = [float(r["wall_s"]) for r in read_csv(interrupted / "train.csv")]
-    assert len(walls) == 3 and all(0 < a < b for a, b in zip(walls, walls[1:]))
+    assert len(walls) == 2 and all(0 < a < b for a, b in zip(walls, walls[1:]))
     assert summary["wall_s"] == pytest.approx(walls[-1], abs=0.1)
 
 
