@@ -169,7 +169,7 @@ def test_first_session_waits_for_a_finished_episode(tmp_path):
         pretrain_steps=100,
         steps=1100,
         budget=10,
-        eval_every_steps=5000,
+        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
         session_every_steps=5000,
     )
     trainer = Trainer(config, tmp_path)
@@ -201,7 +201,7 @@ def test_a_first_session_without_answers_hides_the_true_reward_from_sac(tmp_path
         pretrain_steps=100,
         steps=1100,
         budget=10,
-        eval_every_steps=5000,
+        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
         session_every_steps=5000,
     )
     source = Unanswered()
@@ -241,7 +241,13 @@ def test_with_answers_that_come_late_sessions_fall_between_episodes_and_are_chec
     replay differ: a session after that checkpoint would be asked again differently (the service
     refuses a different batch under the same key). So while answers can come late, each session
     waits for the episode's end and a checkpoint follows it; what it overran counts towards the next."""
-    config = replace(preset("tiny", "walker_walk"), steps=5000, session_every_steps=1500, checkpoint_every_steps=10_000)
+    config = replace(
+        preset("tiny", "walker_walk"),
+        steps=5000,
+        session_every_steps=1500,
+        checkpoint_every_steps=10_000,
+        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
+    )
     trainer = Trainer(config, tmp_path, label_source=None)
     source = Trickle(lambda: trainer.counters.step, asynchronous)
     trainer.label_source = source
