@@ -169,7 +169,7 @@ def test_first_session_waits_for_a_finished_episode(tmp_path):
         pretrain_steps=100,
         steps=1100,
         budget=10,
-        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
+        eval_every_steps=5000,
         session_every_steps=5000,
     )
     trainer = Trainer(config, tmp_path)
@@ -201,7 +201,7 @@ def test_a_first_session_without_answers_hides_the_true_reward_from_sac(tmp_path
         pretrain_steps=100,
         steps=1100,
         budget=10,
-        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
+        eval_every_steps=5000,
         session_every_steps=5000,
     )
     source = Unanswered()
