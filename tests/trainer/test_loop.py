@@ -246,7 +246,7 @@ def test_with_answers_that_come_late_sessions_fall_between_episodes_and_are_chec
         steps=5000,
         session_every_steps=1500,
         checkpoint_every_steps=10_000,
-        eval_every_steps=5000,  # one evaluation, at the end: what is checked here is when sessions fall
+        eval_every_steps=5000,  # evaluated at the start and the end only: what is checked here is when sessions fall
     )
     trainer = Trainer(config, tmp_path, label_source=None)
     source = Trickle(lambda: trainer.counters.step, asynchronous)
