@@ -14,6 +14,7 @@ from . import paths
 from .curves import (
     final_scores,
     groups,
+    heldout_rows,
     late_scores,
     mean_or_blank,
     read_curve,
@@ -100,6 +101,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
                 f"{key}_mean": mean_or_blank([run_accuracy(c, key=key) for c in curves]) if scheme != "sac" else ""
                 for key in ("onpolicy_rank_corr", "heldout_accuracy", "heldout_rank_corr")
             },
+            **heldout_summary(curves if scheme != "sac" else []),
             "p_over_duo": "",
             "p_over_duo_low": "",
             "p_over_duo_high": "",
@@ -124,6 +126,25 @@ def aggregate(runs: list[Run]) -> list[dict]:
     return summary
 
 
+def heldout_summary(curves: list[list[dict]]) -> dict:
+    """A cell's held-out accuracy at its runs' last evaluation, and how far its on-policy accuracy
+    lies above it (each run's mean over the evaluations after its first label that have both;
+    then over the runs) with how many runs lie above: the on-policy pool shares episodes with the
+    labels, so the gap bounds what fitting to its own transitions adds to the old measure. Blank
+    for runs from before the held-out columns."""
+    kept = [c for c in curves if heldout_rows(c)]
+    gaps = [
+        float(np.mean([p["onpolicy_accuracy"] - p["heldout_accuracy"] for p in both]))
+        for c in kept
+        if (both := [p for p in c if p["queries"] > 0 and np.isfinite(p["onpolicy_accuracy"] + p["heldout_accuracy"])])
+    ]
+    return {
+        "heldout_accuracy_final": mean_or_blank([c[-1]["heldout_accuracy"] for c in kept]),
+        "onpolicy_minus_heldout_accuracy": mean_or_blank(gaps),
+        "onpolicy_above_heldout_runs": f"{sum(g > 0 for g in gaps)}/{len(gaps)}" if gaps else "",
+    }
+
+
 def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[dict]:
     """Each new method and composition of the methods part against its two comparators, DUO and
     QPA at DUO's pace (float32 both, same part): seed by seed (the seeds share their first 5000
@@ -142,7 +163,8 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
                 "env": env,
                 "method": members[0].scheme,
                 "seeds": len(members),
-                "mean": round(float(np.mean(final_scores(members))), 1),
+                # three places: the table rounds again, and 143.477 once rounded to 143.5 printed as 144
+                "mean": round(float(np.mean(final_scores(members))), 3),
             }
             found = {}
             for name, other in comparators.items():
@@ -157,7 +179,7 @@ def methods_comparison(grouped: dict[tuple[str, str, str], list[Run]]) -> list[d
                 row |= {
                     f"{name}_seeds": stats["seeds"],
                     f"{name}_differences": stats["differences"],
-                    f"{name}_mean_difference": stats["mean_difference"],
+                    f"{name}_mean_difference": round(float(d.mean()), 3),
                     f"{name}_wins": stats["wins"],
                     f"{name}_first_5000_steps_shared": stats["first_5000_steps_shared"],
                     f"{name}_holm_p_ahead": round(p_ahead, 4),

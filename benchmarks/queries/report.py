@@ -87,6 +87,30 @@ def methods_lines(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def heldout_lines(summary: list[dict]) -> str:
+    """The methods part's cells by their reward's accuracy (each run's mean over its evaluations
+    after its first label, then over the seeds; and at the last evaluation), on the on-policy pool
+    and on the held-out one, best held-out first, beside the final return."""
+    cells = sorted(
+        (s for s in summary if s["part"] == "methods" and s["heldout_accuracy_mean"] != ""),
+        key=lambda s: (s["env"], -s["heldout_accuracy_mean"]),
+    )
+    lines = [
+        "| env | cell | seeds | final return, mean | held-out accuracy, over the run | at the end "
+        "| on-policy accuracy, over the run | on-policy - held-out (runs above) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    lines += [
+        f"| {s['env']} | {s['label']} | {s['seeds']} | {s['final_mean']:.0f} | {s['heldout_accuracy_mean']:.3f} "
+        f"| {s['heldout_accuracy_final']:.3f} | {s['onpolicy_accuracy_mean']:.3f} "
+        f"| {s['onpolicy_minus_heldout_accuracy']:+.3f} ({s['onpolicy_above_heldout_runs']}) |"
+        for s in cells
+    ]
+    if not cells:
+        lines.append("| no run with the held-out measure has finished yet | | | | | | | |")
+    return "\n".join(lines)
+
+
 def gym_lines(rows: list[dict]) -> str:
     def num(value: float | str, spec: str = ".0f") -> str:  # blank or nan (too few seeds yet): "-"
         return "-" if value == "" or not np.isfinite(value) else format(value, spec)
@@ -307,6 +331,8 @@ CONTROL_START = "<!-- bench-queries control: written by `benchmarks/bench_querie
 CONTROL_END = "<!-- end of bench-queries control -->"
 METHODS_START = "<!-- bench-queries methods: written by `benchmarks/bench_queries.py --readme` -->"
 METHODS_END = "<!-- end of bench-queries methods -->"
+HELDOUT_START = "<!-- bench-queries held-out: written by `benchmarks/bench_queries.py --readme` -->"
+HELDOUT_END = "<!-- end of bench-queries held-out -->"
 GYM_START = "<!-- bench-queries gym: written by `benchmarks/bench_queries.py --readme` -->"
 GYM_END = "<!-- end of bench-queries gym -->"
 
@@ -355,6 +381,7 @@ def report(readme: bool = False) -> None:
     print(control_lines(control))
     methods = methods_comparison(groups(everything))
     print(methods_lines(methods))
+    print(heldout_lines(summary))
     gym = gym_comparison(groups(everything))
     print(gym_lines(gym))
     print(status_lines())
@@ -368,5 +395,6 @@ def report(readme: bool = False) -> None:
         write_readme(paired_lines(paired), PAIRED_START, PAIRED_END)
         write_readme(control_lines(control), CONTROL_START, CONTROL_END)
         write_readme(methods_lines(methods), METHODS_START, METHODS_END, paths.METHODS_PAGE)
+        write_readme(heldout_lines(summary), HELDOUT_START, HELDOUT_END, paths.METHODS_PAGE)
         write_readme(gym_lines(gym), GYM_START, GYM_END)
     print(f"results: {paths.RESULTS}")

@@ -60,15 +60,24 @@ def test_spearman_rows_is_scipys_rho_row_by_row_with_ties_and_nan_for_a_constant
 
 
 def _curve(
-    path: Path, steps: list[int], queries: list[int], accuracy: list[float], returns: list[float], sessions: int = 1
+    path: Path,
+    steps: list[int],
+    queries: list[int],
+    accuracy: list[float],
+    returns: list[float],
+    sessions: int = 1,
+    heldout: list[float] | None = None,
 ) -> None:
+    """A run's eval.csv as bench-queries keeps it; with `heldout`, also the held-out columns that
+    runs since issue 37 carry."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [
+    header = (
         "step,eval_return,eval_success,queries,labels,reward_accuracy,sessions,onpolicy_accuracy,onpolicy_rank_corr"
-    ]
+    )
+    lines = [header + (",heldout_accuracy,heldout_rank_corr" if heldout else "")]
     lines += [
-        f"{s},{r},nan,{q},{q},1.0,{sessions},{a},0.5"
-        for s, q, a, r in zip(steps, queries, accuracy, returns, strict=True)
+        f"{s},{r},nan,{q},{q},1.0,{sessions},{a},0.5" + (f",{heldout[i]},0.25" if heldout else "")
+        for i, (s, q, a, r) in enumerate(zip(steps, queries, accuracy, returns, strict=True))
     ]
     path.write_text("\n".join(lines) + "\n")
 
@@ -917,7 +926,7 @@ def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_pat
         _five("walker_walk", "duo", [100, 110, 120, 130, 140])
         + _five("walker_walk", "qpa", [150, 160, 170, 180, 190])
         + _five("walker_walk", "surf", [200, 210, 220, 230, 240])
-        + _five("walker_walk", "rune", [101, 109, 121, 129, 141])
+        + _five("walker_walk", "rune", [101, 109, 121, 129, 257.385])  # mean 143.477
     )
     rows = compare.methods_comparison(curves.groups(runs))
     by = {r["method"]: r for r in rows}
@@ -930,11 +939,39 @@ def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_pat
     assert by["rune"]["qpa_verdict"] == "leans behind"
     lines = report.methods_lines(rows)
     assert "leans ahead: mean +100" in lines and lines.count("\n") == len(rows) + 1
+    assert "| walker_walk | rune | 5 | 143 |" in lines  # rounded once (twice, 143.5 printed 144)
     summary = compare.aggregate(runs)
     surf_row = next(r for r in summary if r["label"] == "surf, float32")
     assert surf_row["p_over_duo"] == 1.0 and surf_row["p_over_qpa"] == 1.0
     duo_row = next(r for r in summary if r["label"] == "duo, float32")
     assert duo_row["p_over_duo"] == "" and duo_row["p_over_qpa"] == 0.0
+
+
+def test_the_summary_sets_the_on_policy_accuracy_beside_the_held_out_one_run_by_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    runs = []
+    for seed in range(5):
+        run = runner.method_run("walker_walk", "surf", seed)
+        # before the first label neither measure counts; seed 4 scores its reward higher on the
+        # held-out pool than on the on-policy one
+        held = [0.2, 0.6, 0.5 + 0.02 * seed] if seed < 4 else [0.2, 0.9, 0.9]
+        _curve(run.result, [0, 5000, 60_000], [0, 50, 100], [0.9, 0.7, 0.7], [1.0, 50.0, 200.0], 14, held)
+        runs.append(run)
+    old = runner.Run("walker", "walker_walk", "duo", "oracle", 100, 0)  # from before the columns
+    _curve(old.result, [0, 5000, 60_000], [0, 50, 100], [0.5, 0.6, 0.6], [1.0, 50.0, 200.0])
+    summary = {r["label"]: r for r in compare.aggregate([*runs, old])}
+    surf = summary["surf, float32"]
+    per_run = [((0.6 + 0.5 + 0.02 * s) / 2) for s in range(4)] + [0.9]
+    assert surf["heldout_accuracy_mean"] == pytest.approx(np.mean(per_run), abs=1e-4)
+    assert surf["heldout_accuracy_final"] == pytest.approx(np.mean([0.5, 0.52, 0.54, 0.56, 0.9]), abs=1e-4)
+    gaps = [0.7 - h for h in per_run]
+    assert surf["onpolicy_minus_heldout_accuracy"] == pytest.approx(np.mean(gaps), abs=1e-4)
+    assert surf["onpolicy_above_heldout_runs"] == "4/5"
+    duo = summary["duo"]
+    assert duo["heldout_accuracy_final"] == "" and duo["onpolicy_above_heldout_runs"] == ""
+    table = report.heldout_lines(list(summary.values())).splitlines()
+    assert len(table) == 3  # the header, its rule and surf's row: the old run has no held-out columns
+    assert table[2] == "| walker_walk | surf, float32 | 5 | 200 | 0.632 | 0.604 | 0.700 | +0.068 (4/5) |"
 
 
 def test_the_gym_part_sets_duo_and_qpa_beside_sac_on_a_gymnasium_task_in_float32(tmp_path, monkeypatch):
