@@ -211,9 +211,18 @@ def mrn_beats_pebble(env: str) -> bool | None:
     )
 
 
+def started(env: str, scheme: str) -> bool:
+    """Whether any seed of a methods-part cell has finished. A cell that a rule brought in stays
+    once it has: a seed run again can move the rule's means back across its line (MRN's passed
+    PEBBLE's by a tenth of a point), and finished runs are data, not to drop from the tables, nor
+    a cell to leave half done."""
+    return any(method_run(env, scheme, seed).result.exists() for seed in SEEDS)
+
+
 def compositions(env: str) -> tuple[str, ...]:
-    """The DUO compositions the task runs: duo+surf and duo+rune, and duo+mrn where MRN earned it."""
-    return COMPOSITIONS + (("duo+mrn",) if mrn_beats_pebble(env) else ())
+    """The DUO compositions the task runs: duo+surf and duo+rune, and duo+mrn where MRN earned it
+    (or once it has a finished seed)."""
+    return COMPOSITIONS + (("duo+mrn",) if mrn_beats_pebble(env) or started(env, "duo+mrn") else ())
 
 
 def helped_duo(env: str) -> list[str]:
@@ -231,7 +240,7 @@ def helped_duo(env: str) -> list[str]:
 def best_composition(env: str = "walker_walk") -> str | None:
     """The composition with the highest five-seed mean on the task (the headline cell's); None until
     every composition the task runs has its five seeds and MRN's condition is decided."""
-    if mrn_beats_pebble(env) is None:
+    if mrn_beats_pebble(env) is None and not started(env, "duo+mrn"):
         return None
     means = {c: cell_mean(env, c) for c in compositions(env)}
     if any(m is None for m in means.values()):
@@ -259,7 +268,8 @@ def plan(parts: list[str], seeds: list[int]) -> list[Run]:
             for env in METHOD_TASKS:
                 if duo_spread(env) is None:  # QPA's pace is DUO's: waits for the task's duo runs
                     continue
-                extra = [f"qpa+{x}" for x in helped_duo(env)]
+                helped = helped_duo(env)  # and a qpa+X that has a finished seed stays (started)
+                extra = [f"qpa+{x}" for x in METHODS if x in helped or started(env, f"qpa+{x}")]
                 runs += [
                     method_run(env, s, seed)
                     for seed in seeds

@@ -919,6 +919,32 @@ def test_the_methods_part_waits_for_duos_pace_and_adds_mrn_and_qpa_compositions_
     assert all(r.part == "methods" and r.pinned for r in headline)  # they join the five-seed cells
 
 
+def test_a_cell_that_a_rule_brought_in_stays_once_a_seed_of_it_has_finished(tmp_path, monkeypatch):
+    # a seed run again (on other kernels, say) can move a rule's means back across its line
+    monkeypatch.setattr(paths, "RESULTS", tmp_path)
+    _five("walker_walk", "duo", [100] * 5, part="walker")
+    for scheme in ("entropy", "disagreement", "uniform"):
+        _five("walker_walk", scheme, [200] * 5, part="walker")
+    _five("walker_walk", "mrn", [300] * 5)
+    _five("walker_walk", "duo", [100] * 5)
+    _five("walker_walk", "duo+surf", [150] * 5)
+    _five("walker_walk", "duo+rune", [90] * 5)
+    _five("walker_walk", "duo+mrn", [120] * 5)
+    _five("walker_walk", "qpa+surf", [140])  # its seed 0 finished while duo+surf led DUO
+    runner.method_run("walker_walk", "mrn", 0).result.unlink()  # MRN's seed 0 to be run again
+    assert runner.mrn_beats_pebble("walker_walk") is None
+    assert "duo+mrn" in runner.compositions("walker_walk")
+    assert runner.best_composition() == "duo+surf"  # duo+mrn's five seeds are in: nothing to wait for
+    _five("walker_walk", "mrn", [100] * 5)  # below PEBBLE's schemes now
+    _five("walker_walk", "duo+surf", [90] * 5)  # and duo+surf below DUO
+    assert runner.mrn_beats_pebble("walker_walk") is False and runner.helped_duo("walker_walk") == ["mrn"]
+    names = {r.name for r in runner.plan(["methods"], [0, 1])}
+    assert {"duo+mrn-oracle-b100-s1-f32", "qpa+surf-oracle-b100-q7-s1-f32", "qpa+mrn-oracle-b100-q7-s1-f32"} <= names
+    assert "qpa+rune-oracle-b100-q7-s1-f32" not in names
+    assert runner.best_composition() == "duo+mrn"
+    assert runner.started("walker_walk", "qpa+rune") is False
+
+
 def test_the_methods_table_sets_each_method_beside_duo_and_qpa_with_holm(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, "RESULTS", tmp_path)
     _five("walker_walk", "duo", [100] * 5, part="walker")
